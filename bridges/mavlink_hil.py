@@ -1,0 +1,160 @@
+"""MAVLink 2 HIL protocol over any Link, with pymavlink's generated codec.
+
+One `MavlinkEndpoint` per link owns one `MAVLink` codec object (no mavutil globals) with
+robust parsing on, so a corrupted byte costs one frame, not the whole read. The channel map
+of HIL_ACTUATOR_CONTROLS and the lockstep contract are in docs/wire.md.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from .link import Link
+
+# HIL_ACTUATOR_CONTROLS.controls[] channel map (docs/wire.md)
+CH_THRUST = (0, 1)   # propeller throttle 0..1, left, right
+CH_TILT = (2, 3)     # tilt servo -1..1 of the servo range, left, right
+CH_WHEEL = (4, 5)    # wheel motor duty -1..1 of the driver voltage, left, right
+
+FLAG_LOCKSTEP = 1    # HIL_ACTUATOR_CONTROLS.flags bit 0
+
+
+class Mode(enum.IntEnum):
+    """DoubleBee flight modes as HEARTBEAT.custom_mode and DO_SET_MODE param2 (docs/wire.md)."""
+    IDLE = 0
+    GROUND = 1
+    DECOUPLED = 2
+    TRANSITION = 3
+    AERIAL = 4
+
+# HIL_SENSOR.fields_updated: accel (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
+# pressure_alt (11), temperature (12). No airspeed sensor, so diff_pressure (10) is never set.
+FIELDS_ACCEL = 0b111
+FIELDS_GYRO = 0b111 << 3
+FIELDS_MAG = 0b111 << 6
+FIELD_ABS_PRESSURE = 1 << 9
+FIELD_DIFF_PRESSURE = 1 << 10
+FIELD_PRESSURE_ALT = 1 << 11
+FIELD_TEMPERATURE = 1 << 12
+FIELDS_ALL_SIM = FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG | FIELD_ABS_PRESSURE | FIELD_PRESSURE_ALT | FIELD_TEMPERATURE
+
+SIM_SYSTEM_ID = 1          # the bench speaks as a component of the vehicle, like PX4's simulator
+SIM_COMPONENT_ID = 51      # MAV_COMP_ID_USER27; anything that is not the autopilot (1)
+FC_SYSTEM_ID = 1
+FC_COMPONENT_ID = mavlink.MAV_COMP_ID_AUTOPILOT1
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER
+
+
+@dataclass
+class LinkStats:
+    frames_rx: int = 0
+    frames_tx: int = 0
+    bytes_rx: int = 0
+    bytes_tx: int = 0
+    bad_frames: int = 0
+    last_rx: str = "nothing yet"
+
+
+@dataclass
+class RxFrame:
+    """A received message and its exact wire bytes."""
+    msg: mavlink.MAVLink_message
+    raw: bytes
+
+
+class MavlinkEndpoint:
+    """Encode, send, receive and decode MAVLink 2 on one link.
+
+    `tap(direction, data)`, if set, sees every byte written ("tx") or read ("rx"), for recording.
+    """
+
+    def __init__(self, link: Link, system_id: int, component_id: int,
+                 tap: Callable[[str, bytes], None] | None = None) -> None:
+        self.link = link
+        self.tap = tap
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.stats = LinkStats()
+        self.bad: list[bytes] = []  # the first 100 bad frames, for error messages
+
+    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
+        return msg.pack(self.mav)
+
+    def send(self, msgs: Iterable[mavlink.MAVLink_message]) -> bytes:
+        """Pack and write messages in one write; return the bytes as sent."""
+        frames = [m.pack(self.mav) for m in msgs]
+        data = b"".join(frames)
+        self.link.write(data)
+        if self.tap is not None:
+            self.tap("tx", data)
+        self.stats.frames_tx += len(frames)
+        self.stats.bytes_tx += len(data)
+        return data
+
+    def receive(self, timeout_s: float | None) -> list[RxFrame]:
+        """Frames that arrive within timeout_s; bad frames are counted and kept in `bad`."""
+        data = self.link.read(timeout_s)
+        if not data:
+            return []
+        if self.tap is not None:
+            self.tap("rx", data)
+        self.stats.bytes_rx += len(data)
+        out: list[RxFrame] = []
+        for msg in self.mav.parse_buffer(data) or ():
+            if msg.get_type() == "BAD_DATA":
+                self.stats.bad_frames += 1
+                if len(self.bad) < 100:
+                    self.bad.append(bytes(msg.get_msgbuf()))
+                continue
+            out.append(RxFrame(msg, bytes(msg.get_msgbuf())))
+        if out:
+            self.stats.frames_rx += len(out)
+            last = out[-1].msg
+            self.stats.last_rx = f"{last.get_type()} {_brief(last)}"
+        return out
+
+
+def _brief(msg: mavlink.MAVLink_message) -> str:
+    for key in ("time_usec", "time_boot_ms", "custom_mode", "command"):
+        if hasattr(msg, key):
+            return f"{key}={getattr(msg, key)}"
+    return ""
+
+
+# --- message builders (sim side) -----------------------------------------------------------
+def heartbeat(mav_type: int, autopilot: int, base_mode: int, custom_mode: int, state: int) -> mavlink.MAVLink_heartbeat_message:
+    return mavlink.MAVLink_heartbeat_message(mav_type, autopilot, base_mode, custom_mode, state, 3)
+
+
+def hil_sensor(time_us: int, accel: tuple[float, float, float], gyro: tuple[float, float, float],
+               mag: tuple[float, float, float], abs_pressure_hpa: float, pressure_alt_m: float,
+               temperature_c: float, fields_updated: int = FIELDS_ALL_SIM) -> mavlink.MAVLink_hil_sensor_message:
+    return mavlink.MAVLink_hil_sensor_message(
+        time_us, accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
+        abs_pressure_hpa, 0.0, pressure_alt_m, temperature_c, fields_updated, 0)
+
+
+def distance_sensor(time_us: int, range_m: float | None, min_m: float, max_m: float) -> mavlink.MAVLink_distance_sensor_message:
+    """Downward laser. No return is sent as max+1 cm with signal_quality 1 (invalid), per MAVLink."""
+    min_cm, max_cm = round(min_m * 100), round(max_m * 100)
+    if range_m is None:
+        current, quality = max_cm + 1, 1
+    else:
+        current, quality = round(range_m * 100), 100
+    return mavlink.MAVLink_distance_sensor_message(
+        time_us // 1000, min_cm, max_cm, current, mavlink.MAV_DISTANCE_SENSOR_LASER, 0,
+        mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0, 0, 0, [0.0, 0.0, 0.0, 0.0], quality)
+
+
+def wheel_distance(time_us: int, distances_m: tuple[float, float]) -> mavlink.MAVLink_wheel_distance_message:
+    return mavlink.MAVLink_wheel_distance_message(time_us, 2, list(distances_m) + [0.0] * 14)
+
+
+# --- message builders (FC side) ------------------------------------------------------------
+def hil_actuator_controls(time_us: int, controls: list[float], mode: int, lockstep: bool) -> mavlink.MAVLink_hil_actuator_controls_message:
+    padded = list(controls) + [0.0] * (16 - len(controls))
+    return mavlink.MAVLink_hil_actuator_controls_message(time_us, padded, mode, FLAG_LOCKSTEP if lockstep else 0)

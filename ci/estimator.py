@@ -1,0 +1,70 @@
+"""Attitude estimation on the flight controller, from the IMU samples it receives only.
+
+A Mahony explicit complementary filter (Mahony et al., 2008) on body FRD -> NED. Written out
+in plain floats: one update is a few dozen multiplies, and numpy's per-call overhead on
+3-vectors would cost more than the arithmetic.
+"""
+from __future__ import annotations
+
+import math
+
+GRAVITY_M_S2 = 9.80665
+
+
+class MahonyFilter:
+    """Gyro integration corrected towards the accelerometer's gravity direction."""
+
+    def __init__(self, kp: float, ki: float) -> None:
+        self.kp, self.ki = kp, ki
+        self.q = [1.0, 0.0, 0.0, 0.0]  # w, x, y, z; body FRD -> NED
+        self.bias = [0.0, 0.0, 0.0]    # integral term, rad/s
+        self.initialised = False
+
+    def _init_from_accel(self, ax: float, ay: float, az: float) -> None:
+        # shortest rotation taking the measured down direction (body) onto NED down
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        if not 0.8 * GRAVITY_M_S2 < n < 1.2 * GRAVITY_M_S2:
+            return  # moving or in free fall: gravity is not what the accelerometer sees; wait
+        ux, uy, uz = -ax / n, -ay / n, -az / n
+        w = 1.0 + uz                    # u . (0, 0, 1)
+        x, y, z = uy, -ux, 0.0          # u x (0, 0, 1)
+        if w < 1e-6:                    # upside down: 180 deg about body x
+            w, x, y, z = 0.0, 1.0, 0.0, 0.0
+        m = math.sqrt(w * w + x * x + y * y + z * z)
+        self.q = [w / m, x / m, y / m, z / m]
+        self.initialised = True
+
+    def down_body(self) -> tuple[float, float, float]:
+        """NED down expressed in the body: the third row of R(q)."""
+        w, x, y, z = self.q
+        return (2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)
+
+    def update(self, gyro: tuple[float, float, float], accel: tuple[float, float, float], dt_s: float) -> None:
+        ax, ay, az = accel
+        if not self.initialised:
+            self._init_from_accel(ax, ay, az)
+            return
+        gx, gy, gz = gyro
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        if n > 1e-6:
+            mx, my, mz = -ax / n, -ay / n, -az / n      # measured down
+            vx, vy, vz = self.down_body()              # estimated down
+            ex, ey, ez = my * vz - mz * vy, mz * vx - mx * vz, mx * vy - my * vx
+            b = self.bias
+            b[0] += self.ki * ex * dt_s
+            b[1] += self.ki * ey * dt_s
+            b[2] += self.ki * ez * dt_s
+            gx += self.kp * ex + b[0]
+            gy += self.kp * ey + b[1]
+            gz += self.kp * ez + b[2]
+        w, x, y, z = self.q
+        h = 0.5 * dt_s
+        w, x, y, z = (w + h * (-x * gx - y * gy - z * gz), x + h * (w * gx + y * gz - z * gy),
+                      y + h * (w * gy - x * gz + z * gx), z + h * (w * gz + x * gy - y * gx))
+        m = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+        self.q = [w * m, x * m, y * m, z * m]
+
+    def pitch_paper_rad(self) -> float:
+        """Pitch about the axle in the paper's sign (top forward positive), valid through +-90 deg."""
+        dx, _, dz = self.down_body()
+        return math.atan2(dx, dz)

@@ -1,0 +1,300 @@
+"""The orchestrator: one sim, one flight controller, one recording, stepped by a clock.
+
+A lockstep control period, as PX4 does it:
+  1. the bench samples the sensors at sim time t and sends, in one write, any queued GCS
+     commands, the auxiliary sensors due (DISTANCE_SENSOR, WHEEL_DISTANCE), and last
+     HIL_SENSOR(time_usec=t), which triggers the FC's cycle;
+  2. while the FC computes, the bench records the frames sent and the ground truth at t;
+  3. the bench waits for HIL_ACTUATOR_CONTROLS(time_usec=t), applies it, and steps the
+     physics by one control period.
+Every frame in either direction is recorded with log_time = the sim time of its period.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges import mavlink_hil as hil
+from bridges.link import LinkClosedError
+from sim_server.actuators import ActuatorMap
+from sim_server.physics import DoubleBeePhysics
+from sim_server.sensors import SensorSuite
+from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+
+from .clock import Clock, LockstepClock, RealtimeClock
+from .flight_controllers import FcTarget, make_target
+from .recorder import McapRecorder
+from .vehicle import Vehicle
+
+
+class FcLinkError(RuntimeError):
+    """The flight controller stopped answering on its link; the message names link and last frame."""
+
+
+@dataclass
+class BenchConfig:
+    out_dir: Path
+    fc: str = "loopback"
+    seed: int = 1
+    vehicle_path: Path = DEFAULT_VEHICLE
+    fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
+    connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
+    record: bool = True
+
+
+@dataclass
+class Timing:
+    """Wall time spent per part of the control period, summed over the run."""
+    cycles: int = 0
+    physics_s: float = 0.0
+    sensors_s: float = 0.0
+    encode_s: float = 0.0
+    wait_s: float = 0.0        # from HIL_SENSOR written to the reply parsed: link + FC
+    decode_s: float = 0.0
+    record_s: float = 0.0
+    wall_s: float = 0.0
+    sim_s: float = 0.0
+
+
+class Bench:
+    def __init__(self, config: BenchConfig) -> None:
+        self.config = config
+        self.params = load_vehicle(config.vehicle_path)
+        self.physics = DoubleBeePhysics(self.params)
+        self.sensors = SensorSuite(self.physics, config.seed)
+        self.actuator_map = ActuatorMap(self.params)
+        self.target: FcTarget = make_target(config.fc, config.out_dir)
+        self.clock: Clock = LockstepClock() if self.target.lockstep else RealtimeClock()
+        self.vehicle = Vehicle(self)
+        self.timing = Timing()
+        self.recorder: McapRecorder | None = None
+        self.endpoint: hil.MavlinkEndpoint | None = None
+        self.fc_stats: dict = {}
+        self._queue: list[mavlink.MAVLink_message] = []
+        self._cycle = 0
+        c = self.params.physics.control_rate_hz
+        self._range_div = round(c / self.params.sensors.rangefinder.rate_hz)
+        self._enc_div = round(c / self.params.sensors.wheel_encoders.rate_hz)
+        self._next_heartbeat_us = 0
+        self._last_controls: list[float] = [0.0] * 16
+        self._started = False
+        self._pending: list[tuple[str, int, Any]] = []  # records waiting for the next overlap window
+
+    # --- life cycle ----------------------------------------------------------------------
+    @property
+    def mcap_path(self) -> Path:
+        return self.config.out_dir / "run.mcap"
+
+    def start(self) -> "Bench":
+        if self.config.record:
+            self.recorder = McapRecorder(self.mcap_path, {
+                "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,
+                "timestep_s": repr(self.params.physics.timestep_s),
+                "control_rate_hz": repr(self.params.physics.control_rate_hz)})
+        link = self.target.open()
+        self.endpoint = hil.MavlinkEndpoint(link, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap)
+        self._await_heartbeat()
+        self.target.link_up()
+        self._started = True
+        return self
+
+    def close(self) -> None:
+        """Stop the FC and finish the recording; safe to call twice and after a failure."""
+        try:
+            self.fc_stats = self.target.close()
+        finally:
+            if self.recorder is not None:
+                self._flush_pending()
+                self.recorder.close()
+
+    def __enter__(self) -> "Bench":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _await_heartbeat(self) -> None:
+        deadline = time.monotonic() + self.config.connect_timeout_s
+        assert self.endpoint is not None
+        while time.monotonic() < deadline:
+            try:
+                frames = self.endpoint.receive(0.1)
+            except LinkClosedError as exc:
+                raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
+            for f in frames:
+                self.vehicle.on_message(f.msg)
+                if f.msg.get_type() == "HEARTBEAT":
+                    return
+            reason = self.target.health()
+            if reason:
+                raise FcLinkError(f"{self.target.describe()}: {reason} before its first HEARTBEAT")
+        raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT within {self.config.connect_timeout_s} s")
+
+    # --- task-level actions (the world, not the FC) -------------------------------------------
+    def hold_at_pitch(self, pitch_rad: float) -> None:
+        """Place the robot on its wheels at this pitch and hold it there, like a hand."""
+        self.physics.place_on_wheels(pitch_rad)
+        self.physics.hold(True)
+        self.event("hold", pitch_rad=pitch_rad)
+
+    def release(self) -> None:
+        self.physics.hold(False)
+        self.event("release")
+
+    def event(self, name: str, **fields: Any) -> None:
+        if self.recorder is not None and not self.recorder.closed:
+            t = self.physics.time_s
+            self.recorder.json("events", round(t * 1e9), {"time_s": t, "event": name, **fields})
+
+    def queue(self, msg: mavlink.MAVLink_message) -> None:
+        """Send this message to the FC at the start of the next control period."""
+        self._queue.append(msg)
+
+    # --- stepping --------------------------------------------------------------------------
+    def _tap(self, direction: str, data: bytes) -> None:
+        """Endpoint tap: keep wire bytes with the sim time of their period, for the next flush."""
+        self._pending.append(("mavlink_" + direction, round(self.physics.time_s * 1e9), data))
+
+    def _flush_pending(self) -> None:
+        rec = self.recorder
+        pending, self._pending = self._pending, []
+        if rec is None:
+            return
+        for key, t_ns, payload in pending:
+            if key == "actuators":
+                rec.proto(key, "ActuatorsApplied", t_ns, payload)
+            else:
+                rec.raw(key, t_ns, payload)
+
+    def step(self) -> None:
+        """One control period."""
+        assert self._started and self.endpoint is not None, "Bench.start() first"
+        pc = time.perf_counter
+        tm = self.timing
+        t0 = pc()
+        ph = self.physics
+        self.clock.wait_until(ph.time_s)
+        s = self.sensors.sample()
+        t_us = s.time_us
+        t_ns = t_us * 1000
+        t1 = pc()
+        msgs = self._queue
+        self._queue = []
+        cyc = self._cycle
+        if t_us >= self._next_heartbeat_us:
+            self._next_heartbeat_us = t_us + 1_000_000
+            msgs.append(hil.heartbeat(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                      mavlink.MAV_STATE_ACTIVE))
+        if cyc % self._range_div == 0:
+            rp = self.params.sensors.rangefinder
+            msgs.append(hil.distance_sensor(t_us, s.range_m, rp.min_m, rp.max_m))
+        if cyc % self._enc_div == 0:
+            msgs.append(hil.wheel_distance(t_us, s.wheel_distance_m))
+        msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
+                                   s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c))
+        try:
+            self.endpoint.send(msgs)
+        except LinkClosedError as exc:
+            raise self._fc_error(t_us, str(exc)) from exc
+        t2 = pc()
+        # While the FC computes its cycle, record: last period's replies and applied
+        # actuators, this period's frames sent, and the ground truth the sensors saw.
+        self._flush_pending()
+        if self.recorder is not None:
+            self.recorder.proto("ground_truth", "GroundTruth", t_ns, vars(ph.ground_truth()))
+        t3 = pc()
+        controls, t_wait, t_dec = self._await_actuators(t_us)
+        t4 = pc()
+        cmd = self.actuator_map.command(controls)
+        ph.apply(cmd)
+        if self.recorder is not None:
+            self._pending.append(("actuators", t_ns, {
+                "time_s": t_us * 1e-6, "thrust_n": cmd.thrust_n, "tilt_rad": cmd.tilt_rad,
+                "wheel_voltage_v": cmd.wheel_voltage_v, "controls": controls[:6]}))
+        t5 = pc()
+        ph.step()
+        t6 = pc()
+        self._cycle = cyc + 1
+        tm.cycles += 1
+        tm.sensors_s += t1 - t0
+        tm.encode_s += t2 - t1
+        tm.record_s += t3 - t2
+        tm.wait_s += t_wait
+        tm.decode_s += t_dec + (t5 - t4)
+        tm.physics_s += t6 - t5
+        tm.wall_s += t6 - t0
+        tm.sim_s += ph.control_period_s
+
+    def _await_actuators(self, t_us: int) -> tuple[list[float], float, float]:
+        """Frames until HIL_ACTUATOR_CONTROLS for this period; (controls, wait_s, decode_s)."""
+        assert self.endpoint is not None
+        pc = time.perf_counter
+        start = pc()
+        deadline = start + self.config.fc_timeout_s
+        wait = dec = 0.0
+        while True:
+            a = pc()
+            try:
+                frames = self.endpoint.receive(min(0.1, max(0.0, deadline - a)))
+            except LinkClosedError as exc:
+                raise self._fc_error(t_us, str(exc)) from exc
+            b = pc()
+            wait += b - a
+            if frames:
+                found = None
+                for f in frames:
+                    msg = f.msg
+                    if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                        if msg.time_usec == t_us:
+                            found = msg.controls
+                    else:
+                        self.vehicle.on_message(msg)
+                dec += pc() - b
+                if found is not None:
+                    self._last_controls = list(found)
+                    return self._last_controls, wait, dec
+            elif b >= deadline:
+                raise self._fc_error(t_us, f"no reply within {self.config.fc_timeout_s} s (wall)")
+            else:
+                reason = self.target.health()
+                if reason:
+                    raise self._fc_error(t_us, reason)
+
+    def _fc_error(self, t_us: int, why: str) -> FcLinkError:
+        assert self.endpoint is not None
+        health = self.target.health()
+        detail = f"; {health}" if health and health not in why else ""
+        self.event("fc_lost", reason=why)
+        return FcLinkError(
+            f"flight controller link {self.endpoint.link.url} ({self.target.describe()}): waiting for "
+            f"HIL_ACTUATOR_CONTROLS time_usec={t_us}: {why}{detail}; last frame received: "
+            f"{self.endpoint.stats.last_rx}")
+
+    # --- running -----------------------------------------------------------------------------
+    def run_for(self, duration_s: float, probe: Callable[["Bench"], Any] | None = None) -> list[tuple[float, Any]]:
+        """Step for duration_s of sim time; with a probe, return [(t, probe(bench))] per period."""
+        end = self.physics.time_s + duration_s - 1e-9
+        out: list[tuple[float, Any]] = []
+        while self.physics.time_s < end:
+            self.step()
+            if probe is not None:
+                out.append((self.physics.time_s, probe(self)))
+        return out
+
+    def run_until(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
+        """Step until predicate() holds; return the sim time it took. Raise TimeoutError in sim time."""
+        t0 = self.physics.time_s
+        while not predicate():
+            if self.physics.time_s - t0 > timeout_s:
+                raise TimeoutError(f"{what}: not reached within {timeout_s} s of sim time")
+            self.step()
+        return self.physics.time_s - t0
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.timing.sim_s / self.timing.wall_s if self.timing.wall_s > 0 else math.nan

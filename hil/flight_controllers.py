@@ -1,0 +1,120 @@
+"""Flight-controller targets: what the bench talks to, described apart from how it is used.
+
+A target knows how to bring its FC up, which link reaches it, and whether it is still alive.
+Plans never see a device path; they get a bench, and the bench gets a target from `--fc`.
+Targets are registered by name, like python-can interfaces.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from abc import ABC, abstractmethod
+from pathlib import Path
+from typing import Callable
+
+from bridges.link import Link, PtyLink
+
+
+class FcTargetError(RuntimeError):
+    """The flight controller could not be brought up or reached."""
+
+
+class FcTarget(ABC):
+    """One flight controller and the link to it."""
+
+    lockstep: bool = True
+
+    @abstractmethod
+    def open(self) -> Link:
+        """Bring the FC up (if the bench owns it) and return the bench's end of the HIL link."""
+
+    def link_up(self) -> None:
+        """Called once the FC has been heard on the link."""
+
+    @abstractmethod
+    def health(self) -> str | None:
+        """None while the FC looks alive, else why not (for error messages)."""
+
+    @abstractmethod
+    def close(self) -> dict:
+        """Shut down; return whatever statistics the FC left."""
+
+    @abstractmethod
+    def describe(self) -> str: ...
+
+
+_TARGETS: dict[str, Callable[[str, Path], FcTarget]] = {}
+
+
+def register_target(name: str) -> Callable:
+    def deco(factory: Callable[[str, Path], FcTarget]) -> Callable[[str, Path], FcTarget]:
+        _TARGETS[name] = factory
+        return factory
+    return deco
+
+
+def make_target(spec: str, workdir: Path) -> FcTarget:
+    """`loopback`, or `NAME:ARGS` for a registered target."""
+    name, _, rest = spec.partition(":")
+    factory = _TARGETS.get(name)
+    if factory is None:
+        raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(sorted(_TARGETS))}")
+    return factory(rest, workdir)
+
+
+@register_target("loopback")
+class LoopbackFc(FcTarget):
+    """The emulated FC (`python -m ci`) in its own process, on a real pty pair."""
+
+    lockstep = True
+
+    def __init__(self, args: str, workdir: Path) -> None:
+        self.args = [a for a in args.split(",") if a]  # extra NAME=VALUE parameter overrides
+        self.workdir = workdir
+        self.proc: subprocess.Popen | None = None
+        self.link: PtyLink | None = None
+        self.stats_path = workdir / "fc_stats.json"
+        self.log_path = workdir / "fc.log"
+
+    def open(self) -> Link:
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.link = PtyLink()
+        cmd = [sys.executable, "-m", "ci", "--link", self.link.peer_url, "--stats", str(self.stats_path)]
+        for a in self.args:
+            cmd += ["--param", a]
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
+        return self.link
+
+    def link_up(self) -> None:
+        assert self.link is not None
+        self.link.release_slave()  # from now on the FC dying shows as EIO on our side
+
+    def health(self) -> str | None:
+        if self.proc is None:
+            return "emulated FC process not started"
+        code = self.proc.poll()
+        if code is None:
+            return None
+        tail = self.log_path.read_text(errors="replace").strip().splitlines()[-3:] if self.log_path.exists() else []
+        return f"emulated FC process (pid {self.proc.pid}) exited with code {code}" + (
+            f"; its log ends: {' | '.join(tail)}" if tail else "")
+
+    def close(self) -> dict:
+        if self.link is not None:
+            self.link.close()  # the FC sees EIO/EOF, writes its stats and exits
+        if self.proc is not None:
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self._log.close()
+        try:
+            return json.loads(self.stats_path.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def describe(self) -> str:
+        return f"loopback emulated FC on {self.link.url if self.link else 'pty (not open)'}"

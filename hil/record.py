@@ -1,0 +1,72 @@
+"""The test record: measurements with units and limits, one record per plan (OpenHTF style).
+
+Plans produce measurements; report.json, JUnit XML and any later report format consume the
+same records, so they cannot disagree.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Measurement:
+    name: str
+    value: float
+    unit: str
+    low: float | None = None
+    high: float | None = None
+
+    @property
+    def passed(self) -> bool:
+        if self.value is None or (isinstance(self.value, float) and math.isnan(self.value)):
+            return False
+        if self.low is not None and self.value < self.low:
+            return False
+        if self.high is not None and self.value > self.high:
+            return False
+        return True
+
+    def describe(self) -> str:
+        lo = "-inf" if self.low is None else f"{self.low:g}"
+        hi = "+inf" if self.high is None else f"{self.high:g}"
+        verdict = "PASS" if self.passed else "FAIL"
+        return f"{self.name} = {self.value:.4g} {self.unit} in [{lo}, {hi}]: {verdict}"
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["passed"] = self.passed
+        return d
+
+
+@dataclass
+class PlanRecord:
+    name: str
+    measurements: list[Measurement] = field(default_factory=list)
+    error: str | None = None
+    outcome: str = "not run"          # passed, failed, error, skipped
+    artifacts: dict[str, str] = field(default_factory=dict)
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+
+    @property
+    def passed(self) -> bool:
+        return self.outcome == "passed" and all(m.passed for m in self.measurements)
+
+    def failed_measurements(self) -> list[Measurement]:
+        return [m for m in self.measurements if not m.passed]
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "passed": self.passed, "outcome": self.outcome, "error": self.error,
+                "measurements": [m.to_json() for m in self.measurements], "artifacts": self.artifacts,
+                "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s}
+
+
+def write_report(path: Path, records: list[PlanRecord], meta: dict) -> None:
+    doc = {"meta": meta, "passed": all(r.passed for r in records), "plans": [r.to_json() for r in records]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    tmp.replace(path)

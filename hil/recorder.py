@@ -1,0 +1,110 @@
+"""MCAP recorder of a run. log_time is sim time in ns, so a recording replays deterministically.
+
+Channels (docs/recording.md):
+- /hil/mavlink/tx, /hil/mavlink/rx: the exact bytes of each write to / read from the FC link
+  (one or more whole MAVLink 2 frames); concatenated they are the wire stream.
+- /sim/ground_truth, /sim/actuators_applied: protobuf (schemas below, shipped in the file as a
+  FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code).
+- /hil/events: JSON with a JSON schema; low rate.
+Protobuf is used for the 400 Hz channels because json.dumps of 24 floats costs ~33 us a
+message here and protobuf ~9 us. Chunks are 256 KiB (about a second), so a killed bench
+loses at most that.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.writer import CompressionType, Writer
+
+CHUNK_SIZE = 256 * 1024
+PROTO_PACKAGE = "doublebee"
+
+# message name -> [(field, repeated)], all doubles; units in the names (docs/frames.md)
+PROTO_MESSAGES: dict[str, list[tuple[str, bool]]] = {
+    "GroundTruth": [("time_s", False), ("position_m", True), ("quat_wxyz", True), ("velocity_m_s", True),
+                    ("rates_rad_s", True), ("pitch_rad", False), ("wheel_angle_rad", True),
+                    ("wheel_speed_rad_s", True), ("tilt_rad", True), ("thrust_n", True),
+                    ("wheel_torque_nm", True)],
+    "ActuatorsApplied": [("time_s", False), ("thrust_n", True), ("tilt_rad", True),
+                         ("wheel_voltage_v", True), ("controls", True)],
+}
+
+EVENT_SCHEMA = {"type": "object", "description": "Plan and bench events",
+                "properties": {"time_s": {"type": "number"}, "event": {"type": "string"}}}
+
+# key -> (topic, message encoding, schema name or None)
+TOPICS = {
+    "mavlink_tx": ("/hil/mavlink/tx", "mavlink2", None),
+    "mavlink_rx": ("/hil/mavlink/rx", "mavlink2", None),
+    "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
+    "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
+    "events": ("/hil/events", "json", "doublebee.Event"),
+}
+
+
+def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    fdp = descriptor_pb2.FileDescriptorProto(name=f"{PROTO_PACKAGE}/hil.proto", package=PROTO_PACKAGE,
+                                             syntax="proto3")
+    F = descriptor_pb2.FieldDescriptorProto
+    for name, fields in PROTO_MESSAGES.items():
+        m = fdp.message_type.add(name=name)
+        for number, (fname, repeated) in enumerate(fields, start=1):
+            m.field.add(name=fname, number=number, type=F.TYPE_DOUBLE,
+                        label=F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL)
+    return fdp
+
+
+def proto_classes() -> dict[str, type]:
+    """Message classes built from the descriptor, in a private pool (no global registration)."""
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(_file_descriptor())
+    return {name: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PROTO_PACKAGE}.{name}"))
+            for name in PROTO_MESSAGES}
+
+
+class McapRecorder:
+    """Writes one run.mcap; close() (or the context manager) finishes the summary."""
+
+    def __init__(self, path: Path, metadata: dict[str, str]) -> None:
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: BinaryIO = open(path, "wb")
+        self._w = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="doublebee-hil")
+        fds = descriptor_pb2.FileDescriptorSet(file=[_file_descriptor()]).SerializeToString()
+        schema_ids = {f"{PROTO_PACKAGE}.{name}": self._w.register_schema(f"{PROTO_PACKAGE}.{name}", "protobuf", fds)
+                      for name in PROTO_MESSAGES}
+        schema_ids["doublebee.Event"] = self._w.register_schema("doublebee.Event", "jsonschema",
+                                                                json.dumps(EVENT_SCHEMA).encode())
+        self._ch = {key: self._w.register_channel(topic, enc, schema_ids[schema] if schema else 0)
+                    for key, (topic, enc, schema) in TOPICS.items()}
+        self._seq = {key: 0 for key in TOPICS}
+        self._proto = proto_classes()
+        self._w.add_metadata("run", metadata)
+        self.closed = False
+
+    def raw(self, key: str, t_ns: int, data: bytes) -> None:
+        seq = self._seq[key]
+        self._seq[key] = seq + 1
+        self._w.add_message(self._ch[key], t_ns, data, t_ns, seq)
+
+    def proto(self, key: str, message: str, t_ns: int, fields: dict[str, Any]) -> None:
+        self.raw(key, t_ns, self._proto[message](**fields).SerializeToString())
+
+    def json(self, key: str, t_ns: int, obj: dict) -> None:
+        self.raw(key, t_ns, json.dumps(obj, separators=(",", ":")).encode())
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._w.finish()
+            self._file.close()
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

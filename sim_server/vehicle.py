@@ -1,0 +1,243 @@
+"""Vehicle parameters, loaded from a TOML file such as fixtures/vehicles/doublebee.toml.
+
+The file is the single source of the vehicle's numbers. Loading checks every field, so a
+typo or a wrong type fails with one line naming the file, the field and the reason.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+DEFAULT_VEHICLE = Path(__file__).resolve().parent.parent / "fixtures" / "vehicles" / "doublebee.toml"
+
+
+class ConfigError(ValueError):
+    """A config, vehicle or scenario file is wrong; the message names file, field and reason."""
+
+    def __init__(self, path: str | Path, field_name: str, reason: str) -> None:
+        self.path, self.field_name, self.reason = str(path), field_name, reason
+        super().__init__(f"{path}: {field_name}: {reason}")
+
+
+@dataclass(frozen=True)
+class VehicleInfo:
+    name: str
+    mass_total_kg: float
+    size_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ChassisParams:
+    half_extent_m: tuple[float, float, float]
+    cg_offset_z_m: float
+
+
+@dataclass(frozen=True)
+class WheelParams:
+    radius_m: float
+    width_m: float
+    mass_kg: float
+    axle_y_m: float
+    axle_z_m: float
+    friction: float
+
+
+@dataclass(frozen=True)
+class WheelMotorParams:
+    gear_ratio: float
+    voltage_max_v: float
+    resistance_ohm: float
+    kt_nm_per_a: float
+    ke_v_s_per_rad: float
+    current_max_a: float
+    encoder_counts_per_rev: int
+
+    @property
+    def stall_torque_nm(self) -> float:
+        """Wheel-side torque at the current limit."""
+        return self.kt_nm_per_a * self.current_max_a * self.gear_ratio
+
+
+@dataclass(frozen=True)
+class ServoParams:
+    torque_max_nm: float
+    rate_max_rad_s: float
+    range_rad: float
+    kp_nm_per_rad: float
+    kd_nm_s_per_rad: float
+
+
+@dataclass(frozen=True)
+class PropellerParams:
+    pod_mass_kg: float
+    pod_y_m: float
+    pod_z_m: float
+    thrust_site_z_m: float
+    diameter_m: float
+    thrust_max_n: float
+    motor_time_constant_s: float
+    yaw_torque_per_thrust_m: float
+    spin: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class ImuParams:
+    site_m: tuple[float, float, float]
+    gyro_noise_rad_s: float
+    gyro_bias_rad_s: float
+    accel_noise_m_s2: float
+    accel_bias_m_s2: float
+
+
+@dataclass(frozen=True)
+class MagParams:
+    field_ned_gauss: tuple[float, float, float]
+    noise_gauss: float
+    bias_gauss: float
+
+
+@dataclass(frozen=True)
+class BaroParams:
+    sea_level_hpa: float
+    temperature_c: float
+    noise_hpa: float
+    bias_hpa: float
+
+
+@dataclass(frozen=True)
+class RangefinderParams:
+    site_m: tuple[float, float, float]
+    min_m: float
+    max_m: float
+    noise_m: float
+    bias_m: float
+    rate_hz: float
+
+
+@dataclass(frozen=True)
+class EncoderParams:
+    scale_bias: float
+    rate_hz: float
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    seed_offset: int
+    imu: ImuParams
+    mag: MagParams
+    baro: BaroParams
+    rangefinder: RangefinderParams
+    wheel_encoders: EncoderParams
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    timestep_s: float
+    control_rate_hz: float
+    ground_friction: float
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period; load() has checked it is a whole number."""
+        return round(1.0 / (self.control_rate_hz * self.timestep_s))
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    vehicle: VehicleInfo
+    chassis: ChassisParams
+    wheels: WheelParams
+    wheel_motor: WheelMotorParams
+    servo: ServoParams
+    propeller: PropellerParams
+    sensors: SensorParams
+    physics: PhysicsParams
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def chassis_mass_kg(self) -> float:
+        return self.vehicle.mass_total_kg - 2 * self.wheels.mass_kg - 2 * self.propeller.pod_mass_kg
+
+
+def _convert(path: Path, name: str, tp: typing.Any, value: typing.Any) -> typing.Any:
+    """Convert one TOML value to the annotated type, or raise ConfigError naming it."""
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(path, name, f"expected a table, got {type(value).__name__}")
+        return _build(path, name, tp, value)
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list) or len(value) != len(args):
+            raise ConfigError(path, name, f"expected a list of {len(args)} numbers, got {value!r}")
+        return tuple(_convert(path, f"{name}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value)))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(path, name, f"expected a number, got {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(path, name, f"expected an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(path, name, f"expected a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported field type {tp!r}")  # a bug in this module, not in the file
+
+
+def _build(path: Path, prefix: str, cls: type, table: dict) -> typing.Any:
+    hints = typing.get_type_hints(cls)
+    fields = [f for f in dataclasses.fields(cls) if f.init and f.name != "source"]
+    known = {f.name for f in fields}
+    for key in table:
+        if key not in known:
+            raise ConfigError(path, f"{prefix}{key}", f"unknown field (expected one of {sorted(known)})")
+    kwargs = {}
+    for f in fields:
+        name = f"{prefix}{f.name}"
+        if f.name not in table:
+            raise ConfigError(path, name, "missing")
+        kwargs[f.name] = _convert(path, name + ("." if dataclasses.is_dataclass(hints[f.name]) else ""),
+                                  hints[f.name], table[f.name])
+    return cls(**kwargs)
+
+
+def _check(path: Path, p: VehicleParams) -> None:
+    """Physical sanity checks that a type check cannot catch."""
+    if p.chassis_mass_kg <= 0:
+        raise ConfigError(path, "vehicle.mass_total_kg", "smaller than wheels plus propeller pods")
+    ratio = 1.0 / (p.physics.control_rate_hz * p.physics.timestep_s)
+    if p.physics.timestep_s > 0.001 + 1e-12:
+        raise ConfigError(path, "physics.timestep_s", f"{p.physics.timestep_s} s is coarser than 1 kHz")
+    if abs(ratio - round(ratio)) > 1e-6 * ratio or round(ratio) < 1:
+        raise ConfigError(path, "physics.control_rate_hz",
+                          f"control period {1 / p.physics.control_rate_hz} s is not a whole multiple "
+                          f"of the physics step {p.physics.timestep_s} s (ratio {ratio:.6g})")
+    for sname in ("rangefinder", "wheel_encoders"):
+        rate = getattr(p.sensors, sname).rate_hz
+        div = p.physics.control_rate_hz / rate if rate > 0 else 0.5
+        if abs(div - round(div)) > 1e-9 or round(div) < 1:
+            raise ConfigError(path, f"sensors.{sname}.rate_hz",
+                              f"{rate} Hz does not divide the control rate {p.physics.control_rate_hz} Hz")
+
+
+def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
+    """Load and check a vehicle file."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(path, "<file>", "not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, "<syntax>", str(exc)) from None
+    params = _build(path, "", VehicleParams, raw)
+    params = dataclasses.replace(params, source=str(path))
+    _check(path, params)
+    # snap the step to period / substeps, so the period is an exact multiple in floating point too
+    ph = params.physics
+    snapped = 1.0 / (ph.control_rate_hz * ph.substeps)
+    return dataclasses.replace(params, physics=dataclasses.replace(ph, timestep_s=snapped))

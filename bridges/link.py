@@ -119,12 +119,24 @@ class _FdLink(Link):
             raise LinkClosedError(f"link {self.url}: end of file")
         return data
 
+    write_timeout_s = 2.0
+
     def write(self, data: bytes) -> None:
+        """Write all of data; a peer that stops reading fails after write_timeout_s, never hangs."""
         view = memoryview(data)
         try:
             while view:
-                n = os.write(self._fd, view)
+                try:
+                    n = os.write(self._fd, view)
+                except BlockingIOError:
+                    _, ready, _ = select.select((), (self._fd,), (), self.write_timeout_s)
+                    if not ready:
+                        raise LinkClosedError(f"link {self.url}: peer stopped reading "
+                                              f"({len(view)} bytes not written after {self.write_timeout_s} s)") from None
+                    continue
                 view = view[n:]
+        except LinkClosedError:
+            raise
         except OSError as exc:
             raise LinkClosedError(f"link {self.url}: write failed ({exc.strerror})") from exc
 
@@ -141,6 +153,7 @@ class SerialLink(_FdLink):
         except (serial.SerialException, ValueError) as exc:
             raise LinkError(f"link {self.url}: cannot open serial port: {exc}") from exc
         self._fd = self._port.fileno()
+        os.set_blocking(self._fd, False)
 
     def close(self) -> None:
         self._port.close()
@@ -157,6 +170,7 @@ class PtyLink(_FdLink):
     def __init__(self, scheme: str = "pty", rest: str = "") -> None:
         self._fd, self._slave_fd = os.openpty()
         tty.setraw(self._slave_fd, termios.TCSANOW)
+        os.set_blocking(self._fd, False)
         self.slave_path = os.ttyname(self._slave_fd)
         super().__init__(scheme, self.slave_path)
         self.peer_url = f"{self.slave_path},921600"
@@ -190,9 +204,10 @@ class UdpInLink(_SocketLink):
 
     def __init__(self, scheme: str, rest: str) -> None:
         super().__init__(scheme, rest)
+        addr = _host_port(self.url, rest)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            self._sock.bind(_host_port(self.url, rest))
+            self._sock.bind(addr)
         except OSError as exc:
             self._sock.close()
             raise LinkError(f"link {self.url}: cannot bind: {exc.strerror}") from exc
@@ -252,8 +267,9 @@ class TcpLink(_TcpStream):
 
     def __init__(self, scheme: str, rest: str) -> None:
         super().__init__(scheme, rest)
+        addr = _host_port(self.url, rest)
         try:
-            self._sock = socket.create_connection(_host_port(self.url, rest), timeout=5.0)
+            self._sock = socket.create_connection(addr, timeout=5.0)
         except OSError as exc:
             raise LinkError(f"link {self.url}: cannot connect: {exc}") from exc
         self._sock.settimeout(None)
@@ -266,10 +282,11 @@ class TcpInLink(_TcpStream):
 
     def __init__(self, scheme: str, rest: str) -> None:
         super().__init__(scheme, rest)
+        addr = _host_port(self.url, rest)
         self._server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            self._server.bind(_host_port(self.url, rest))
+            self._server.bind(addr)
         except OSError as exc:
             self._server.close()
             raise LinkError(f"link {self.url}: cannot bind: {exc.strerror}") from exc

@@ -110,7 +110,10 @@ class FlightController:
         return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
 
     def _ack(self, command: int, result: int, text: str | None = None) -> list:
+        """COMMAND_ACK; an accepted change of mode or arming state is announced at once by HEARTBEAT."""
         out: list[mavlink.MAVLink_message] = [mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)]
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            out.append(self.heartbeat())
         if text:
             out.append(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING, text.encode()[:50], 0, 0))
         return out

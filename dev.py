@@ -1,0 +1,60 @@
+#!/usr/bin/env python3
+"""Set up .venv/ and run the bench's main job or its tests. Needs only python3 and pip.
+
+    python3 dev.py run    # the default loopback suite, outputs under runs/
+    python3 dev.py test   # unit tests and test plans
+    python3 dev.py bench  # hil bench: real-time factors and the per-period breakdown
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+STAMP = VENV / ".installed"
+
+
+def sh(*cmd: str | Path) -> None:
+    print("+", " ".join(str(c) for c in cmd), flush=True)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+
+
+def setup() -> None:
+    if not (BIN / "python").exists():
+        try:
+            sh(sys.executable, "-m", "venv", VENV)
+        except subprocess.CalledProcessError:
+            # Debian's python3 without python3-venv: virtualenv from pip does the same job
+            sh(sys.executable, "-m", "pip", "install", "--user", "virtualenv")
+            sh(sys.executable, "-m", "virtualenv", VENV)
+    pyproject = ROOT / "pyproject.toml"
+    if not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime:
+        sh(BIN / "python", "-m", "pip", "install", "--upgrade", "pip")
+        sh(BIN / "python", "-m", "pip", "install", "-e", ROOT)
+        STAMP.touch()
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("run", "test", "bench", "setup"):
+        print(__doc__.strip())
+        return 2
+    setup()
+    cmd, rest = argv[0], argv[1:]
+    try:
+        if cmd == "run":
+            sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", *rest)
+        elif cmd == "test":
+            sh(BIN / "python", "-m", "pytest", *rest)
+        elif cmd == "bench":
+            sh(BIN / "hil", "bench", *rest)
+    except subprocess.CalledProcessError as exc:
+        return exc.returncode or 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,49 @@
+"""Signal measures that plans compute from sim-time traces."""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+
+def settle_time_s(t: Sequence[float], x: Sequence[float], band: float, t0: float | None = None) -> float:
+    """Time from t0 (default: first sample) until |x| enters the band and stays there to the end.
+
+    Returns math.inf if the last sample is outside the band: it never settled.
+    """
+    if not t:
+        return math.inf
+    start = t[0] if t0 is None else t0
+    last_out = None
+    for ti, xi in zip(t, x):
+        if abs(xi) >= band:
+            last_out = ti
+    if last_out is None:
+        return 0.0
+    if last_out >= t[-1]:
+        return math.inf
+    # it entered the band for good at the sample after the last one outside
+    idx = list(t).index(last_out)
+    return t[idx + 1] - start
+
+
+def rms(x: Sequence[float]) -> float:
+    if not x:
+        return math.nan
+    return math.sqrt(sum(v * v for v in x) / len(x))
+
+
+def overshoot(x: Sequence[float], initial: float) -> float:
+    """Peak excursion past zero on the side opposite to the initial value (0 if it never crosses)."""
+    sign = -1.0 if initial > 0 else 1.0
+    crossed = False
+    peak = 0.0
+    for v in x:
+        if not crossed and v * sign >= 0:
+            crossed = True
+        if crossed:
+            peak = max(peak, v * sign)
+    return peak
+
+
+def window(t: Sequence[float], x: Sequence[float], t_from: float) -> list[float]:
+    return [xi for ti, xi in zip(t, x) if ti >= t_from]

@@ -1,0 +1,67 @@
+"""`hil`: the bench's command line. `hil run` is a thin front end over the pytest plugin."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+PLAN_DIR = Path("test_plans")
+
+
+def resolve_plan(arg: str) -> str:
+    """A plan by path or by name: test_plans/ground_recovery, ground_recovery, or a file."""
+    p = Path(arg)
+    if p.exists():
+        return str(p)
+    base = p.parent if str(p.parent) != "." else PLAN_DIR
+    candidates = [p.with_suffix(".py"), base / f"test_{p.name}.py", base / f"{p.name}.py"]
+    for c in candidates:
+        if c.exists():
+            return str(c)
+    raise SystemExit(f"hil run: no plan {arg!r} (looked for {', '.join(str(c) for c in [p, *candidates])})")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import pytest
+    plans = [resolve_plan(a) for a in args.plans] or [str(PLAN_DIR)]
+    out = Path(args.out)
+    pytest_args = [*plans, "--fc", args.fc, "--out", str(out), "--seed", str(args.seed),
+                   "--junitxml", str(out / "junit.xml"), "-q", "-p", "no:cacheprovider"]
+    if args.vehicle:
+        pytest_args += ["--vehicle", args.vehicle]
+    if args.k:
+        pytest_args += ["-k", args.k]
+    return int(pytest.main(pytest_args))
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .benchmark import format_report, run_benchmark
+    r = run_benchmark(sim_s=args.seconds, fc=args.fc)
+    print(format_report(r))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="hil", description="DoubleBee hardware-in-the-loop bench")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run test plans against a flight controller")
+    r.add_argument("plans", nargs="*", metavar="PLAN", help="plan files or names (default: all of test_plans/)")
+    r.add_argument("--fc", default="loopback", help="flight controller target (default: loopback)")
+    r.add_argument("--out", default="runs/latest", help="output folder (default: runs/latest)")
+    r.add_argument("--seed", type=int, default=1)
+    r.add_argument("--vehicle", help="vehicle parameter file (default: fixtures/vehicles/doublebee.toml)")
+    r.add_argument("-k", help="only plans matching this pytest -k expression")
+    r.set_defaults(func=cmd_run)
+    b = sub.add_parser("bench", help="benchmark the bench: real-time factors and a per-period breakdown")
+    b.add_argument("--seconds", type=float, default=20.0, help="sim seconds of the full-stack run")
+    b.add_argument("--fc", default="loopback")
+    b.set_defaults(func=cmd_bench)
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

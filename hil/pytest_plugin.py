@@ -1,0 +1,123 @@
+"""pytest plugin of the bench (in the manner of labgrid's): options, fixtures, marker, report.
+
+Plans ask for `bench`, `vehicle` and `measure`; `--fc` decides what flight controller they
+meet. Measurements go into one PlanRecord per plan, which fails the test when a measurement
+is out of limits and feeds both OUT/report.json and the JUnit XML.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import pytest
+
+from sim_server.vehicle import DEFAULT_VEHICLE
+
+from .bench import Bench, BenchConfig
+from .record import Measurement, PlanRecord, write_report
+
+RECORDS = pytest.StashKey[list]()
+ITEM_RECORD = pytest.StashKey[PlanRecord]()
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    g = parser.getgroup("hil", "DoubleBee HIL bench")
+    g.addoption("--fc", default="loopback", help="flight controller target (default: loopback, the emulated FC)")
+    g.addoption("--out", default="runs/pytest", help="output folder: OUT/<plan>/run.mcap and OUT/report.json")
+    g.addoption("--seed", type=int, default=1, help="seed of sensor noise and biases (default 1)")
+    g.addoption("--vehicle", default=str(DEFAULT_VEHICLE), help="vehicle parameter file")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "hil: a HIL test plan; it runs against the --fc flight controller")
+    config.stash[RECORDS] = []
+
+
+def plan_name(item: pytest.Item) -> str:
+    stem = Path(str(item.fspath)).stem
+    stem = stem[5:] if stem.startswith("test_") else stem
+    func = getattr(item, "originalname", item.name)
+    return stem if func == f"test_{stem}" else f"{stem}::{item.name}"
+
+
+@pytest.fixture
+def plan_record(request: pytest.FixtureRequest) -> PlanRecord:
+    rec = PlanRecord(name=plan_name(request.node))
+    request.node.stash[ITEM_RECORD] = rec
+    request.config.stash[RECORDS].append(rec)
+    return rec
+
+
+@pytest.fixture
+def measure(plan_record: PlanRecord, record_property: Callable) -> Callable[..., Measurement]:
+    """measure(name, value, unit, low=None, high=None): record a measurement with its limits."""
+    def _measure(name: str, value: float, unit: str, low: float | None = None,
+                 high: float | None = None) -> Measurement:
+        m = Measurement(name, float(value), unit, low, high)
+        plan_record.measurements.append(m)
+        record_property(name, json.dumps(m.to_json()))
+        return m
+    return _measure
+
+
+@pytest.fixture
+def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[Bench]:
+    opt = request.config.getoption
+    out_dir = Path(opt("--out")) / plan_record.name.replace("::", "__")
+    b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle"))))
+    wall0 = time.perf_counter()
+    b.start()
+    try:
+        yield b
+    finally:
+        b.close()
+        plan_record.sim_time_s = b.physics.time_s
+        plan_record.wall_time_s = time.perf_counter() - wall0
+        plan_record.artifacts["mcap"] = str(b.mcap_path)
+
+
+@pytest.fixture
+def vehicle(bench: Bench):
+    return bench.vehicle
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Iterator[None]:
+    outcome = yield
+    rep = outcome.get_result()
+    rec = item.stash.get(ITEM_RECORD, None)
+    if rec is None:
+        return
+    if rep.when == "call":
+        failed = rec.failed_measurements()
+        if rep.passed and failed:
+            rep.outcome = "failed"
+            rep.longrepr = "measurements out of limits:\n" + "\n".join("  " + m.describe() for m in failed)
+        rec.outcome = "skipped" if rep.skipped else rep.outcome
+        if rep.failed:
+            rec.error = call.excinfo.exconly() if call.excinfo else str(rep.longrepr)
+    elif rep.failed:  # setup or teardown
+        rec.outcome = "error"
+        rec.error = rec.error or (call.excinfo.exconly() if call.excinfo else str(rep.longrepr))
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    records = session.config.stash.get(RECORDS, [])
+    if records:
+        opt = session.config.getoption
+        out = Path(opt("--out"))
+        write_report(out / "report.json", records, {"fc": opt("--fc"), "seed": opt("--seed"), "vehicle": opt("--vehicle")})
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    records = config.stash.get(RECORDS, [])
+    if not records:
+        return
+    terminalreporter.section("HIL measurements")
+    for rec in records:
+        terminalreporter.write_line(f"{rec.name}: {'PASS' if rec.passed else 'FAIL'}")
+        for m in rec.measurements:
+            terminalreporter.write_line("  " + m.describe())
+    terminalreporter.write_line(f"report: {Path(config.getoption('--out')) / 'report.json'}")

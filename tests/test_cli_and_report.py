@@ -1,0 +1,59 @@
+"""`hil run` end to end in a subprocess: exit codes, report.json, JUnit XML, MCAP per plan."""
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _hil(*args, cwd=REPO):
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_hil_run_ground_recovery_writes_report_and_mcap(tmp_path):
+    r = _hil("run", "test_plans/ground_recovery", "--fc", "loopback", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads((tmp_path / "report.json").read_text())
+    (plan,) = report["plans"]
+    assert plan["name"] == "ground_recovery" and plan["passed"] is True
+    names = {m["name"]: m for m in plan["measurements"]}
+    assert set(names) == {"settle_time_s", "overshoot_deg", "steady_pitch_rms_deg"}
+    for m in names.values():
+        assert set(m) == {"name", "value", "unit", "low", "high", "passed"}
+    assert names["settle_time_s"]["high"] == 3.0 and names["steady_pitch_rms_deg"]["high"] == 3.0
+    assert (tmp_path / "ground_recovery" / "run.mcap").stat().st_size > 10_000
+    junit = (tmp_path / "junit.xml").read_text()
+    assert "settle_time_s" in junit and 'failures="0"' in junit
+
+
+def test_a_measurement_out_of_limits_fails_the_plan_and_the_exit_code(tmp_path):
+    plan = tmp_path / "test_too_strict.py"
+    plan.write_text(textwrap.dedent("""
+        import math
+        from bridges.mavlink_hil import Mode
+
+        def test_too_strict(bench, vehicle, measure):
+            bench.hold_at_pitch(math.radians(-20))
+            bench.run_for(0.1)
+            # a real measurement with a limit it cannot meet: it is held at -20 deg
+            measure("held_pitch_deg", math.degrees(bench.physics.pitch_rad()), "deg", low=-1.0, high=1.0)
+            measure("sim_time_s", bench.physics.time_s, "s", low=0.05)
+    """))
+    out = tmp_path / "out"
+    r = _hil("run", str(plan), "--out", str(out))
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "held_pitch_deg" in r.stdout and "FAIL" in r.stdout
+    (rec,) = json.loads((out / "report.json").read_text())["plans"]
+    assert rec["passed"] is False and rec["outcome"] == "failed"
+    by_name = {m["name"]: m["passed"] for m in rec["measurements"]}
+    assert by_name == {"held_pitch_deg": False, "sim_time_s": True}
+
+
+def test_unknown_plan_and_unknown_fc_are_clear(tmp_path):
+    r = _hil("run", "no_such_plan", "--out", str(tmp_path))
+    assert r.returncode != 0 and "no plan 'no_such_plan'" in r.stderr
+    r = _hil("run", "test_plans/ground_recovery", "--fc", "warp-drive", "--out", str(tmp_path))
+    assert r.returncode != 0 and "unknown flight controller target" in r.stdout

@@ -1,0 +1,68 @@
+"""Same seed and same inputs give the same recording; the MCAP holds what docs/recording.md says."""
+import hashlib
+
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink
+
+from hil.recorder import TOPICS, proto_classes
+
+from conftest import ground_scenario
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        return [(ch.topic, m.log_time, m.sequence, m.data) for _, ch, m in make_reader(f).iter_messages()]
+
+
+def _digest(messages):
+    h = hashlib.sha256()
+    for topic, t, seq, data in messages:
+        h.update(f"{topic}|{t}|{seq}|".encode() + data)
+    return h.hexdigest()
+
+
+def test_same_seed_same_recording_other_seed_other_recording(make_bench):
+    runs = {}
+    for name, seed in (("a", 5), ("b", 5), ("c", 6)):
+        b = make_bench(name, seed=seed)
+        ground_scenario(b, 1.5)
+        b.close()
+        runs[name] = _messages(b.mcap_path)
+    assert len(runs["a"]) > 1000
+    assert _digest(runs["a"]) == _digest(runs["b"])
+    assert _digest(runs["a"]) != _digest(runs["c"])
+
+
+def test_recording_layout_and_contents(make_bench):
+    b = make_bench()
+    ground_scenario(b, 1.0)
+    t_end_ns = round(b.physics.time_s * 1e9)
+    periods = b.timing.cycles
+    b.close()
+    msgs = _messages(b.mcap_path)
+    topics = {t for t, *_ in msgs}
+    assert {TOPICS[k][0] for k in ("mavlink_tx", "mavlink_rx", "ground_truth", "actuators", "events")} <= topics
+    # log_time is sim time: monotonic per topic and never beyond the end of the run
+    for topic in topics:
+        times = [t for tp, t, *_ in msgs if tp == topic]
+        assert times == sorted(times) and times[-1] <= t_end_ns
+    mav = mavlink.MAVLink(None, 1, 1)
+    mav.robust_parsing = True
+    tx = [m for tp, _, _, d in msgs if tp == "/hil/mavlink/tx" for m in mav.parse_buffer(d) or []]
+    rx = [m for tp, _, _, d in msgs if tp == "/hil/mavlink/rx" for m in mav.parse_buffer(d) or []]
+    assert not [m for m in tx + rx if m.get_type() == "BAD_DATA"]
+    sensors = [m for m in tx if m.get_type() == "HIL_SENSOR"]
+    replies = [m for m in rx if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
+    assert periods >= round(1.2 / 0.0025)  # 0.2 s hold + 1.0 s, plus the periods waiting for acks
+    assert len(sensors) == len(replies) == periods  # one each per control period
+    assert [m.time_usec for m in sensors] == [m.time_usec for m in replies]  # lockstep: one reply per sample
+    assert {"HEARTBEAT", "DISTANCE_SENSOR", "WHEEL_DISTANCE", "COMMAND_LONG"} <= {m.get_type() for m in tx}
+    assert {"HEARTBEAT", "COMMAND_ACK"} <= {m.get_type() for m in rx}
+    GroundTruth = proto_classes()["GroundTruth"]
+    truth = [GroundTruth.FromString(d) for tp, _, _, d in msgs if tp == "/sim/ground_truth"]
+    assert len(truth) == len(sensors) and len(truth[0].quat_wxyz) == 4
+    assert abs(truth[-1].pitch_rad) < 0.3 and truth[0].pitch_rad < -0.3  # held at -20 deg, then balancing
+    Applied = proto_classes()["ActuatorsApplied"]
+    applied = [Applied.FromString(d) for tp, _, _, d in msgs if tp == "/sim/actuators_applied"]
+    assert len(applied) == len(replies)
+    assert any(abs(a.wheel_voltage_v[0]) > 0.1 for a in applied)  # the FC drove the wheels

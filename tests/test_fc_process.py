@@ -1,0 +1,93 @@
+"""The emulated FC is a separate OS process behind a real pty; losing it fails clearly."""
+import os
+import signal
+
+import pytest
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink
+
+from hil.bench import FcLinkError
+
+from conftest import ground_scenario
+
+
+def _mavlink_types(mcap_path, topic):
+    mav = mavlink.MAVLink(None, 1, 1)
+    mav.robust_parsing = True
+    types = []
+    with open(mcap_path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=[topic]):
+            types += [m.get_type() for m in mav.parse_buffer(message.data) or []]
+    return types
+
+
+def test_fc_runs_in_its_own_process_on_a_pty(make_bench):
+    b = make_bench()
+    proc = b.target.proc
+    assert proc.pid != os.getpid() and proc.poll() is None
+    assert b.endpoint.link.url.startswith("pty:/dev/pts/")
+    ground_scenario(b, 0.5)
+    assert b.vehicle.heartbeats >= 1 and b.vehicle.armed
+
+
+def test_killing_the_fc_fails_with_the_link_named_and_keeps_the_recording(make_bench):
+    b = make_bench()
+    ground_scenario(b, 1.0)
+    link_url = b.endpoint.link.url
+    os.kill(b.target.proc.pid, signal.SIGKILL)
+    b.target.proc.wait()
+    with pytest.raises(FcLinkError) as err:
+        b.run_for(1.0)
+    text = str(err.value)
+    assert link_url in text and "HIL_ACTUATOR_CONTROLS" in text
+    assert "last frame received: HIL_ACTUATOR_CONTROLS" in text or "last frame received: HEARTBEAT" in text
+    t_fail = b.physics.time_s
+    b.close()
+    types_tx = _mavlink_types(b.mcap_path, "/hil/mavlink/tx")
+    types_rx = _mavlink_types(b.mcap_path, "/hil/mavlink/rx")
+    assert types_tx.count("HIL_SENSOR") >= int(t_fail * 400) - 1
+    assert types_rx.count("HIL_ACTUATOR_CONTROLS") >= int(t_fail * 400) - 2
+    with open(b.mcap_path, "rb") as f:
+        events = [m.data for _, ch, m in make_reader(f).iter_messages(topics=["/hil/events"])]
+    assert any(b'"fc_lost"' in e for e in events)
+
+
+def test_a_stalled_fc_times_out_instead_of_hanging(make_bench):
+    b = make_bench(fc_timeout_s=0.3)
+    ground_scenario(b, 0.2)
+    os.kill(b.target.proc.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(FcLinkError, match="no reply within 0.3 s"):
+            b.run_for(0.1)
+    finally:
+        os.kill(b.target.proc.pid, signal.SIGCONT)
+
+
+def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
+    """kill -9 of the bench process itself: complete chunks survive (brief: MCAP section)."""
+    import subprocess
+    import sys
+    import textwrap
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Message
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(os.path.dirname(__file__))!r})
+        from pathlib import Path
+        from hil.bench import Bench, BenchConfig
+        from conftest import ground_scenario
+        b = Bench(BenchConfig(out_dir=Path({str(tmp_path)!r}))).start()
+        ground_scenario(b, 3.0)
+        os.kill(b.target.proc.pid, signal.SIGKILL)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    subprocess.run([sys.executable, "-c", script], timeout=120)
+    n = 0
+    with open(tmp_path / "run.mcap", "rb") as f:
+        try:
+            for record in StreamReader(f, skip_magic=False).records:
+                n += isinstance(record, Message)
+        except (McapError, EOFError):
+            pass  # the unfinished tail
+    assert n > 1000  # ~3 s at 400 Hz, minus at most the open chunk

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from time import perf_counter
 from typing import Callable, Iterable
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -57,6 +58,11 @@ class LinkStats:
     bytes_tx: int = 0
     bad_frames: int = 0
     last_rx: str = "nothing yet"
+    # wall time spent, for benchmarks: packing, writing, waiting + reading, parsing
+    pack_s: float = 0.0
+    write_s: float = 0.0
+    read_s: float = 0.0
+    parse_s: float = 0.0
 
 
 @dataclass
@@ -86,25 +92,36 @@ class MavlinkEndpoint:
 
     def send(self, msgs: Iterable[mavlink.MAVLink_message]) -> bytes:
         """Pack and write messages in one write; return the bytes as sent."""
+        st = self.stats
+        t0 = perf_counter()
         frames = [m.pack(self.mav) for m in msgs]
         data = b"".join(frames)
+        t1 = perf_counter()
         self.link.write(data)
+        st.pack_s += t1 - t0
+        st.write_s += perf_counter() - t1
         if self.tap is not None:
             self.tap("tx", data)
-        self.stats.frames_tx += len(frames)
-        self.stats.bytes_tx += len(data)
+        st.frames_tx += len(frames)
+        st.bytes_tx += len(data)
         return data
 
     def receive(self, timeout_s: float | None) -> list[RxFrame]:
         """Frames that arrive within timeout_s; bad frames are counted and kept in `bad`."""
+        st = self.stats
+        t0 = perf_counter()
         data = self.link.read(timeout_s)
+        t1 = perf_counter()
+        st.read_s += t1 - t0
         if not data:
             return []
         if self.tap is not None:
             self.tap("rx", data)
-        self.stats.bytes_rx += len(data)
+        st.bytes_rx += len(data)
         out: list[RxFrame] = []
-        for msg in self.mav.parse_buffer(data) or ():
+        parsed = self.mav.parse_buffer(data) or ()
+        st.parse_s += perf_counter() - t1
+        for msg in parsed:
             if msg.get_type() == "BAD_DATA":
                 self.stats.bad_frames += 1
                 if len(self.bad) < 100:

@@ -49,14 +49,17 @@ class BenchConfig:
 
 @dataclass
 class Timing:
-    """Wall time spent per part of the control period, summed over the run."""
+    """Wall time spent per part of the control period, summed over the run.
+
+    The endpoint's LinkStats split `send_s` and `reply_s` further into pack/write/read/parse.
+    """
     cycles: int = 0
-    physics_s: float = 0.0
-    sensors_s: float = 0.0
-    encode_s: float = 0.0
-    wait_s: float = 0.0        # from HIL_SENSOR written to the reply parsed: link + FC
-    decode_s: float = 0.0
-    record_s: float = 0.0
+    sensors_s: float = 0.0     # sensor models
+    send_s: float = 0.0        # build, pack and write the period's messages
+    record_s: float = 0.0      # recorder, in the window where the FC computes
+    reply_s: float = 0.0       # from the write to the reply in hand (includes record_s and parsing)
+    apply_s: float = 0.0       # controls -> actuator set-points
+    physics_s: float = 0.0     # mj_step x substeps
     wall_s: float = 0.0
     sim_s: float = 0.0
 
@@ -73,6 +76,7 @@ class Bench:
         self.vehicle = Vehicle(self)
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
+        self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self.endpoint: hil.MavlinkEndpoint | None = None
         self.fc_stats: dict = {}
         self._queue: list[mavlink.MAVLink_message] = []
@@ -83,7 +87,6 @@ class Bench:
         self._next_heartbeat_us = 0
         self._last_controls: list[float] = [0.0] * 16
         self._started = False
-        self._pending: list[tuple[str, int, Any]] = []  # records waiting for the next overlap window
 
     # --- life cycle ----------------------------------------------------------------------
     @property
@@ -157,8 +160,12 @@ class Bench:
 
     # --- stepping --------------------------------------------------------------------------
     def _tap(self, direction: str, data: bytes) -> None:
-        """Endpoint tap: keep wire bytes with the sim time of their period, for the next flush."""
-        self._pending.append(("mavlink_" + direction, round(self.physics.time_s * 1e9), data))
+        """Endpoint tap: every byte on the FC link, stamped with the sim time of its period.
+
+        Kept, not written: writing happens in the next window where the bench waits anyway.
+        """
+        if self.recorder is not None:
+            self._pending.append(("mavlink_" + direction, round(self.physics.time_s * 1e9), data))
 
     def _flush_pending(self) -> None:
         rec = self.recorder
@@ -167,7 +174,7 @@ class Bench:
             return
         for key, t_ns, payload in pending:
             if key == "actuators":
-                rec.proto(key, "ActuatorsApplied", t_ns, payload)
+                rec.proto(key, t_ns, payload)
             else:
                 rec.raw(key, t_ns, payload)
 
@@ -202,17 +209,18 @@ class Bench:
         except LinkClosedError as exc:
             raise self._fc_error(t_us, str(exc)) from exc
         t2 = pc()
-        # While the FC computes its cycle, record: last period's replies and applied
-        # actuators, this period's frames sent, and the ground truth the sensors saw.
-        self._flush_pending()
-        if self.recorder is not None:
-            self.recorder.proto("ground_truth", "GroundTruth", t_ns, vars(ph.ground_truth()))
+        # While the FC computes its cycle, record what is pending (frames sent and received,
+        # last period's applied actuators) and the ground truth the sensors saw.
+        rec = self.recorder
+        if rec is not None:
+            self._flush_pending()
+            rec.proto("ground_truth", t_ns, vars(ph.ground_truth()))
         t3 = pc()
-        controls, t_wait, t_dec = self._await_actuators(t_us)
+        controls = self._await_actuators(t_us)
         t4 = pc()
         cmd = self.actuator_map.command(controls)
         ph.apply(cmd)
-        if self.recorder is not None:
+        if rec is not None:
             self._pending.append(("actuators", t_ns, {
                 "time_s": t_us * 1e-6, "thrust_n": cmd.thrust_n, "tilt_rad": cmd.tilt_rad,
                 "wheel_voltage_v": cmd.wheel_voltage_v, "controls": controls[:6]}))
@@ -222,29 +230,24 @@ class Bench:
         self._cycle = cyc + 1
         tm.cycles += 1
         tm.sensors_s += t1 - t0
-        tm.encode_s += t2 - t1
+        tm.send_s += t2 - t1
         tm.record_s += t3 - t2
-        tm.wait_s += t_wait
-        tm.decode_s += t_dec + (t5 - t4)
+        tm.reply_s += t4 - t2
+        tm.apply_s += t5 - t4
         tm.physics_s += t6 - t5
         tm.wall_s += t6 - t0
         tm.sim_s += ph.control_period_s
 
-    def _await_actuators(self, t_us: int) -> tuple[list[float], float, float]:
-        """Frames until HIL_ACTUATOR_CONTROLS for this period; (controls, wait_s, decode_s)."""
+    def _await_actuators(self, t_us: int) -> list[float]:
+        """Frames until HIL_ACTUATOR_CONTROLS for this period; its controls."""
         assert self.endpoint is not None
-        pc = time.perf_counter
-        start = pc()
-        deadline = start + self.config.fc_timeout_s
-        wait = dec = 0.0
+        deadline = time.perf_counter() + self.config.fc_timeout_s
         while True:
-            a = pc()
+            now = time.perf_counter()
             try:
-                frames = self.endpoint.receive(min(0.1, max(0.0, deadline - a)))
+                frames = self.endpoint.receive(min(0.1, max(0.0, deadline - now)))
             except LinkClosedError as exc:
                 raise self._fc_error(t_us, str(exc)) from exc
-            b = pc()
-            wait += b - a
             if frames:
                 found = None
                 for f in frames:
@@ -254,11 +257,10 @@ class Bench:
                             found = msg.controls
                     else:
                         self.vehicle.on_message(msg)
-                dec += pc() - b
                 if found is not None:
                     self._last_controls = list(found)
-                    return self._last_controls, wait, dec
-            elif b >= deadline:
+                    return self._last_controls
+            elif time.perf_counter() >= deadline:
                 raise self._fc_error(t_us, f"no reply within {self.config.fc_timeout_s} s (wall)")
             else:
                 reason = self.target.health()
@@ -294,6 +296,13 @@ class Bench:
                 raise TimeoutError(f"{what}: not reached within {timeout_s} s of sim time")
             self.step()
         return self.physics.time_s - t0
+
+    def reset_timing(self) -> None:
+        """Zero the wall-time counters of the bench and its endpoint (benchmarks)."""
+        self.timing = Timing()
+        if self.endpoint is not None:
+            st = self.endpoint.stats
+            st.pack_s = st.write_s = st.read_s = st.parse_s = 0.0
 
     @property
     def real_time_factor(self) -> float:

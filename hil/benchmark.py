@@ -39,7 +39,7 @@ def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str) -> Benc
         b.vehicle.set_mode(Mode.GROUND)
         b.vehicle.arm()
         b.release()
-        b.timing.__init__()  # measure steady stepping only, not the start-up
+        b.reset_timing()  # measure steady stepping only, not the start-up
         b.run_for(sim_s)
     return b
 
@@ -51,33 +51,39 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         b = full_stack(vehicle_path, sim_s, out, fc)
         rtf_phys = physics_rtf(vehicle_path, sim_s)
         mcap_bytes = b.mcap_path.stat().st_size
-    tm = b.timing
-    per = lambda s: s / tm.cycles * 1e6
+    tm, ls = b.timing, b.endpoint.stats
+    n = tm.cycles
+    per = lambda s: s / n * 1e6
     fc_busy_us = b.fc_stats.get("busy_s", math.nan) / max(1, b.fc_stats.get("cycles", 1)) * 1e6
-    wait_us = per(tm.wait_s)
-    # while the FC computes, the bench records; the FC's share of the wait is what it would
-    # have left over had recording taken no time
+    parse_us, pack_us, write_us = per(ls.parse_s), per(ls.pack_s), per(ls.write_s)
+    round_trip_us = per(tm.reply_s) - parse_us  # HIL_SENSOR written -> reply bytes in hand
     return {
-        "sim_s": tm.sim_s, "cycles": tm.cycles, "rtf_full": b.real_time_factor, "rtf_physics": rtf_phys,
+        "sim_s": tm.sim_s, "cycles": n, "rtf_full": b.real_time_factor, "rtf_physics": rtf_phys,
         "period_us": per(tm.wall_s), "physics_us": per(tm.physics_s), "sensors_us": per(tm.sensors_s),
-        "encode_write_us": per(tm.encode_s), "record_us": per(tm.record_s), "wait_us": wait_us,
-        "decode_apply_us": per(tm.decode_s), "fc_busy_us": fc_busy_us,
-        "link_and_wakeups_us": per(tm.record_s) + wait_us - fc_busy_us, "mcap_bytes": mcap_bytes,
+        "build_us": per(tm.send_s) - pack_us - write_us, "pack_us": pack_us, "parse_us": parse_us,
+        "write_us": write_us, "apply_us": per(tm.apply_s), "record_us": per(tm.record_s),
+        "round_trip_us": round_trip_us, "fc_busy_us": fc_busy_us,
+        "link_and_wakeups_us": round_trip_us - fc_busy_us, "mcap_bytes": mcap_bytes,
+        "sim_rate_hz": 1.0 / b.physics.control_period_s,
     }
 
 
 def format_report(r: dict) -> str:
     lines = [
-        f"full loopback stack, lockstep, recording on: {r['sim_s']:.1f} s sim in {r['cycles']} periods",
-        f"  wall per 2.5 ms control period: {r['period_us']:.0f} us",
-        f"    physics (mj_step x substeps)  {r['physics_us']:7.1f} us",
-        f"    sensor models                 {r['sensors_us']:7.1f} us",
-        f"    MAVLink encode + write        {r['encode_write_us']:7.1f} us",
-        f"    recorder (overlaps the FC)    {r['record_us']:7.1f} us",
-        f"    wait for FC reply after that  {r['wait_us']:7.1f} us",
-        f"    MAVLink decode + apply        {r['decode_apply_us']:7.1f} us",
-        f"  FC process busy per cycle       {r['fc_busy_us']:7.1f} us (parse, estimator, controller, encode)",
-        f"  link hops + wake-ups            {r['link_and_wakeups_us']:7.1f} us (from HIL_SENSOR written to reply read, less FC busy)",
+        f"full loopback stack, lockstep, recording on: {r['sim_s']:.1f} s sim, {r['cycles']} periods "
+        f"at {r['sim_rate_hz']:.0f} Hz",
+        f"  wall per control period: {r['period_us']:.0f} us, on the bench's critical path:",
+        f"    physics (mj_step x substeps)   {r['physics_us']:7.1f} us",
+        f"    sensor models                  {r['sensors_us']:7.1f} us",
+        f"    codec: build messages          {r['build_us']:7.1f} us",
+        f"    codec: pymavlink pack          {r['pack_us']:7.1f} us",
+        f"    link: write to the pty         {r['write_us']:7.1f} us",
+        f"    round trip to the FC           {r['round_trip_us']:7.1f} us (written -> reply read)",
+        f"      FC process busy              {r['fc_busy_us']:7.1f} us (its parse, estimator, controller, encode, write)",
+        f"      link hops + wake-ups         {r['link_and_wakeups_us']:7.1f} us",
+        f"      recorder, overlapped         {r['record_us']:7.1f} us (hidden while shorter than the round trip)",
+        f"    codec: pymavlink parse reply   {r['parse_us']:7.1f} us",
+        f"    apply actuator commands        {r['apply_us']:7.1f} us",
         f"  recording: {r['mcap_bytes'] / 1e6:.2f} MB",
         f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
     ]

@@ -36,7 +36,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from .benchmark import format_report, run_benchmark
-    r = run_benchmark(sim_s=args.seconds, fc=args.fc)
+    kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
+    r = run_benchmark(sim_s=args.seconds, fc=args.fc, **kw)
     print(format_report(r))
     return 0
 
@@ -55,10 +56,18 @@ def main(argv: list[str] | None = None) -> int:
     b = sub.add_parser("bench", help="benchmark the bench: real-time factors and a per-period breakdown")
     b.add_argument("--seconds", type=float, default=20.0, help="sim seconds of the full-stack run")
     b.add_argument("--fc", default="loopback")
+    b.add_argument("--vehicle", help="vehicle parameter file (its [physics] sets the rates)")
     b.set_defaults(func=cmd_bench)
     args = ap.parse_args(argv)
+    from bridges.link import LinkError
+    from sim_server.vehicle import ConfigError
+    from .bench import FcLinkError
+    from .flight_controllers import FcTargetError
     try:
         return args.func(args)
+    except (ConfigError, LinkError, FcLinkError, FcTargetError) as exc:
+        print(f"hil: {exc}", file=sys.stderr)  # one line, no traceback: the message names what and where
+        return 2
     except KeyboardInterrupt:
         return 130
 

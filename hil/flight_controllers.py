@@ -54,13 +54,16 @@ def register_target(name: str) -> Callable:
     return deco
 
 
-def make_target(spec: str, workdir: Path) -> FcTarget:
-    """`loopback`, or `NAME:ARGS` for a registered target."""
-    name, _, rest = spec.partition(":")
-    factory = _TARGETS.get(name)
+def check_target_spec(spec: str) -> Callable[[str, Path], FcTarget]:
+    """The factory for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets."""
+    factory = _TARGETS.get(spec.partition(":")[0])
     if factory is None:
         raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(sorted(_TARGETS))}")
-    return factory(rest, workdir)
+    return factory
+
+
+def make_target(spec: str, workdir: Path) -> FcTarget:
+    return check_target_spec(spec)(spec.partition(":")[2], workdir)
 
 
 @register_target("loopback")

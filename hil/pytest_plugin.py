@@ -13,9 +13,10 @@ from typing import Callable, Iterator
 
 import pytest
 
-from sim_server.vehicle import DEFAULT_VEHICLE
+from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from .bench import Bench, BenchConfig
+from .flight_controllers import FcTargetError, check_target_spec
 from .record import Measurement, PlanRecord, write_report
 
 RECORDS = pytest.StashKey[list]()
@@ -33,6 +34,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: a HIL test plan; it runs against the --fc flight controller")
     config.stash[RECORDS] = []
+    # wrong options fail once, in one line, before any plan runs
+    try:
+        load_vehicle(config.getoption("--vehicle"))
+        check_target_spec(config.getoption("--fc"))
+    except (ConfigError, FcTargetError) as exc:
+        raise pytest.UsageError(str(exc)) from None
 
 
 def plan_name(item: pytest.Item) -> str:

@@ -1,14 +1,17 @@
-"""MCAP recorder of a run. log_time is sim time in ns, so a recording replays deterministically.
+"""MCAP recording of a run. log_time is sim time in ns, so a recording replays deterministically.
 
 Channels (docs/recording.md):
 - /hil/mavlink/tx, /hil/mavlink/rx: the exact bytes of each write to / read from the FC link
   (one or more whole MAVLink 2 frames); concatenated they are the wire stream.
-- /sim/ground_truth, /sim/actuators_applied: protobuf (schemas below, shipped in the file as a
-  FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code).
+- /sim/ground_truth, /sim/actuators_applied: protobuf, schemas shipped in the file as a
+  FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code.
 - /hil/events: JSON with a JSON schema; low rate.
-Protobuf is used for the 400 Hz channels because json.dumps of 24 floats costs ~33 us a
-message here and protobuf ~9 us. Chunks are 256 KiB (about a second), so a killed bench
-loses at most that.
+
+The recorder runs in the bench process, in the window where the bench waits for the FC's
+reply, so it costs no lockstep time as long as it is quicker than the FC's round trip.
+(A separate recorder process was tried: on 2 cores it competes with the bench and the FC
+and made the lockstep loop slower.) Chunks are 256 KiB, about a second of data, so a killed
+bench loses at most the open chunk.
 """
 from __future__ import annotations
 
@@ -19,24 +22,22 @@ from typing import Any, BinaryIO
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.writer import CompressionType, Writer
 
+from sim_server.physics import ACTUATORS_LAYOUT, GROUND_TRUTH_LAYOUT
+
 CHUNK_SIZE = 256 * 1024
 PROTO_PACKAGE = "doublebee"
 
-# message name -> [(field, repeated)], all doubles; units in the names (docs/frames.md)
-PROTO_MESSAGES: dict[str, list[tuple[str, bool]]] = {
-    "GroundTruth": [("time_s", False), ("position_m", True), ("quat_wxyz", True), ("velocity_m_s", True),
-                    ("rates_rad_s", True), ("pitch_rad", False), ("wheel_angle_rad", True),
-                    ("wheel_speed_rad_s", True), ("tilt_rad", True), ("thrust_n", True),
-                    ("wheel_torque_nm", True)],
-    "ActuatorsApplied": [("time_s", False), ("thrust_n", True), ("tilt_rad", True),
-                         ("wheel_voltage_v", True), ("controls", True)],
+# message name -> [(field, number of doubles)]; the same layouts the bench packs
+PROTO_MESSAGES: dict[str, list[tuple[str, int]]] = {
+    "GroundTruth": GROUND_TRUTH_LAYOUT,
+    "ActuatorsApplied": ACTUATORS_LAYOUT,
 }
 
 EVENT_SCHEMA = {"type": "object", "description": "Plan and bench events",
                 "properties": {"time_s": {"type": "number"}, "event": {"type": "string"}}}
 
 # key -> (topic, message encoding, schema name or None)
-TOPICS = {
+TOPICS: dict[str, tuple[str, str, str | None]] = {
     "mavlink_tx": ("/hil/mavlink/tx", "mavlink2", None),
     "mavlink_rx": ("/hil/mavlink/rx", "mavlink2", None),
     "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
@@ -44,16 +45,15 @@ TOPICS = {
     "events": ("/hil/events", "json", "doublebee.Event"),
 }
 
-
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     fdp = descriptor_pb2.FileDescriptorProto(name=f"{PROTO_PACKAGE}/hil.proto", package=PROTO_PACKAGE,
                                              syntax="proto3")
     F = descriptor_pb2.FieldDescriptorProto
     for name, fields in PROTO_MESSAGES.items():
         m = fdp.message_type.add(name=name)
-        for number, (fname, repeated) in enumerate(fields, start=1):
+        for number, (fname, size) in enumerate(fields, start=1):
             m.field.add(name=fname, number=number, type=F.TYPE_DOUBLE,
-                        label=F.LABEL_REPEATED if repeated else F.LABEL_OPTIONAL)
+                        label=F.LABEL_REPEATED if size > 1 else F.LABEL_OPTIONAL)
     return fdp
 
 
@@ -82,7 +82,8 @@ class McapRecorder:
         self._ch = {key: self._w.register_channel(topic, enc, schema_ids[schema] if schema else 0)
                     for key, (topic, enc, schema) in TOPICS.items()}
         self._seq = {key: 0 for key in TOPICS}
-        self._proto = proto_classes()
+        self._proto = {key: proto_classes()[schema.rsplit(".", 1)[1]]
+                       for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf"}
         self._w.add_metadata("run", metadata)
         self.closed = False
 
@@ -91,8 +92,8 @@ class McapRecorder:
         self._seq[key] = seq + 1
         self._w.add_message(self._ch[key], t_ns, data, t_ns, seq)
 
-    def proto(self, key: str, message: str, t_ns: int, fields: dict[str, Any]) -> None:
-        self.raw(key, t_ns, self._proto[message](**fields).SerializeToString())
+    def proto(self, key: str, t_ns: int, fields: dict[str, Any]) -> None:
+        self.raw(key, t_ns, self._proto[key](**fields).SerializeToString())
 
     def json(self, key: str, t_ns: int, obj: dict) -> None:
         self.raw(key, t_ns, json.dumps(obj, separators=(",", ":")).encode())

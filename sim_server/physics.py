@@ -5,7 +5,9 @@ split). Frames: world NWU (x north, y west, z up), body FLU; see docs/frames.md.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import typing
 from dataclasses import dataclass
 
 import mujoco
@@ -37,6 +39,26 @@ class GroundTruth:
     tilt_rad: tuple[float, float]
     thrust_n: tuple[float, float]
     wheel_torque_nm: tuple[float, float]
+
+
+def _layout(cls: type) -> list[tuple[str, int]]:
+    """[(field, number of floats)] of a dataclass of floats and tuples of floats."""
+    hints = typing.get_type_hints(cls)
+    return [(f.name, len(typing.get_args(hints[f.name])) if typing.get_origin(hints[f.name]) is tuple else 1)
+            for f in dataclasses.fields(cls)]
+
+
+# Flat layouts of the recorded records, in field order (hil.recorder packs and unpacks these)
+GROUND_TRUTH_LAYOUT = _layout(GroundTruth)
+ACTUATORS_LAYOUT = [("time_s", 1), *_layout(ActuatorCommand), ("controls", 6)]
+
+
+def ground_truth_from_vector(v: typing.Sequence[float]) -> GroundTruth:
+    out, i = {}, 0
+    for name, n in GROUND_TRUTH_LAYOUT:
+        out[name] = v[i] if n == 1 else tuple(v[i:i + n])
+        i += n
+    return GroundTruth(**out)
 
 
 def pitch_from_rotation(r: np.ndarray | list) -> float:
@@ -137,23 +159,17 @@ class DoubleBeePhysics:
         q = self.data.qpos
         return float(q[self._qadr_wheel[0]]), float(q[self._qadr_wheel[1]])
 
-    def ground_truth(self) -> GroundTruth:
+    def ground_truth_vector(self) -> list[float]:
+        """The ground truth as flat floats in GROUND_TRUTH_LAYOUT order (cheap to record)."""
         d = self.data
         q, v = d.qpos.tolist(), d.qvel.tolist()  # one conversion, then plain floats
         act, force = d.act.tolist(), d.actuator_force.tolist()
         r = d.xmat[self.chassis_id].tolist()
         gear = self.params.wheel_motor.gear_ratio
         qw, dw, qt, at, aw = self._qadr_wheel, self._dadr_wheel, self._qadr_tilt, self._actadr_thrust, self._act_wheel
-        return GroundTruth(
-            time_s=float(d.time),
-            position_m=(q[0], q[1], q[2]),
-            quat_wxyz=(q[3], q[4], q[5], q[6]),
-            velocity_m_s=(v[0], v[1], v[2]),
-            rates_rad_s=(v[3], v[4], v[5]),
-            pitch_rad=math.atan2(-r[6], r[8]),
-            wheel_angle_rad=(q[qw[0]], q[qw[1]]),
-            wheel_speed_rad_s=(v[dw[0]], v[dw[1]]),
-            tilt_rad=(q[qt[0]], q[qt[1]]),
-            thrust_n=(act[at[0]], act[at[1]]),
-            wheel_torque_nm=(force[aw[0]] * gear, force[aw[1]] * gear),
-        )
+        return [float(d.time), *q[0:7], *v[0:6], math.atan2(-r[6], r[8]),
+                q[qw[0]], q[qw[1]], v[dw[0]], v[dw[1]], q[qt[0]], q[qt[1]],
+                act[at[0]], act[at[1]], force[aw[0]] * gear, force[aw[1]] * gear]
+
+    def ground_truth(self) -> GroundTruth:
+        return ground_truth_from_vector(self.ground_truth_vector())

@@ -56,4 +56,16 @@ def test_unknown_plan_and_unknown_fc_are_clear(tmp_path):
     r = _hil("run", "no_such_plan", "--out", str(tmp_path))
     assert r.returncode != 0 and "no plan 'no_such_plan'" in r.stderr
     r = _hil("run", "test_plans/ground_recovery", "--fc", "warp-drive", "--out", str(tmp_path))
-    assert r.returncode != 0 and "unknown flight controller target" in r.stdout
+    assert r.returncode != 0 and "unknown flight controller target" in r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+
+
+def test_a_broken_vehicle_file_is_one_line_naming_file_and_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((REPO / "fixtures/vehicles/doublebee.toml").read_text().replace("gear_ratio = 30.0", "gear_ratio = 'x'"))
+    r = _hil("run", "test_plans/ground_recovery", "--vehicle", str(bad), "--out", str(tmp_path / "o"))
+    assert r.returncode != 0
+    assert f"{bad}: wheel_motor.gear_ratio: expected a number" in r.stderr
+    assert "Traceback" not in r.stdout + r.stderr
+    r = _hil("bench", "--seconds", "1", "--vehicle", str(bad))
+    assert r.returncode == 2 and r.stderr.strip() == f"hil: {bad}: wheel_motor.gear_ratio: expected a number, got 'x'"

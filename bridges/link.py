@@ -213,6 +213,11 @@ class UdpInLink(_SocketLink):
             raise LinkError(f"link {self.url}: cannot bind: {exc.strerror}") from exc
         self._peer: tuple[str, int] | None = None
 
+    @property
+    def port(self) -> int:
+        """The bound port (useful with port 0: a free one)."""
+        return self._sock.getsockname()[1]
+
     def _read_ready(self) -> bytes:
         data, self._peer = self._sock.recvfrom(65536)
         return data

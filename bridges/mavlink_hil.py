@@ -135,6 +135,17 @@ class MavlinkEndpoint:
         return out
 
 
+    def drain(self) -> list[RxFrame]:
+        """Everything readable now, without waiting (a UDP link yields one datagram per read)."""
+        out: list[RxFrame] = []
+        while True:
+            before = self.stats.bytes_rx
+            frames = self.receive(0.0)
+            if self.stats.bytes_rx == before:
+                return out
+            out.extend(frames)
+
+
 def _brief(msg: mavlink.MAVLink_message) -> str:
     for key in ("time_usec", "time_boot_ms", "custom_mode", "command"):
         if hasattr(msg, key):

@@ -68,3 +68,20 @@ class MahonyFilter:
         """Pitch about the axle in the paper's sign (top forward positive), valid through +-90 deg."""
         dx, _, dz = self.down_body()
         return math.atan2(dx, dz)
+
+    def rotation_frd_ned(self) -> tuple[float, ...]:
+        """R(q), body FRD -> NED, row major."""
+        w, x, y, z = self.q
+        return (w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
+                2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
+                2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)
+
+    def rotation_flu_nwu(self) -> tuple[float, ...]:
+        """Body FLU -> world NWU: S R S with S = diag(1, -1, -1) flips rows and columns 1, 2."""
+        r = self.rotation_frd_ned()
+        return (r[0], -r[1], -r[2], -r[3], r[4], r[5], -r[6], r[7], r[8])
+
+    def euler_frd_ned(self) -> tuple[float, float, float]:
+        """Aviation roll, pitch, yaw (ZYX, FRD -> NED) for MAVLink ATTITUDE; singular at +-90 deg pitch."""
+        r = self.rotation_frd_ned()
+        return (math.atan2(r[7], r[8]), math.asin(max(-1.0, min(1.0, -r[6]))), math.atan2(r[3], r[0]))

@@ -1,15 +1,19 @@
-"""The emulated DoubleBee flight controller: firmware logic behind a MAVLink link.
+"""The emulated DoubleBee flight controller: firmware logic behind two MAVLink links.
 
 `FlightController` is the firmware: it consumes MAVLink messages and returns the messages it
-sends, with no I/O of its own, so it can be driven by a process loop (`run`) or a test.
-In lockstep it runs exactly one control cycle per HIL_SENSOR, and HIL_SENSOR.time_usec is
-its only clock: no wall time enters its outputs, so the same inputs give the same bytes.
+sends, with no I/O of its own, so a process loop (`run`) or a test can drive it.
+- The HIL link carries sensors in and actuator outputs out. In lockstep the FC runs exactly
+  one control cycle per HIL_SENSOR, and HIL_SENSOR.time_usec is its only clock.
+- The GCS link carries the pilot and the ground station: commands, sticks, parameters,
+  telemetry. In lockstep, GCS input is taken at the start of a cycle, and the cycle's GCS
+  output is sent before its HIL reply, so a run replays exactly (docs/wire.md).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import select
 import sys
 import time
 from pathlib import Path
@@ -20,13 +24,23 @@ from bridges import mavlink_hil as hil
 from bridges.link import LinkClosedError, LinkError, open_link
 from bridges.mavlink_hil import Mode
 
-from .controllers import GroundController, Outputs, PilotInput, VehicleState
+from .controllers import (AerialController, DecoupledController, GroundController, Outputs, PilotInput,
+                          TransitionController, VehicleState, clamp, transition_scale)
 from .estimator import MahonyFilter
-from .params import ParamStore
+from .params import PARAM_DEFS, ParamStore
 
-
-SUPPORTED_MODES = {Mode.IDLE, Mode.GROUND}
 HEARTBEAT_PERIOD_US = 1_000_000
+# default telemetry intervals on the GCS link, in microseconds of HIL time
+DEFAULT_INTERVALS_US = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 100_000,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
+}
+_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION)
 
 
 class FlightController:
@@ -35,25 +49,38 @@ class FlightController:
         self.lockstep = lockstep
         self.ahrs = MahonyFilter(params["AHRS_KP"], params["AHRS_KI"])
         self.ground = GroundController(params)
+        self.aerial = AerialController(params)
+        self.transition = TransitionController(params, self.aerial, self.ground)
+        self.decoupled = DecoupledController(params)
         self.mode = Mode.IDLE
         self.armed = False
-        self.pilot = PilotInput()
+        self.airborne = False        # has been in AERIAL since leaving the ground
+        self.sticks = {"roll": 0.0, "pitch": 0.0, "throttle": 0.0, "yaw": 0.0}
         self.last_time_us: int | None = None
-        self.next_heartbeat_us = 0
         self.cycles = 0
+        self.outputs = Outputs()
+        self.controls: list[float] = [0.0] * 16
+        self._intervals = dict(DEFAULT_INTERVALS_US)
+        self._next_due: dict[int, int] = {}
+        self._next_hil_heartbeat_us = 0
+        self._broadcast: list[mavlink.MAVLink_message] = []   # for every link, this cycle
+        self._telemetry: list[mavlink.MAVLink_message] = []   # for the GCS link
         # wheel odometry
         self._wheel_dist: tuple[float, float] | None = None
         self._wheel_time_us = 0
-        self._rel_speed = 0.0       # wheel speed relative to the chassis, m/s, low-passed
+        self._rel_speed = 0.0
         self._speed = 0.0
         self._speed_accel = 0.0
-        self._pitch_rate = 0.0
+        self._gyro = (0.0, 0.0, 0.0)
         self._handlers = {
             "HIL_SENSOR": self._on_hil_sensor,
             "WHEEL_DISTANCE": self._on_wheel_distance,
             "COMMAND_LONG": self._on_command_long,
-            "HEARTBEAT": lambda m: [],
-            "DISTANCE_SENSOR": lambda m: [],
+            "MANUAL_CONTROL": self._on_manual_control,
+            "RC_CHANNELS_OVERRIDE": self._on_rc_override,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
         }
 
     # --- state reported on the wire ------------------------------------------------------
@@ -69,8 +96,21 @@ class FlightController:
         return hil.heartbeat(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_GENERIC,
                              self.base_mode, int(self.mode), state)
 
+    @property
+    def transition_scale(self) -> float:
+        return self.transition.scale
+
+    def take_broadcast(self) -> list[mavlink.MAVLink_message]:
+        out, self._broadcast = self._broadcast, []
+        return out
+
+    def take_telemetry(self) -> list[mavlink.MAVLink_message]:
+        out, self._telemetry = self._telemetry, []
+        return out
+
     # --- message handling ----------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message) -> list[mavlink.MAVLink_message]:
+        """Replies to the sender of msg. See take_broadcast/take_telemetry for the rest."""
         handler = self._handlers.get(msg.get_type())
         return handler(msg) if handler else []
 
@@ -84,74 +124,219 @@ class FlightController:
         self._wheel_dist, self._wheel_time_us = dist, msg.time_usec
         return []
 
+    def _on_manual_control(self, msg: mavlink.MAVLink_message) -> list:
+        s = self.sticks
+        s["pitch"], s["roll"] = clamp(msg.x / 1000.0, -1, 1), clamp(msg.y / 1000.0, -1, 1)
+        s["throttle"], s["yaw"] = clamp(msg.z / 1000.0, 0, 1), clamp(msg.r / 1000.0, -1, 1)
+        return []
+
+    def _on_rc_override(self, msg: mavlink.MAVLink_message) -> list:
+        """Channels 1-4 = roll, pitch, throttle, yaw (AETR), 1000-2000 us; 0 and 65535 leave a channel."""
+        for chan, key in ((msg.chan1_raw, "roll"), (msg.chan2_raw, "pitch"), (msg.chan3_raw, "throttle"),
+                          (msg.chan4_raw, "yaw")):
+            if chan in (0, 65535):
+                continue
+            if key == "throttle":
+                self.sticks[key] = clamp((chan - 1000) / 1000.0, 0, 1)
+            else:
+                self.sticks[key] = clamp((chan - 1500) / 500.0, -1, 1)
+        return []
+
+    # --- parameters ----------------------------------------------------------------------
+    def _param_value(self, name: str) -> mavlink.MAVLink_message:
+        names = list(PARAM_DEFS)
+        return mavlink.MAVLink_param_value_message(name.encode(), float(self.params[name]),
+                                                   mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name))
+
+    def _on_param_request_list(self, msg: mavlink.MAVLink_message) -> list:
+        return [self._param_value(name) for name in PARAM_DEFS]
+
+    def _on_param_request_read(self, msg: mavlink.MAVLink_message) -> list:
+        names = list(PARAM_DEFS)
+        name = _param_id(msg.param_id)
+        if msg.param_index >= 0:
+            if msg.param_index >= len(names):
+                return [_statustext(f"PARAM index {msg.param_index} out of range")]
+            name = names[msg.param_index]
+        if name not in PARAM_DEFS:
+            return [_statustext(f"PARAM {name} unknown")]
+        return [self._param_value(name)]
+
+    def _on_param_set(self, msg: mavlink.MAVLink_message) -> list:
+        name = _param_id(msg.param_id)
+        if name not in PARAM_DEFS or not math.isfinite(msg.param_value):
+            return [_statustext(f"PARAM {name} unknown or not a number")]
+        self.params.set(name, msg.param_value)
+        self._sync_gains()
+        return [self._param_value(name)]
+
+    def _sync_gains(self) -> None:
+        """Apply new gains without resetting integrators."""
+        self.ahrs.kp, self.ahrs.ki = self.params["AHRS_KP"], self.params["AHRS_KI"]
+        self.aerial.sync()
+        self.decoupled.sync()
+
+    # --- commands and the mode manager ------------------------------------------------------
     def _on_command_long(self, msg: mavlink.MAVLink_message) -> list:
         cmd = msg.command
         if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            arm = msg.param1 > 0.5
-            if arm and self.mode == Mode.IDLE:
-                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: select a mode other than IDLE first")
-            self.armed = arm
-            if arm:
-                self.ground.reset()
-            return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+            return self._arm(msg.param1 > 0.5)
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
             try:
                 mode = Mode(int(msg.param2))
             except ValueError:
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, f"Mode {int(msg.param2)} unknown")
-            if mode not in SUPPORTED_MODES:
-                return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED, f"Mode {mode.name} not implemented")
-            if mode != self.mode:
-                self.ground.reset()
-            self.mode = mode
-            if mode == Mode.IDLE:
-                self.armed = False
+            reason = self._mode_refusal(mode)
+            if reason:
+                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, reason)
+            self._enter(Mode.TRANSITION if mode == Mode.AERIAL else mode)
             return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval = int(msg.param1), msg.param2
+            if interval < 0:
+                self._intervals[msg_id] = -1
+            elif interval == 0:
+                self._intervals[msg_id] = DEFAULT_INTERVALS_US.get(msg_id, -1)
+            else:
+                self._intervals[msg_id] = int(interval)
+            self._next_due.pop(msg_id, None)
+            return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            out = self._message(int(msg.param1))
+            if out is None:
+                return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED, f"Message {int(msg.param1)} not available")
+            return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED) + [out]
         return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
 
+    def _arm(self, arm: bool) -> list:
+        cmd = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+        if arm:
+            if self.mode == Mode.IDLE:
+                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: select a mode other than IDLE first")
+            if self.mode in (Mode.TRANSITION, Mode.AERIAL):
+                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: only in GROUND or DECOUPLED")
+            if not self.armed:
+                self._reset_controllers()
+        self.armed = arm
+        self._broadcast.append(self.heartbeat())
+        return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+
+    def _mode_refusal(self, mode: Mode) -> str | None:
+        """Why a requested mode is refused now, or None (docs/wire.md, mode rules)."""
+        cur = self.mode
+        if mode == cur or mode == Mode.IDLE:
+            return None
+        if mode == Mode.GROUND:
+            if cur in (Mode.TRANSITION, Mode.AERIAL) and self.transition_scale > 0.0:
+                return "GROUND: lower the throttle to idle first"
+            return None
+        if mode == Mode.DECOUPLED:
+            return None if cur in (Mode.IDLE, Mode.GROUND) else f"DECOUPLED: not from {cur.name}"
+        # AERIAL or TRANSITION: through the transition, from the ground, armed
+        if not self.armed:
+            return f"{mode.name}: arm first"
+        if cur not in (Mode.GROUND, Mode.TRANSITION, Mode.AERIAL):
+            return f"{mode.name}: only from GROUND"
+        return None
+
+    def _enter(self, mode: Mode) -> None:
+        if mode == self.mode:
+            return
+        prev = self.mode
+        self.mode = mode
+        if mode == Mode.IDLE:
+            self.armed = False
+        if mode in (Mode.GROUND, Mode.DECOUPLED, Mode.IDLE):
+            self.airborne = False
+        if mode == Mode.TRANSITION and prev == Mode.GROUND:
+            self.aerial.reset(self._yaw())
+        if mode == Mode.DECOUPLED or prev == Mode.DECOUPLED:
+            self.decoupled.reset()
+            self.ground.reset()
+        self._broadcast.append(self.heartbeat())
+        self._broadcast.append(_statustext(f"Mode {mode.name}", mavlink.MAV_SEVERITY_INFO))
+
+    def _automatic_mode_changes(self) -> None:
+        """Ground <-> aerial goes through TRANSITION, driven by the throttle."""
+        c = self.transition_scale
+        if self.mode == Mode.TRANSITION and c >= 1.0:
+            self.airborne = True
+            self._enter(Mode.AERIAL)
+        elif self.mode == Mode.AERIAL and c < 1.0:
+            self._enter(Mode.TRANSITION)
+        elif self.mode == Mode.TRANSITION and self.airborne and c <= 0.0:
+            self._enter(Mode.GROUND)
+
+    def _reset_controllers(self) -> None:
+        self.ground.reset()
+        self.aerial.reset(self._yaw())
+        self.decoupled.reset()
+
     def _ack(self, command: int, result: int, text: str | None = None) -> list:
-        """COMMAND_ACK; an accepted change of mode or arming state is announced at once by HEARTBEAT."""
         out: list[mavlink.MAVLink_message] = [mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)]
-        if result == mavlink.MAV_RESULT_ACCEPTED:
-            out.append(self.heartbeat())
         if text:
-            out.append(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING, text.encode()[:50], 0, 0))
+            out.append(_statustext(text))
         return out
 
+    # --- the control cycle ----------------------------------------------------------------
     def _on_hil_sensor(self, msg: mavlink.MAVLink_message) -> list:
         t_us = msg.time_usec
         dt = 1.0 / 400.0 if self.last_time_us is None else max(1e-6, (t_us - self.last_time_us) * 1e-6)
         self.last_time_us = t_us
         gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
+        self._gyro = gyro
         self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)
         state = self._vehicle_state(t_us, gyro, dt)
         out = self._control(state, dt)
+        self._automatic_mode_changes()
+        self.outputs = out
+        self.controls = self._controls(out)
         self.cycles += 1
         reply: list[mavlink.MAVLink_message] = [
-            hil.hil_actuator_controls(t_us, self._controls(out), self.base_mode, self.lockstep)]
-        if t_us >= self.next_heartbeat_us:
-            self.next_heartbeat_us = t_us + HEARTBEAT_PERIOD_US
+            hil.hil_actuator_controls(t_us, self.controls, self.base_mode, self.lockstep)]
+        if t_us >= self._next_hil_heartbeat_us:
+            self._next_hil_heartbeat_us = t_us + HEARTBEAT_PERIOD_US
             reply.append(self.heartbeat())
+        self._schedule_telemetry(t_us)
         return reply
 
-    def _vehicle_state(self, t_us: int, gyro_frd: tuple[float, float, float], dt: float) -> VehicleState:
+    def _vehicle_state(self, t_us: int, g: tuple[float, float, float], dt: float) -> VehicleState:
         dx, dy, dz = self.ahrs.down_body()
         # body FRD rates -> paper axes: pitch about FLU +y is -y_FRD; steer about world up
-        pitch_rate = -gyro_frd[1]
-        steer_rate = -(gyro_frd[0] * dx + gyro_frd[1] * dy + gyro_frd[2] * dz)
+        pitch_rate = -g[1]
+        steer_rate = -(g[0] * dx + g[1] * dy + g[2] * dz)
         speed = self._rel_speed + self.params["WHEEL_RADIUS"] * pitch_rate
         alpha = 1.0 - math.exp(-2 * math.pi * self.params["GND_V_LPF_HZ"] * dt)
         self._speed_accel += alpha * ((speed - self._speed) / dt - self._speed_accel)
         self._speed = speed
-        return VehicleState(t_us * 1e-6, self.ahrs.pitch_paper_rad(), pitch_rate, steer_rate, speed)
+        return VehicleState(t_us * 1e-6, self.ahrs.pitch_paper_rad(), pitch_rate, steer_rate, speed,
+                            rot=self.ahrs.rotation_flu_nwu(), rates_rad_s=(g[0], -g[1], -g[2]))
+
+    def _pilot(self) -> PilotInput:
+        p, s, m = self.params, self.sticks, self.mode
+        if m in (Mode.AERIAL, Mode.TRANSITION):
+            a = p["PILOT_ANGLE_MAX"]
+            return PilotInput(throttle=s["throttle"], roll_rad=s["roll"] * a, pitch_rad=s["pitch"] * a,
+                              yaw_rate_rad_s=s["yaw"] * p["PILOT_YAW_RATE_MAX"])
+        pilot = PilotInput(speed_m_s=s["pitch"] * p["PILOT_SPEED_MAX"], steer_rate_rad_s=s["yaw"] * p["PILOT_STEER_MAX"])
+        if m == Mode.DECOUPLED:
+            pilot.pitch_setpoint_rad = (2.0 * s["throttle"] - 1.0) * (math.pi / 2)
+        return pilot
 
     def _control(self, s: VehicleState, dt: float) -> Outputs:
         if not self.armed or self.mode == Mode.IDLE:
             return Outputs()
-        return self.ground.update(s, self.pilot, dt, self._speed_accel)
+        pilot = self._pilot()
+        if self.mode == Mode.GROUND:
+            return self.ground.update(s, pilot, dt, self._speed_accel)
+        if self.mode == Mode.DECOUPLED:
+            return self.decoupled.update(s, pilot, dt)
+        if self.mode == Mode.TRANSITION:
+            return self.transition.update(s, pilot, dt, self._speed_accel)
+        self.transition.scale = transition_scale(pilot.throttle, self.params["TRANS_T_IDLE"], self.params["TRANS_T_HOVER"])
+        return self.aerial.update(s, pilot, dt)
 
     def _controls(self, out: Outputs) -> list[float]:
-        clamp = lambda v, lo, hi: lo if v < lo else hi if v > hi else v
         stall = self.params["WHEEL_STALL_TQ"]
         rng = self.params["SERVO_RANGE"]
         c = [0.0] * 16
@@ -161,40 +346,119 @@ class FlightController:
             c[hil.CH_WHEEL[i]] = clamp(out.wheel_torque_nm[i] / stall, -1.0, 1.0)
         return c
 
+    # --- telemetry ---------------------------------------------------------------------------
+    def _yaw(self) -> float:
+        r = self.ahrs.rotation_flu_nwu()
+        return math.atan2(r[3], r[0])
 
-def run(link_url: str, params: ParamStore, stats_path: Path | None, lockstep: bool) -> int:
-    """Serve the FC on a link until the bench goes away."""
+    def _message(self, msg_id: int) -> mavlink.MAVLink_message | None:
+        t_ms = (self.last_time_us or 0) // 1000
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return self.heartbeat()
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            roll, pitch, yaw = self.ahrs.euler_frd_ned()
+            g = self._gyro
+            return mavlink.MAVLink_attitude_message(t_ms, roll, pitch, yaw, g[0], g[1], g[2])
+        if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
+            health = _SENSORS if self.ahrs.initialised else _SENSORS & ~mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            # no battery monitor yet (issue 7): voltage and current unknown
+            return mavlink.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
+        if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
+            c = self.controls
+            pwm = [round(1000 + 1000 * c[0]), round(1000 + 1000 * c[1])] + [round(1500 + 500 * v) for v in c[2:6]]
+            return mavlink.MAVLink_servo_output_raw_message((self.last_time_us or 0) & 0xFFFFFFFF, 0, *pwm, 0, 0)
+        return None
+
+    @property
+    def landed_state(self) -> int:
+        if self.mode == Mode.AERIAL:
+            return mavlink.MAV_LANDED_STATE_IN_AIR
+        if self.mode == Mode.TRANSITION:
+            return mavlink.MAV_LANDED_STATE_LANDING if self.airborne else mavlink.MAV_LANDED_STATE_TAKEOFF
+        return mavlink.MAV_LANDED_STATE_ON_GROUND
+
+    def _schedule_telemetry(self, t_us: int) -> None:
+        for msg_id, interval in self._intervals.items():
+            if interval <= 0:
+                continue
+            due = self._next_due.get(msg_id, 0)
+            if t_us >= due:
+                self._next_due[msg_id] = t_us + interval
+                m = self._message(msg_id)
+                if m is not None:
+                    self._telemetry.append(m)
+
+
+def _param_id(raw: str | bytes) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode(errors="replace")
+    return raw.split("\x00", 1)[0]
+
+
+def _statustext(text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
+
+
+def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path | None, lockstep: bool) -> int:
+    """Serve the FC on its links until the bench goes away."""
     try:
         link = open_link(link_url)
+        gcs_link = open_link(gcs_url) if gcs_url else None
     except LinkError as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
     ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID)
+    gcs = hil.MavlinkEndpoint(gcs_link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID) if gcs_link else None
     fc = FlightController(params, lockstep=lockstep)
     busy_s, cycles = 0.0, 0
-    ep.send([fc.heartbeat()])
-    code = 0
+    fds = [link.fileno()] + ([gcs_link.fileno()] if gcs_link else [])
+    hello = [fc.heartbeat()]
+    ep.send(hello)
+    if gcs:
+        gcs.send(hello)
     try:
         while True:
-            frames = ep.receive(1.0)
-            if not frames:
-                if fc.last_time_us is None:
-                    ep.send([fc.heartbeat()])  # announce until the bench starts the clock
+            ready, _, _ = select.select(fds, (), (), 1.0)
+            if not ready:
+                if fc.last_time_us is None:  # announce until the bench starts the clock
+                    ep.send([fc.heartbeat()])
+                    if gcs:
+                        gcs.send([fc.heartbeat()])
                 continue
             t0 = time.perf_counter()
-            out: list = []
-            for f in frames:
-                out.extend(fc.handle(f.msg))
-            if out:
-                ep.send(out)
+            hil_out: list = []
+            gcs_out: list = []
+            if gcs and gcs_link and (gcs_link.fileno() in ready):
+                for f in gcs.drain():
+                    gcs_out.extend(fc.handle(f.msg))
+            if link.fileno() in ready:
+                for f in ep.receive(0.0):
+                    if f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR and gcs:
+                        # lockstep: GCS input sent before this HIL_SENSOR belongs to this cycle
+                        for g in gcs.drain():
+                            gcs_out.extend(fc.handle(g.msg))
+                    hil_out.extend(fc.handle(f.msg))
+            common = fc.take_broadcast()
+            if gcs:
+                gcs_out = gcs_out + common + fc.take_telemetry()
+                if gcs_out:
+                    gcs.send(gcs_out)  # before the HIL reply: the bench reads it after that reply
+            else:
+                fc.take_telemetry()
+            if hil_out or common:
+                ep.send(common + hil_out)
             busy_s += time.perf_counter() - t0
             cycles = fc.cycles
     except LinkClosedError:
-        code = 0  # the bench closed the link: a normal end
+        code = 0  # the bench closed a link: a normal end
     except KeyboardInterrupt:
         code = 0
     finally:
         link.close()
+        if gcs_link:
+            gcs_link.close()
         if stats_path is not None:
             stats_path.write_text(json.dumps({
                 "cycles": cycles, "busy_s": busy_s, "bad_frames": ep.stats.bad_frames,
@@ -205,6 +469,8 @@ def run(link_url: str, params: ParamStore, stats_path: Path | None, lockstep: bo
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ci", description="Emulated DoubleBee flight controller")
     ap.add_argument("--link", required=True, help="HIL link, e.g. /dev/pts/3,921600 or udpout:127.0.0.1:14560")
+    ap.add_argument("--gcs", default="udpout:127.0.0.1:14550",
+                    help="GCS link (default udpout:127.0.0.1:14550, where ground stations listen); 'none' for none")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
     ap.add_argument("--stats", type=Path, help="write timing statistics as JSON here on exit")
     ap.add_argument("--realtime", action="store_true", help="no lockstep flag in HIL_ACTUATOR_CONTROLS")
@@ -215,4 +481,5 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyError, ValueError) as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
-    return run(args.link, params, args.stats, lockstep=not args.realtime)
+    gcs = None if args.gcs == "none" else args.gcs
+    return run(args.link, gcs, params, args.stats, lockstep=not args.realtime)

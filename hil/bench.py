@@ -77,7 +77,9 @@ class Bench:
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
-        self.endpoint: hil.MavlinkEndpoint | None = None
+        self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
+        self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
+        self._gcs_queue: list[mavlink.MAVLink_message] = []
         self.fc_stats: dict = {}
         self._queue: list[mavlink.MAVLink_message] = []
         self._cycle = 0
@@ -99,8 +101,11 @@ class Bench:
                 "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,
                 "timestep_s": repr(self.params.physics.timestep_s),
                 "control_rate_hz": repr(self.params.physics.control_rate_hz)})
-        link = self.target.open()
-        self.endpoint = hil.MavlinkEndpoint(link, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap)
+        links = self.target.open()
+        self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap)
+        if links.gcs is not None:
+            self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
+                                           tap=lambda d, data: self._tap("gcs_" + d, data))
         self._await_heartbeat()
         self.target.link_up()
         self._started = True
@@ -127,6 +132,8 @@ class Bench:
         while time.monotonic() < deadline:
             try:
                 frames = self.endpoint.receive(0.1)
+                if self.gcs is not None:
+                    frames += self.gcs.drain()
             except LinkClosedError as exc:
                 raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
             for f in frames:
@@ -155,8 +162,9 @@ class Bench:
             self.recorder.json("events", round(t * 1e9), {"time_s": t, "event": name, **fields})
 
     def queue(self, msg: mavlink.MAVLink_message) -> None:
-        """Send this message to the FC at the start of the next control period."""
-        self._queue.append(msg)
+        """Send this message to the FC at the start of the next control period, as the ground
+        station (on the GCS link; on the HIL link if the target has none)."""
+        (self._gcs_queue if self.gcs is not None else self._queue).append(msg)
 
     # --- stepping --------------------------------------------------------------------------
     def _tap(self, direction: str, data: bytes) -> None:
@@ -165,7 +173,8 @@ class Bench:
         Kept, not written: writing happens in the next window where the bench waits anyway.
         """
         if self.recorder is not None:
-            self._pending.append(("mavlink_" + direction, round(self.physics.time_s * 1e9), data))
+            key = direction if direction.startswith("gcs_") else "mavlink_" + direction
+            self._pending.append((key, round(self.physics.time_s * 1e9), data))
 
     def _flush_pending(self) -> None:
         rec = self.recorder
@@ -190,6 +199,11 @@ class Bench:
         t_us = s.time_us
         t_ns = t_us * 1000
         t1 = pc()
+        self.vehicle.on_period(t_us)
+        if self._gcs_queue:
+            gcs_msgs, self._gcs_queue = self._gcs_queue, []
+            assert self.gcs is not None
+            self.gcs.send(gcs_msgs)  # before HIL_SENSOR: the FC takes it into this cycle
         msgs = self._queue
         self._queue = []
         cyc = self._cycle
@@ -217,6 +231,9 @@ class Bench:
             rec.proto("ground_truth", t_ns, vars(ph.ground_truth()))
         t3 = pc()
         controls = self._await_actuators(t_us)
+        if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
+            for f in self.gcs.drain():
+                self.vehicle.on_message(f.msg)
         t4 = pc()
         cmd = self.actuator_map.command(controls)
         ph.apply(cmd)
@@ -296,6 +313,28 @@ class Bench:
                 raise TimeoutError(f"{what}: not reached within {timeout_s} s of sim time")
             self.step()
         return self.physics.time_s - t0
+
+    def wait_and_maintain(self, value: Callable[[], float], target: float, tolerance: float,
+                          minimum_duration_s: float, timeout_s: float, what: str) -> float:
+        """Step until |value() - target| <= tolerance has held for minimum_duration_s of sim time
+        (ArduPilot autotest's wait_and_maintain). Returns the sim time at which the band was
+        entered for good, from the call. Raises TimeoutError with the last value."""
+        t0 = self.physics.time_s
+        entered: float | None = None
+        while True:
+            v = value()
+            now = self.physics.time_s
+            if abs(v - target) <= tolerance:
+                if entered is None:
+                    entered = now
+                if now - entered >= minimum_duration_s:
+                    return entered - t0
+            else:
+                entered = None
+            if now - t0 > timeout_s:
+                raise TimeoutError(f"{what}: {v:.4g} not held within {target:.4g} +- {tolerance:.4g} for "
+                                   f"{minimum_duration_s} s within {timeout_s} s of sim time")
+            self.step()
 
     def reset_timing(self) -> None:
         """Zero the wall-time counters of the bench and its endpoint (benchmarks)."""

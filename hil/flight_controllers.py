@@ -10,24 +10,32 @@ import json
 import subprocess
 import sys
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from bridges.link import Link, PtyLink
+from bridges.link import Link, PtyLink, UdpInLink, open_link
 
 
 class FcTargetError(RuntimeError):
     """The flight controller could not be brought up or reached."""
 
 
+@dataclass
+class FcLinks:
+    """The bench's ends of the links to one FC."""
+    hil: Link
+    gcs: Link | None = None     # the ground-station port, where the bench plays the pilot
+
+
 class FcTarget(ABC):
-    """One flight controller and the link to it."""
+    """One flight controller and the links to it."""
 
     lockstep: bool = True
 
     @abstractmethod
-    def open(self) -> Link:
-        """Bring the FC up (if the bench owns it) and return the bench's end of the HIL link."""
+    def open(self) -> FcLinks:
+        """Bring the FC up (if the bench owns it) and return the bench's ends of its links."""
 
     def link_up(self) -> None:
         """Called once the FC has been heard on the link."""
@@ -77,18 +85,24 @@ class LoopbackFc(FcTarget):
         self.workdir = workdir
         self.proc: subprocess.Popen | None = None
         self.link: PtyLink | None = None
+        self.gcs: UdpInLink | None = None
         self.stats_path = workdir / "fc_stats.json"
         self.log_path = workdir / "fc.log"
 
-    def open(self) -> Link:
+    def open(self) -> FcLinks:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.link = PtyLink()
-        cmd = [sys.executable, "-m", "ci", "--link", self.link.peer_url, "--stats", str(self.stats_path)]
+        # the GCS port: bound here first (a free port on loopback), the FC sends to it
+        gcs = open_link("udpin:127.0.0.1:0")
+        assert isinstance(gcs, UdpInLink)
+        self.gcs = gcs
+        cmd = [sys.executable, "-m", "ci", "--link", self.link.peer_url, "--gcs", f"udpout:127.0.0.1:{gcs.port}",
+               "--stats", str(self.stats_path)]
         for a in self.args:
             cmd += ["--param", a]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
-        return self.link
+        return FcLinks(self.link, gcs)
 
     def link_up(self) -> None:
         assert self.link is not None
@@ -107,6 +121,8 @@ class LoopbackFc(FcTarget):
     def close(self) -> dict:
         if self.link is not None:
             self.link.close()  # the FC sees EIO/EOF, writes its stats and exits
+        if self.gcs is not None:
+            self.gcs.close()
         if self.proc is not None:
             try:
                 self.proc.wait(timeout=5)

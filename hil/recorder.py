@@ -1,8 +1,9 @@
 """MCAP recording of a run. log_time is sim time in ns, so a recording replays deterministically.
 
 Channels (docs/recording.md):
-- /hil/mavlink/tx, /hil/mavlink/rx: the exact bytes of each write to / read from the FC link
-  (one or more whole MAVLink 2 frames); concatenated they are the wire stream.
+- /hil/mavlink/tx, /hil/mavlink/rx: the exact bytes of each write to / read from the FC's HIL
+  link (one or more whole MAVLink 2 frames); concatenated they are the wire stream.
+- /gcs/mavlink/tx, /gcs/mavlink/rx: the same for the ground-station link (one datagram each).
 - /sim/ground_truth, /sim/actuators_applied: protobuf, schemas shipped in the file as a
   FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code.
 - /hil/events: JSON with a JSON schema; low rate.
@@ -40,6 +41,8 @@ EVENT_SCHEMA = {"type": "object", "description": "Plan and bench events",
 TOPICS: dict[str, tuple[str, str, str | None]] = {
     "mavlink_tx": ("/hil/mavlink/tx", "mavlink2", None),
     "mavlink_rx": ("/hil/mavlink/rx", "mavlink2", None),
+    "gcs_tx": ("/gcs/mavlink/tx", "mavlink2", None),
+    "gcs_rx": ("/gcs/mavlink/rx", "mavlink2", None),
     "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
     "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
     "events": ("/hil/events", "json", "doublebee.Event"),

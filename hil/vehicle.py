@@ -1,10 +1,14 @@
-"""The vehicle handle a plan drives, as a pilot or ground station would: commands and telemetry.
+"""The vehicle handle a plan drives, as a pilot and ground station would.
 
-Commands go to the FC as MAVLink COMMAND_LONG on the bench's link, queued to the start of the
-next control period, so in lockstep a command lands on a known cycle and runs are repeatable.
+Everything goes over MAVLink on the FC's ground-station link: COMMAND_LONG, MANUAL_CONTROL
+sticks, the PARAM protocol; telemetry comes back the same way. Messages are queued to the
+start of the next control period, so in lockstep a command lands on a known cycle and a run
+replays exactly. Waits are in sim time.
 """
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -21,6 +25,16 @@ class VehicleCommandError(RuntimeError):
 
 
 _RESULTS = {v: k for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
+STICK_PERIOD_US = 50_000  # MANUAL_CONTROL keep-alive, 20 Hz like a ground station's joystick
+
+
+@dataclass
+class Attitude:
+    """From the FC's ATTITUDE telemetry: aviation roll/pitch/yaw, FRD -> NED, rad."""
+    time_s: float = math.nan
+    roll_rad: float = math.nan
+    pitch_rad: float = math.nan
+    yaw_rad: float = math.nan
 
 
 class Vehicle:
@@ -29,17 +43,27 @@ class Vehicle:
         self.mode: Mode | None = None
         self.armed = False
         self.heartbeats = 0
+        self.landed_state: int | None = None
+        self.attitude = Attitude()
         self.status_texts: list[str] = []
+        self.params: dict[str, float] = {}
+        self.mode_changes: list[tuple[float, Mode]] = []   # (sim time, new mode) as heard
         self._acks: dict[int, int] = {}
+        self._sticks = (0, 0, 0, 0)      # MANUAL_CONTROL x, y, z, r
+        self._sticks_due_us = 0
 
+    # --- telemetry ---------------------------------------------------------------------
     def on_message(self, msg: mavlink.MAVLink_message) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT" and msg.get_srcComponent() == hil.FC_COMPONENT_ID:
             self.heartbeats += 1
             try:
-                self.mode = Mode(msg.custom_mode)
+                mode = Mode(msg.custom_mode)
             except ValueError:
-                self.mode = None
+                mode = None
+            if mode != self.mode and mode is not None:
+                self.mode_changes.append((self._bench.physics.time_s, mode))
+            self.mode = mode
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         elif t == "COMMAND_ACK":
             self._acks[msg.command] = msg.result
@@ -47,24 +71,76 @@ class Vehicle:
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             self.status_texts.append(text)
             self._bench.event("statustext", text=text)
+        elif t == "ATTITUDE":
+            self.attitude = Attitude(msg.time_boot_ms / 1000.0, msg.roll, msg.pitch, msg.yaw)
+        elif t == "EXTENDED_SYS_STATE":
+            self.landed_state = msg.landed_state
+        elif t == "PARAM_VALUE":
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
+            self.params[name.rstrip("\x00")] = msg.param_value
 
+    def on_period(self, t_us: int) -> None:
+        """Called by the bench at each period start: keep the sticks alive."""
+        if t_us >= self._sticks_due_us:
+            self._sticks_due_us = t_us + STICK_PERIOD_US
+            x, y, z, r = self._sticks
+            self._bench.queue(mavlink.MAVLink_manual_control_message(hil.FC_SYSTEM_ID, x, y, z, r, 0))
+
+    # --- commands ------------------------------------------------------------------------
     def command(self, command: int, *params: float, timeout_s: float = 1.0) -> None:
         """Send COMMAND_LONG and wait, in sim time, for an ACCEPTED ack."""
+        result = self.try_command(command, *params, timeout_s=timeout_s)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            last = f" ({self.status_texts[-1]})" if self.status_texts else ""
+            raise VehicleCommandError(f"command {command} refused: {_RESULTS.get(result, result)}{last}")
+
+    def try_command(self, command: int, *params: float, timeout_s: float = 1.0) -> int:
+        """Send COMMAND_LONG, wait for its ack in sim time, return the MAV_RESULT."""
         p = list(params) + [0.0] * (7 - len(params))
         self._acks.pop(command, None)
         self._bench.queue(mavlink.MAVLink_command_long_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, command, 0, *p))
         self._bench.event("command", command=command, params=p)
         self._bench.run_until(lambda: command in self._acks, timeout_s, f"COMMAND_ACK for command {command}")
-        result = self._acks[command]
-        if result != mavlink.MAV_RESULT_ACCEPTED:
-            last = f" ({self.status_texts[-1]})" if self.status_texts else ""
-            raise VehicleCommandError(f"command {command} refused: {_RESULTS.get(result, result)}{last}")
+        return self._acks[command]
 
     def set_mode(self, mode: Mode) -> None:
         self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
+
+    def try_set_mode(self, mode: Mode) -> int:
+        return self.try_command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
 
     def arm(self) -> None:
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
     def disarm(self) -> None:
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+
+    def set_sticks(self, roll: float = 0.0, pitch: float = 0.0, throttle: float = 0.0, yaw: float = 0.0) -> None:
+        """Sticks in -1..1 (throttle 0..1), sent as MANUAL_CONTROL from the next period on."""
+        clamp = lambda v, lo, hi: max(lo, min(hi, v))
+        self._sticks = (round(clamp(pitch, -1, 1) * 1000), round(clamp(roll, -1, 1) * 1000),
+                        round(clamp(throttle, 0, 1) * 1000), round(clamp(yaw, -1, 1) * 1000))
+        self._sticks_due_us = 0  # now
+
+    # --- parameters ------------------------------------------------------------------------
+    def get_param(self, name: str, timeout_s: float = 1.0) -> float:
+        self.params.pop(name, None)
+        self._bench.queue(mavlink.MAVLink_param_request_read_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID,
+                                                                     name.encode(), -1))
+        self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE {name}")
+        return self.params[name]
+
+    def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> None:
+        self.params.pop(name, None)
+        self._bench.queue(mavlink.MAVLink_param_set_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, name.encode(),
+                                                            float(value), mavlink.MAV_PARAM_TYPE_REAL32))
+        self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE echo of {name}")
+        if not math.isclose(self.params[name], value, rel_tol=1e-6, abs_tol=1e-9):
+            raise VehicleCommandError(f"PARAM_SET {name}={value}: FC reports {self.params[name]}")
+
+    def list_params(self, timeout_s: float = 1.0) -> dict[str, float]:
+        self.params.clear()
+        self._bench.queue(mavlink.MAVLink_param_request_list_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID))
+        self._bench.run_for(0.0025)
+        self._bench.run_until(lambda: len(self.params) > 0, timeout_s, "PARAM_VALUE list")
+        return dict(self.params)

@@ -41,7 +41,7 @@ def test_recording_layout_and_contents(make_bench):
     b.close()
     msgs = _messages(b.mcap_path)
     topics = {t for t, *_ in msgs}
-    assert {TOPICS[k][0] for k in ("mavlink_tx", "mavlink_rx", "ground_truth", "actuators", "events")} <= topics
+    assert {spec[0] for spec in TOPICS.values()} <= topics
     # log_time is sim time: monotonic per topic and never beyond the end of the run
     for topic in topics:
         times = [t for tp, t, *_ in msgs if tp == topic]
@@ -56,8 +56,14 @@ def test_recording_layout_and_contents(make_bench):
     assert periods >= round(1.2 / 0.0025)  # 0.2 s hold + 1.0 s, plus the periods waiting for acks
     assert len(sensors) == len(replies) == periods  # one each per control period
     assert [m.time_usec for m in sensors] == [m.time_usec for m in replies]  # lockstep: one reply per sample
-    assert {"HEARTBEAT", "DISTANCE_SENSOR", "WHEEL_DISTANCE", "COMMAND_LONG"} <= {m.get_type() for m in tx}
-    assert {"HEARTBEAT", "COMMAND_ACK"} <= {m.get_type() for m in rx}
+    assert {"HEARTBEAT", "DISTANCE_SENSOR", "WHEEL_DISTANCE"} <= {m.get_type() for m in tx}
+    assert "HEARTBEAT" in {m.get_type() for m in rx}
+    # the pilot's side: commands and sticks out, acks and telemetry back, on the GCS link
+    gcs_tx = [m for tp, _, _, d in msgs if tp == "/gcs/mavlink/tx" for m in mav.parse_buffer(d) or []]
+    gcs_rx = [m for tp, _, _, d in msgs if tp == "/gcs/mavlink/rx" for m in mav.parse_buffer(d) or []]
+    assert {"COMMAND_LONG", "MANUAL_CONTROL"} <= {m.get_type() for m in gcs_tx}
+    assert {"HEARTBEAT", "COMMAND_ACK", "ATTITUDE", "SYS_STATUS", "EXTENDED_SYS_STATE",
+            "SERVO_OUTPUT_RAW"} <= {m.get_type() for m in gcs_rx}
     GroundTruth = proto_classes()["GroundTruth"]
     truth = [GroundTruth.FromString(d) for tp, _, _, d in msgs if tp == "/sim/ground_truth"]
     assert len(truth) == len(sensors) and len(truth[0].quat_wxyz) == 4

@@ -80,9 +80,10 @@ def test_wrong_sign_gains_make_it_fall():
     assert abs(math.degrees(ph.pitch_rad())) > 60
 
 
-def test_fc_refuses_unimplemented_modes_and_arming_in_idle():
+def test_fc_refuses_arming_in_idle_and_aerial_while_disarmed():
     fc = FlightController(ParamStore.defaults())
     out = fc.handle(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     assert out[0].result == mavlink.MAV_RESULT_DENIED and out[-1].get_type() == "STATUSTEXT"
     out = fc.handle(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, Mode.AERIAL, 0, 0, 0, 0, 0))
-    assert out[0].result == mavlink.MAV_RESULT_UNSUPPORTED and not fc.armed
+    assert out[0].result == mavlink.MAV_RESULT_DENIED and not fc.armed and fc.mode == Mode.IDLE
+    assert "arm first" in out[-1].text

@@ -14,11 +14,17 @@ GRAVITY_M_S2 = 9.80665
 class MahonyFilter:
     """Gyro integration corrected towards the accelerometer's gravity direction."""
 
-    def __init__(self, kp: float, ki: float) -> None:
+    def __init__(self, kp: float, ki: float, calibration_s: float = 1.0) -> None:
         self.kp, self.ki = kp, ki
         self.q = [1.0, 0.0, 0.0, 0.0]  # w, x, y, z; body FRD -> NED
         self.bias = [0.0, 0.0, 0.0]    # integral term, rad/s
         self.initialised = False
+        # gyro offset calibration at start-up, as autopilots do while the vehicle is still
+        self.calibration_s = calibration_s
+        self.gyro_offset = [0.0, 0.0, 0.0]
+        self._cal_sum = [0.0, 0.0, 0.0]
+        self._cal_time = 0.0
+        self.calibrated = calibration_s <= 0
 
     def _init_from_accel(self, ax: float, ay: float, az: float) -> None:
         # shortest rotation taking the measured down direction (body) onto NED down
@@ -39,12 +45,26 @@ class MahonyFilter:
         w, x, y, z = self.q
         return (2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)
 
+    def _calibrate(self, gyro: tuple[float, float, float], dt_s: float) -> None:
+        if max(abs(g) for g in gyro) > 0.1:  # moving: start again
+            self._cal_sum, self._cal_time = [0.0, 0.0, 0.0], 0.0
+            return
+        for i in range(3):
+            self._cal_sum[i] += gyro[i] * dt_s
+        self._cal_time += dt_s
+        if self._cal_time >= self.calibration_s:
+            self.gyro_offset = [v / self._cal_time for v in self._cal_sum]
+            self.calibrated = True
+
     def update(self, gyro: tuple[float, float, float], accel: tuple[float, float, float], dt_s: float) -> None:
         ax, ay, az = accel
+        if not self.calibrated:
+            self._calibrate(gyro, dt_s)
         if not self.initialised:
             self._init_from_accel(ax, ay, az)
             return
-        gx, gy, gz = gyro
+        o = self.gyro_offset
+        gx, gy, gz = gyro[0] - o[0], gyro[1] - o[1], gyro[2] - o[2]
         n = math.sqrt(ax * ax + ay * ay + az * az)
         if n > 1e-6:
             mx, my, mz = -ax / n, -ay / n, -az / n      # measured down

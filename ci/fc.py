@@ -37,6 +37,7 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 100_000,
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50_000,   # TRANS_C, the transition scale
 }
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -215,6 +216,8 @@ class FlightController:
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: select a mode other than IDLE first")
             if self.mode in (Mode.TRANSITION, Mode.AERIAL):
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: only in GROUND or DECOUPLED")
+            if not self.ahrs.calibrated:
+                return self._ack(cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Arm: gyro calibration running, keep still")
             if not self.armed:
                 self._reset_controllers()
         self.armed = arm
@@ -262,7 +265,7 @@ class FlightController:
         if self.mode == Mode.TRANSITION and c >= 1.0:
             self.airborne = True
             self._enter(Mode.AERIAL)
-        elif self.mode == Mode.AERIAL and c < 1.0:
+        elif self.mode == Mode.AERIAL and c < self.params["TRANS_C_EXIT"]:
             self._enter(Mode.TRANSITION)
         elif self.mode == Mode.TRANSITION and self.airborne and c <= 0.0:
             self._enter(Mode.GROUND)
@@ -285,6 +288,13 @@ class FlightController:
         self.last_time_us = t_us
         gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
         self._gyro = gyro
+        # off the ground the accelerometer measures thrust, not gravity: trust the gyro more,
+        # and do not learn a gyro bias from a misleading accelerometer
+        in_air = self.mode in (Mode.AERIAL, Mode.TRANSITION)
+        self.ahrs.kp = self.params["AHRS_KP_AIR" if in_air else "AHRS_KP"]
+        self.ahrs.ki = 0.0 if in_air else self.params["AHRS_KI"]
+        if self.armed:
+            self.ahrs.calibrated = True  # the offsets are frozen once armed
         self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)
         state = self._vehicle_state(t_us, gyro, dt)
         out = self._control(state, dt)
@@ -324,6 +334,8 @@ class FlightController:
         return pilot
 
     def _control(self, s: VehicleState, dt: float) -> Outputs:
+        if self.mode not in (Mode.TRANSITION, Mode.AERIAL):
+            self.transition.scale = 0.0
         if not self.armed or self.mode == Mode.IDLE:
             return Outputs()
         pilot = self._pilot()
@@ -365,6 +377,8 @@ class FlightController:
             return mavlink.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
+        if msg_id == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
+            return mavlink.MAVLink_named_value_float_message(t_ms & 0xFFFFFFFF, b"TRANS_C", float(self.transition_scale))
         if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             c = self.controls
             pwm = [round(1000 + 1000 * c[0]), round(1000 + 1000 * c[1])] + [round(1500 + 500 * v) for v in c[2:6]]

@@ -35,7 +35,7 @@ def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str) -> Benc
     b = Bench(BenchConfig(out_dir=out_dir, fc=fc, vehicle_path=vehicle_path))
     with b:
         b.hold_at_pitch(math.radians(-20.0))
-        b.run_for(0.5)
+        b.run_for(1.2)
         b.vehicle.set_mode(Mode.GROUND)
         b.vehicle.arm()
         b.release()

@@ -48,6 +48,7 @@ class Vehicle:
         self.status_texts: list[str] = []
         self.params: dict[str, float] = {}
         self.mode_changes: list[tuple[float, Mode]] = []   # (sim time, new mode) as heard
+        self.named_values: dict[str, list[tuple[float, float]]] = {}  # NAMED_VALUE_FLOAT history
         self._acks: dict[int, int] = {}
         self._sticks = (0, 0, 0, 0)      # MANUAL_CONTROL x, y, z, r
         self._sticks_due_us = 0
@@ -75,6 +76,9 @@ class Vehicle:
             self.attitude = Attitude(msg.time_boot_ms / 1000.0, msg.roll, msg.pitch, msg.yaw)
         elif t == "EXTENDED_SYS_STATE":
             self.landed_state = msg.landed_state
+        elif t == "NAMED_VALUE_FLOAT":
+            name = msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")
+            self.named_values.setdefault(name.rstrip("\x00"), []).append((self._bench.physics.time_s, msg.value))
         elif t == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
             self.params[name.rstrip("\x00")] = msg.param_value

@@ -23,7 +23,7 @@ STEADY_WINDOW_S = 5.0
 
 def test_ground_recovery(bench, vehicle, measure):
     bench.hold_at_pitch(math.radians(RELEASE_PITCH_DEG))
-    bench.run_for(0.5)  # the FC's attitude estimate settles on a still robot
+    bench.run_for(1.2)  # the FC calibrates its gyros and settles its attitude on a still robot
     vehicle.set_mode(Mode.GROUND)
     vehicle.arm()
     bench.release()

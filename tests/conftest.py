@@ -10,7 +10,7 @@ from hil.bench import Bench, BenchConfig
 def ground_scenario(bench: Bench, seconds: float) -> None:
     """The ground-recovery scenario, shortened: hold at -20 deg, ground mode, arm, release, run."""
     bench.hold_at_pitch(math.radians(-20.0))
-    bench.run_for(0.2)
+    bench.run_for(1.2)  # still: the FC calibrates its gyros
     bench.vehicle.set_mode(Mode.GROUND)
     bench.vehicle.arm()
     bench.release()

@@ -53,7 +53,7 @@ def test_recording_layout_and_contents(make_bench):
     assert not [m for m in tx + rx if m.get_type() == "BAD_DATA"]
     sensors = [m for m in tx if m.get_type() == "HIL_SENSOR"]
     replies = [m for m in rx if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
-    assert periods >= round(1.2 / 0.0025)  # 0.2 s hold + 1.0 s, plus the periods waiting for acks
+    assert periods >= round(2.2 / 0.0025)  # 1.2 s hold + 1.0 s, plus the periods waiting for acks
     assert len(sensors) == len(replies) == periods  # one each per control period
     assert [m.time_usec for m in sensors] == [m.time_usec for m in replies]  # lockstep: one reply per sample
     assert {"HEARTBEAT", "DISTANCE_SENSOR", "WHEEL_DISTANCE"} <= {m.get_type() for m in tx}

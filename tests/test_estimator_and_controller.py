@@ -46,13 +46,14 @@ def _closed_loop(seconds, params=None):
     ph, am = DoubleBeePhysics(p), ActuatorMap(p)
     s = SensorSuite(ph, seed=1)
     fc = FlightController(params or ParamStore.defaults())
-    fc.handle(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, Mode.GROUND, 0, 0, 0, 0, 0))
-    fc.handle(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     ph.place_on_wheels(math.radians(-20))
     ph.hold(True)
     est_err = []
-    for i in range(round(seconds * 400)):
-        if i == 80:
+    for i in range(round(seconds * 400) + 480):
+        if i == 480:  # held still 1.2 s: the FC has calibrated its gyros
+            fc.handle(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, Mode.GROUND, 0, 0, 0, 0, 0))
+            (ack, *_) = fc.handle(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+            assert ack.result == mavlink.MAV_RESULT_ACCEPTED
             ph.hold(False)
         x = s.sample()
         if i % 4 == 0:
@@ -61,7 +62,7 @@ def _closed_loop(seconds, params=None):
                                                x.abs_pressure_hpa, x.pressure_alt_m, x.temperature_c))
         ph.apply(am.command(reply.controls))
         ph.step()
-        if i > 80:
+        if i > 480:
             est_err.append(abs(fc.ahrs.pitch_paper_rad() - ph.pitch_rad()))
     return ph, fc, est_err
 

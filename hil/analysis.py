@@ -47,3 +47,23 @@ def overshoot(x: Sequence[float], initial: float) -> float:
 
 def window(t: Sequence[float], x: Sequence[float], t_from: float) -> list[float]:
     return [xi for ti, xi in zip(t, x) if ti >= t_from]
+
+
+def step_response(t: Sequence[float], x: Sequence[float], start: float, target: float,
+                  final_window_s: float = 1.0) -> dict[str, float]:
+    """Rise time (10-90 %), overshoot past the final value, and final error of one step."""
+    direction = 1.0 if target >= start else -1.0
+    t_end = t[-1]
+    final_vals = [xi for ti, xi in zip(t, x) if ti >= t_end - final_window_s]
+    final = sum(final_vals) / len(final_vals)
+
+    def crossing(fraction: float) -> float:
+        level = start + fraction * (target - start)
+        for ti, xi in zip(t, x):
+            if (xi - level) * direction >= 0:
+                return ti
+        return math.nan
+
+    return {"rise_s": crossing(0.9) - crossing(0.1),
+            "overshoot": max(0.0, max((xi - final) * direction for xi in x)),
+            "final_error": final - target}

@@ -11,11 +11,12 @@ Every frame in either direction is recorded with log_time = the sim time of its 
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -77,6 +78,7 @@ class Bench:
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
+        self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self._gcs_queue: list[mavlink.MAVLink_message] = []
@@ -146,6 +148,11 @@ class Bench:
         raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT within {self.config.connect_timeout_s} s")
 
     # --- task-level actions (the world, not the FC) -------------------------------------------
+    def place_at_pitch(self, pitch_rad: float) -> None:
+        """Put the robot at rest on its wheels at this pitch, not held (lying flat at +-pi/2 is stable)."""
+        self.physics.place_on_wheels(pitch_rad)
+        self.event("place", pitch_rad=pitch_rad)
+
     def hold_at_pitch(self, pitch_rad: float) -> None:
         """Place the robot on its wheels at this pitch and hold it there, like a hand."""
         self.physics.place_on_wheels(pitch_rad)
@@ -245,6 +252,8 @@ class Bench:
         ph.step()
         t6 = pc()
         self._cycle = cyc + 1
+        for fn, out in self._traces:
+            out.append((ph.time_s, fn(self)))
         tm.cycles += 1
         tm.sensors_s += t1 - t0
         tm.send_s += t2 - t1
@@ -304,6 +313,16 @@ class Bench:
             if probe is not None:
                 out.append((self.physics.time_s, probe(self)))
         return out
+
+    @contextlib.contextmanager
+    def trace(self, fn: Callable[["Bench"], Any]) -> Iterator[list[tuple[float, Any]]]:
+        """[(t, fn(bench))] after every period stepped inside the with-block, whoever steps."""
+        entry: tuple[Callable[["Bench"], Any], list] = (fn, [])
+        self._traces.append(entry)
+        try:
+            yield entry[1]
+        finally:
+            self._traces.remove(entry)
 
     def run_until(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
         """Step until predicate() holds; return the sim time it took. Raise TimeoutError in sim time."""

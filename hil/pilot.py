@@ -1,0 +1,31 @@
+"""A scripted pilot for plans: what a person on the sticks would do, with eyes on the robot.
+
+It reads the robot's true altitude (what the pilot sees) and answers with sticks; it never
+touches the FC's internals. Hand-written: a PD on altitude is all a hover needs.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sim_server.physics import GroundTruth
+
+
+@dataclass
+class AltitudePilot:
+    hover_throttle: float
+    kp_per_m: float = 0.3
+    kd_per_m_s: float = 0.25
+
+    def throttle(self, truth: GroundTruth, altitude_m: float) -> float:
+        z, vz = truth.position_m[2], truth.velocity_m_s[2]
+        return max(0.0, min(1.0, self.hover_throttle + self.kp_per_m * (altitude_m - z) - self.kd_per_m_s * vz))
+
+
+def roll_pitch_deg(truth: GroundTruth) -> tuple[float, float]:
+    """Roll about body x and pitch about body y (paper sign), ZYX, from the true quaternion."""
+    w, x, y, z = truth.quat_wxyz
+    r20 = 2 * (x * z - w * y)
+    r21 = 2 * (y * z + w * x)
+    r22 = w * w - x * x - y * y + z * z
+    return math.degrees(math.atan2(r21, r22)), math.degrees(math.asin(max(-1.0, min(1.0, -r20))))

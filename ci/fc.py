@@ -253,6 +253,8 @@ class FlightController:
             self.airborne = False
         if mode == Mode.TRANSITION and prev == Mode.GROUND:
             self.aerial.reset(self._yaw())
+        if mode == Mode.TRANSITION and prev == Mode.AERIAL:
+            self.ground.reset()  # touching down: the balance loop starts afresh
         if mode == Mode.DECOUPLED or prev == Mode.DECOUPLED:
             self.decoupled.reset()
             self.ground.reset()
@@ -288,9 +290,9 @@ class FlightController:
         self.last_time_us = t_us
         gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
         self._gyro = gyro
-        # off the ground the accelerometer measures thrust, not gravity: trust the gyro more,
-        # and do not learn a gyro bias from a misleading accelerometer
-        in_air = self.mode in (Mode.AERIAL, Mode.TRANSITION)
+        # in the air the accelerometer measures thrust, not gravity: trust the gyro more, and do
+        # not learn a gyro bias from it. In TRANSITION (C < 1) the wheels are on the ground.
+        in_air = self.mode == Mode.AERIAL
         self.ahrs.kp = self.params["AHRS_KP_AIR" if in_air else "AHRS_KP"]
         self.ahrs.ki = 0.0 if in_air else self.params["AHRS_KI"]
         if self.armed:

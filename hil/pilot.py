@@ -17,9 +17,21 @@ class AltitudePilot:
     kp_per_m: float = 0.3
     kd_per_m_s: float = 0.25
 
+    angle_max_rad: float = 0.52       # the FC's PILOT_ANGLE_MAX: full stick
+    drift_gain_rad_per_m_s: float = 0.1
+
     def throttle(self, truth: GroundTruth, altitude_m: float) -> float:
         z, vz = truth.position_m[2], truth.velocity_m_s[2]
         return max(0.0, min(1.0, self.hover_throttle + self.kp_per_m * (altitude_m - z) - self.kd_per_m_s * vz))
+
+    def stop_drift(self, truth: GroundTruth) -> dict[str, float]:
+        """Roll and pitch sticks that null the horizontal drift, as a pilot does before landing.
+
+        Pitch (paper sign, top forward) accelerates +x; roll (left side up) accelerates -y."""
+        vx, vy = truth.velocity_m_s[0], truth.velocity_m_s[1]
+        k = self.drift_gain_rad_per_m_s / self.angle_max_rad
+        clamp = lambda v: max(-0.5, min(0.5, v))
+        return {"pitch": clamp(-k * vx), "roll": clamp(k * vy)}
 
 
 def roll_pitch_deg(truth: GroundTruth) -> tuple[float, float]:

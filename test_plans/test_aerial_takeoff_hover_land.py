@@ -31,7 +31,7 @@ def test_aerial_takeoff_hover_land(bench, vehicle, measure):
     bench.release()
     bench.run_for(1.0)
     hover = vehicle.get_param("TRANS_T_HOVER")
-    pilot = AltitudePilot(hover_throttle=hover)
+    pilot = AltitudePilot(hover_throttle=hover, angle_max_rad=vehicle.get_param("PILOT_ANGLE_MAX"))
     truth = lambda: bench.physics.ground_truth()
     attitude = lambda b: max(abs(a) for a in roll_pitch_deg(b.physics.ground_truth()))
 
@@ -48,7 +48,7 @@ def test_aerial_takeoff_hover_land(bench, vehicle, measure):
         c_ramp = [c for _, c in vehicle.named_values["TRANS_C"][n_c:]]
         t0 = bench.physics.time_s
         while bench.physics.time_s - t0 < 4.0:
-            vehicle.set_sticks(throttle=pilot.throttle(truth(), HOVER_M))
+            vehicle.set_sticks(throttle=pilot.throttle(truth(), HOVER_M), **pilot.stop_drift(truth()))
             bench.step()
     measure("takeoff_max_attitude_deg", max(a for _, a in takeoff), "deg", high=EXCURSION_LIMIT_DEG)
     measure("trans_c_decreases_during_ramp", sum(1 for a, b in zip(c_ramp, c_ramp[1:]) if b < a - 1e-9), "count", high=0)
@@ -73,13 +73,15 @@ def test_aerial_takeoff_hover_land(bench, vehicle, measure):
     # --- landing: descend, then throttle to idle through the transition ------------------------
     with bench.trace(attitude) as landing:
         t0 = bench.physics.time_s
+        throttle = hover
         while bench.physics.time_s - t0 < 6.0:
             target = max(0.0, HOVER_M * (1 - (bench.physics.time_s - t0) / 5.0))
-            vehicle.set_sticks(throttle=pilot.throttle(truth(), target))
+            throttle = pilot.throttle(truth(), target)
+            vehicle.set_sticks(throttle=throttle, **pilot.stop_drift(truth()))
             bench.step()
-        t0 = bench.physics.time_s
-        while bench.physics.time_s - t0 < 2.0:
-            vehicle.set_sticks(throttle=0.6 * (1 - (bench.physics.time_s - t0) / 2.0))
+        t0, start, ramp_s = bench.physics.time_s, throttle, 3.0  # on the ground: throttle smoothly to idle
+        while bench.physics.time_s - t0 < ramp_s:
+            vehicle.set_sticks(throttle=start * (1 - (bench.physics.time_s - t0) / ramp_s))
             bench.step()
         vehicle.set_sticks(throttle=0.0)
         bench.run_for(2.0)

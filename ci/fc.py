@@ -329,7 +329,7 @@ class FlightController:
         if m in (Mode.AERIAL, Mode.TRANSITION):
             a = p["PILOT_ANGLE_MAX"]
             return PilotInput(throttle=s["throttle"], roll_rad=s["roll"] * a, pitch_rad=s["pitch"] * a,
-                              yaw_rate_rad_s=s["yaw"] * p["PILOT_YAW_RATE_MAX"])
+                              yaw_rate_rad_s=s["yaw"] * p["PILOT_YAW_RATE"])
         pilot = PilotInput(speed_m_s=s["pitch"] * p["PILOT_SPEED_MAX"], steer_rate_rad_s=s["yaw"] * p["PILOT_STEER_MAX"])
         if m == Mode.DECOUPLED:
             pilot.pitch_setpoint_rad = (2.0 * s["throttle"] - 1.0) * (math.pi / 2)

@@ -50,7 +50,7 @@ PARAM_DEFS: dict[str, tuple[float, str, str]] = {
     "PILOT_SPEED_MAX": (1.0, "m/s", "full stick forward speed, ground and decoupled"),
     "PILOT_STEER_MAX": (1.5, "rad/s", "full stick steer rate, ground and decoupled"),
     "PILOT_ANGLE_MAX": (0.52, "rad", "aerial: full stick roll or pitch angle (30 deg)"),
-    "PILOT_YAW_RATE_MAX": (1.0, "rad/s", "aerial: full stick yaw rate"),
+    "PILOT_YAW_RATE": (1.0, "rad/s", "aerial: full stick yaw rate"),
     "WHEEL_RADIUS": (0.06, "m", "wheel radius, for odometry"),
     "WHEEL_STALL_TQ": (1.37, "N m", "wheel torque at full duty from standstill; torque -> duty scaling"),
     "SERVO_RANGE": (1.92, "rad", "tilt servo travel at +-1 output"),

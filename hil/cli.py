@@ -42,6 +42,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_paper_table(args: argparse.Namespace) -> int:
+    from .paper_table import main_paper_table
+    return main_paper_table(Path(args.report), Path(args.out) if args.out else None)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="hil", description="DoubleBee hardware-in-the-loop bench")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -58,6 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--fc", default="loopback")
     b.add_argument("--vehicle", help="vehicle parameter file (its [physics] sets the rates)")
     b.set_defaults(func=cmd_bench)
+    t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
+    t.add_argument("report", help="report.json of a run of the suite")
+    t.add_argument("--out", help="write here (default: stdout)")
+    t.set_defaults(func=cmd_paper_table)
     args = ap.parse_args(argv)
     from bridges.link import LinkError
     from sim_server.vehicle import ConfigError

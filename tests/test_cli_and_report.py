@@ -69,3 +69,16 @@ def test_a_broken_vehicle_file_is_one_line_naming_file_and_field(tmp_path):
     assert "Traceback" not in r.stdout + r.stderr
     r = _hil("bench", "--seconds", "1", "--vehicle", str(bad))
     assert r.returncode == 2 and r.stderr.strip() == f"hil: {bad}: wheel_motor.gear_ratio: expected a number, got 'x'"
+
+
+def test_paper_table_comes_from_the_report():
+    from hil.paper_table import PAPER_CLAIMS, paper_table
+    report = {"meta": {"fc": "loopback", "seed": 1}, "plans": [{"name": "ground_recovery", "measurements": [
+        {"name": "settle_time_s", "value": 4.5, "unit": "s", "low": None, "high": 3.0, "passed": False},
+        {"name": "overshoot_deg", "value": 1.5, "unit": "deg", "low": None, "high": 20.0, "passed": True}]}]}
+    text = paper_table(report, "r.json")
+    rows = [line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| plan")]
+    assert len(rows) == len(PAPER_CLAIMS)
+    assert "| settle_time_s | 4.5 s | [-inf, 3] | FAIL |" in text
+    assert "| overshoot_deg | 1.5 deg | [-inf, 20] | pass |" in text
+    assert "| steady_pitch_rms_deg | not run |" in text

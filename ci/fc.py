@@ -63,6 +63,7 @@ class FlightController:
         self.controls: list[float] = [0.0] * 16
         self._intervals = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, int] = {}
+        self._next_any_due_us = 0
         self._next_hil_heartbeat_us = 0
         self._broadcast: list[mavlink.MAVLink_message] = []   # for every link, this cycle
         self._telemetry: list[mavlink.MAVLink_message] = []   # for the GCS link
@@ -201,6 +202,7 @@ class FlightController:
             else:
                 self._intervals[msg_id] = int(interval)
             self._next_due.pop(msg_id, None)
+            self._next_any_due_us = 0
             return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
             out = self._message(int(msg.param1))
@@ -321,8 +323,10 @@ class FlightController:
         alpha = 1.0 - math.exp(-2 * math.pi * self.params["GND_V_LPF_HZ"] * dt)
         self._speed_accel += alpha * ((speed - self._speed) / dt - self._speed_accel)
         self._speed = speed
-        return VehicleState(t_us * 1e-6, self.ahrs.pitch_paper_rad(), pitch_rate, steer_rate, speed,
-                            rot=self.ahrs.rotation_flu_nwu(), rates_rad_s=(g[0], -g[1], -g[2]))
+        state = VehicleState(t_us * 1e-6, math.atan2(dx, dz), pitch_rate, steer_rate, speed)
+        if self.mode in (Mode.TRANSITION, Mode.AERIAL):  # the full attitude only where it is used
+            state.rot, state.rates_rad_s = self.ahrs.rotation_flu_nwu(), (g[0], -g[1], -g[2])
+        return state
 
     def _pilot(self) -> PilotInput:
         p, s, m = self.params, self.sticks, self.mode
@@ -396,6 +400,8 @@ class FlightController:
         return mavlink.MAV_LANDED_STATE_ON_GROUND
 
     def _schedule_telemetry(self, t_us: int) -> None:
+        if t_us < self._next_any_due_us:
+            return
         for msg_id, interval in self._intervals.items():
             if interval <= 0:
                 continue
@@ -405,6 +411,8 @@ class FlightController:
                 m = self._message(msg_id)
                 if m is not None:
                     self._telemetry.append(m)
+        due = [self._next_due.get(i, 0) for i, iv in self._intervals.items() if iv > 0]
+        self._next_any_due_us = min(due) if due else 1 << 62
 
 
 def _param_id(raw: str | bytes) -> str:
@@ -428,7 +436,7 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
     ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID)
     gcs = hil.MavlinkEndpoint(gcs_link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID) if gcs_link else None
     fc = FlightController(params, lockstep=lockstep)
-    busy_s, cycles = 0.0, 0
+    busy_s, reply_s, cycles = 0.0, 0.0, 0
     fds = [link.fileno()] + ([gcs_link.fileno()] if gcs_link else [])
     hello = [fc.heartbeat()]
     ep.send(hello)
@@ -463,9 +471,12 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
                     gcs.send(gcs_out)  # before the HIL reply: the bench reads it after that reply
             else:
                 fc.take_telemetry()
+            t1 = time.perf_counter()
             if hil_out or common:
                 ep.send(common + hil_out)
-            busy_s += time.perf_counter() - t0
+            t2 = time.perf_counter()
+            busy_s += t2 - t0
+            reply_s += t2 - t1
             cycles = fc.cycles
     except LinkClosedError:
         code = 0  # the bench closed a link: a normal end
@@ -477,7 +488,11 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
             gcs_link.close()
         if stats_path is not None:
             stats_path.write_text(json.dumps({
-                "cycles": cycles, "busy_s": busy_s, "bad_frames": ep.stats.bad_frames,
+                "cycles": cycles, "busy_s": busy_s, "hil_reply_s": reply_s,
+                "hil_parse_s": ep.stats.parse_s, "hil_pack_s": ep.stats.pack_s, "hil_write_s": ep.stats.write_s,
+                "gcs_parse_s": gcs.stats.parse_s if gcs else 0.0, "gcs_read_s": gcs.stats.read_s if gcs else 0.0,
+                "gcs_pack_s": gcs.stats.pack_s if gcs else 0.0, "gcs_write_s": gcs.stats.write_s if gcs else 0.0,
+                "bad_frames": ep.stats.bad_frames,
                 "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx}))
     return code
 

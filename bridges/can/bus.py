@@ -1,0 +1,40 @@
+"""Open a python-can bus the way users already configure one.
+
+`interface`, `channel` and `bitrate` as arguments; anything left out comes from python-can's
+own configuration search (`~/.canrc`, `can.conf`, the `CAN_INTERFACE`, `CAN_CHANNEL`,
+`CAN_BITRATE` environment variables), because `can.Bus` does that itself. So `can0` on
+socketcan, slcan on a Cube Orange's second USB port (`interface=slcan,
+channel=/dev/ttyACM1`), gs_usb, pcan or the loopback hub (`interface=socketcand`) all open
+the same way.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import can
+
+
+class CanConfigError(ValueError):
+    """A CAN bus could not be opened; the message names the configuration tried."""
+
+
+def open_bus(interface: str | None = None, channel: str | int | None = None, bitrate: int | None = None,
+             **kwargs: Any) -> can.BusABC:
+    given = {k: v for k, v in dict(interface=interface, channel=channel, bitrate=bitrate, **kwargs).items()
+             if v is not None}
+    try:
+        return can.Bus(**given)
+    except (can.CanError, ValueError, OSError, ImportError, NotImplementedError) as exc:
+        cfg = ", ".join(f"{k}={v}" for k, v in given.items()) or "python-can defaults (can.conf, CAN_* env)"
+        raise CanConfigError(f"CAN bus {cfg}: cannot open: {exc}") from exc
+
+
+def parse_bus_spec(spec: str) -> dict[str, Any]:
+    """`interface=socketcand,channel=can0,host=127.0.0.1,port=29536` -> keyword arguments."""
+    out: dict[str, Any] = {}
+    for item in filter(None, spec.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise CanConfigError(f"CAN bus spec {spec!r}: {item!r} is not KEY=VALUE")
+        out[key.strip()] = int(value) if value.isdigit() else value
+    return out

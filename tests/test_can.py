@@ -1,0 +1,131 @@
+"""CAN foundation: DroneCAN framing with the dronecan package over real python-can buses,
+through the socketcand hub, across processes."""
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from bridges.can import dronecan_codec as dc
+from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
+from bridges.can.hub import CanHub, scale_single_frame_command
+
+
+def _roundtrip(payload, node_id=10):
+    enc, dec = dc.DroneCanCodec(node_id), dc.DroneCanCodec(99)
+    frames = enc.encode(payload)
+    got = [dec.feed(f) for f in frames]
+    return frames, got[-1], dec
+
+
+def test_array_command_is_two_frames_and_round_trips():
+    frames, got, _ = _roundtrip(dc.array_command({0: 0.25, 1: -0.5}))
+    assert len(frames) == 2 and all(f.is_extended_id for f in frames)
+    assert got.data_type_id == dc.DTID_ARRAY_COMMAND and got.source_node_id == 10
+    assert [(c.actuator_id, c.command_value) for c in got.payload.commands] == [(0, 0.25), (1, -0.5)]
+
+
+def test_raw_command_is_one_frame_with_int14_values():
+    frames, got, _ = _roundtrip(dc.raw_command([0.5, -1.0]))
+    assert len(frames) == 1 and got.data_type_id == dc.DTID_RAW_COMMAND
+    assert list(got.payload.cmd) == [round(0.5 * 8191), -8191]
+
+
+def test_esc_status_is_three_frames():
+    s = dc.uavcan.equipment.esc.Status(error_count=3, voltage=22.2, current=1.5, temperature=300.0, rpm=1200,
+                                       power_rating_pct=10, esc_index=1)
+    frames, got, _ = _roundtrip(s)
+    assert len(frames) == 3 and got.payload.rpm == 1200 and got.payload.esc_index == 1
+
+
+def test_a_corrupted_multi_frame_transfer_is_counted_and_skipped():
+    enc, dec = dc.DroneCanCodec(10), dc.DroneCanCodec(99)
+    frames = enc.encode(dc.array_command({0: 0.25, 1: -0.5}))
+    bad = bytearray(frames[1].data)
+    bad[0] ^= 0x55
+    frames[1] = can.Message(arbitration_id=frames[1].arbitration_id, data=bytes(bad), is_extended_id=True)
+    assert [dec.feed(f) for f in frames] == [None, None]
+    assert dec.stats.bad_transfers == 1
+    ok = [dec.feed(f) for f in enc.encode(dc.array_command({0: 0.1}))]
+    assert ok[-1] is not None  # the next transfer gets through
+
+
+def test_transfer_id_gaps_count_as_lost():
+    enc, dec = dc.DroneCanCodec(10), dc.DroneCanCodec(99)
+    for i in range(10):
+        frames = enc.encode(dc.raw_command([0.1 * i]))
+        if i not in (3, 4, 7):
+            for f in frames:
+                dec.feed(f)
+    assert dec.stats.lost_transfers == 3 and dec.stats.transfers_rx == 7
+
+
+def _bus(port):
+    return open_bus(interface="socketcand", channel="can0", host="127.0.0.1", port=port, tcp_tune=True)
+
+
+def test_hub_carries_frames_between_processes():
+    hub = CanHub().start()
+    try:
+        rx = _bus(hub.port)
+        script = (f"import sys; sys.path.insert(0, {str(__import__('pathlib').Path(__file__).parent.parent)!r})\n"
+                  "from bridges.can.bus import open_bus\nfrom bridges.can import dronecan_codec as dc\n"
+                  f"b = open_bus(interface='socketcand', channel='can0', host='127.0.0.1', port={hub.port}, tcp_tune=True)\n"
+                  "c = dc.DroneCanCodec(42)\n"
+                  "[b.send(m) for i in range(20) for m in c.encode(dc.raw_command([i / 20, -i / 20]))]\n"
+                  "import time; time.sleep(0.2); b.shutdown()\n")
+        proc = subprocess.Popen([sys.executable, "-c", script])
+        dec = dc.DroneCanCodec(1)
+        got = []
+        deadline = time.monotonic() + 10
+        while len(got) < 20 and time.monotonic() < deadline:
+            m = rx.recv(0.5)
+            if m is not None and (r := dec.feed(m)) is not None:
+                got.append(r)
+        proc.wait(timeout=10)
+        assert [r.source_node_id for r in got] == [42] * 20
+        assert [list(r.payload.cmd)[0] for r in got] == [round(i / 20 * 8191) for i in range(20)]
+        assert dec.stats.lost_transfers == 0
+        rx.shutdown()
+    finally:
+        hub.stop()
+
+
+def test_hub_transform_can_scale_a_command_in_flight():
+    halve = scale_single_frame_command(dc.DTID_RAW_COMMAND, "cmd", 0.5)
+    hub = CanHub(transform=halve).start()
+    try:
+        tx, rx = _bus(hub.port), _bus(hub.port)
+        enc, dec = dc.DroneCanCodec(10), dc.DroneCanCodec(1)
+        for m in enc.encode(dc.raw_command([0.5])):
+            tx.send(m)
+        got = None
+        while got is None:
+            got = dec.feed(rx.recv(2.0))
+        assert list(got.payload.cmd) == [round(0.5 * 8191) // 2]
+        tx.shutdown()
+        rx.shutdown()
+    finally:
+        hub.stop()
+
+
+def test_hub_counts_malformed_lines_and_a_vanished_hub_is_an_error():
+    hub = CanHub().start()
+    bus = _bus(hub.port)
+    bus._SocketCanDaemonBus__socket.sendall(b"< send zz 2 1 >< bogus >")  # noqa: SLF001 - raw bytes on purpose
+    time.sleep(0.2)
+    assert hub.malformed == 2
+    hub.stop()
+    with pytest.raises(can.CanError):
+        for _ in range(50):
+            bus.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+            bus.recv(0.05)
+    bus.shutdown()
+
+
+def test_bus_config_errors_name_the_config():
+    with pytest.raises(CanConfigError, match="interface=no_such_interface"):
+        open_bus(interface="no_such_interface", channel="x")
+    assert parse_bus_spec("interface=socketcand,channel=can0,port=29536") == {
+        "interface": "socketcand", "channel": "can0", "port": 29536}

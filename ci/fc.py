@@ -18,12 +18,16 @@ import sys
 import time
 from pathlib import Path
 
+import can
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
+from bridges.can import dronecan_codec as dc
+from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
 from bridges.link import LinkClosedError, LinkError, open_link
 from bridges.mavlink_hil import Mode
 
+from .can_out import CanActuatorOutput
 from .controllers import (AerialController, DecoupledController, GroundController, Outputs, PilotInput,
                           TransitionController, VehicleState, clamp, transition_scale)
 from .estimator import MahonyFilter
@@ -53,6 +57,7 @@ class FlightController:
         self.aerial = AerialController(params)
         self.transition = TransitionController(params, self.aerial, self.ground)
         self.decoupled = DecoupledController(params)
+        self.can = CanActuatorOutput(params)
         self.mode = Mode.IDLE
         self.armed = False
         self.airborne = False        # has been in AERIAL since leaving the ground
@@ -105,6 +110,18 @@ class FlightController:
     def take_broadcast(self) -> list[mavlink.MAVLink_message]:
         out, self._broadcast = self._broadcast, []
         return out
+
+    def can_cycle(self, received: list, t_us: int) -> list:
+        """CAN for this cycle: take in what the nodes sent, return the payloads to send."""
+        for r in received:
+            self.can.on_transfer(r, t_us)
+        for node in self.can.newly_lost(t_us):
+            # failsafe: an actuator node is gone, so the outputs it carries are not applied
+            self._broadcast.append(_statustext(f"CAN node {node} lost: disarming", mavlink.MAV_SEVERITY_CRITICAL))
+            if self.armed:
+                self.armed = False
+                self._broadcast.append(self.heartbeat())
+        return self.can.outputs(t_us, self.controls)
 
     def take_telemetry(self) -> list[mavlink.MAVLink_message]:
         out, self._telemetry = self._telemetry, []
@@ -415,6 +432,16 @@ class FlightController:
         self._next_any_due_us = min(due) if due else 1 << 62
 
 
+def _can_drain(bus: can.BusABC, codec: dc.DroneCanCodec) -> list:
+    """Every complete transfer readable now, without waiting."""
+    out = []
+    while (msg := bus.recv(0.0)) is not None:
+        r = codec.feed(msg)
+        if r is not None:
+            out.append(r)
+    return out
+
+
 def _param_id(raw: str | bytes) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode(errors="replace")
@@ -425,14 +452,17 @@ def _statustext(text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> mavl
     return mavlink.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
 
 
-def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path | None, lockstep: bool) -> int:
+def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path | None, lockstep: bool,
+        can_spec: str | None = None) -> int:
     """Serve the FC on its links until the bench goes away."""
     try:
         link = open_link(link_url)
         gcs_link = open_link(gcs_url) if gcs_url else None
-    except LinkError as exc:
+        can_bus = open_bus(**parse_bus_spec(can_spec)) if can_spec else None
+    except (LinkError, CanConfigError) as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
+    can_codec = dc.DroneCanCodec(int(params["CAN_NODE"]))
     ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID)
     gcs = hil.MavlinkEndpoint(gcs_link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID) if gcs_link else None
     fc = FlightController(params, lockstep=lockstep)
@@ -457,13 +487,17 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
             if gcs and gcs_link and (gcs_link.fileno() in ready):
                 for f in gcs.drain():
                     gcs_out.extend(fc.handle(f.msg))
+            can_out: list = []
             if link.fileno() in ready:
                 for f in ep.receive(0.0):
-                    if f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR and gcs:
+                    is_sensor = f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+                    if is_sensor and gcs:
                         # lockstep: GCS input sent before this HIL_SENSOR belongs to this cycle
                         for g in gcs.drain():
                             gcs_out.extend(fc.handle(g.msg))
                     hil_out.extend(fc.handle(f.msg))
+                    if is_sensor and can_bus is not None:
+                        can_out.extend(fc.can_cycle(_can_drain(can_bus, can_codec), f.msg.time_usec))
             common = fc.take_broadcast()
             if gcs:
                 gcs_out = gcs_out + common + fc.take_telemetry()
@@ -471,6 +505,9 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
                     gcs.send(gcs_out)  # before the HIL reply: the bench reads it after that reply
             else:
                 fc.take_telemetry()
+            for payload in can_out:  # before the HIL reply: the bench reads CAN after that reply
+                for frame in can_codec.encode(payload):
+                    can_bus.send(frame)
             t1 = time.perf_counter()
             if hil_out or common:
                 ep.send(common + hil_out)
@@ -482,17 +519,22 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
         code = 0  # the bench closed a link: a normal end
     except KeyboardInterrupt:
         code = 0
+    except can.CanError as exc:
+        print(f"emulated FC: CAN bus {can_spec}: {exc}", file=sys.stderr)
+        code = 3
     finally:
         link.close()
         if gcs_link:
             gcs_link.close()
+        if can_bus is not None:
+            can_bus.shutdown()
         if stats_path is not None:
             stats_path.write_text(json.dumps({
                 "cycles": cycles, "busy_s": busy_s, "hil_reply_s": reply_s,
                 "hil_parse_s": ep.stats.parse_s, "hil_pack_s": ep.stats.pack_s, "hil_write_s": ep.stats.write_s,
                 "gcs_parse_s": gcs.stats.parse_s if gcs else 0.0, "gcs_read_s": gcs.stats.read_s if gcs else 0.0,
                 "gcs_pack_s": gcs.stats.pack_s if gcs else 0.0, "gcs_write_s": gcs.stats.write_s if gcs else 0.0,
-                "bad_frames": ep.stats.bad_frames,
+                "bad_frames": ep.stats.bad_frames, "can": vars(can_codec.stats),
                 "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx}))
     return code
 
@@ -502,6 +544,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link", required=True, help="HIL link, e.g. /dev/pts/3,921600 or udpout:127.0.0.1:14560")
     ap.add_argument("--gcs", default="udpout:127.0.0.1:14550",
                     help="GCS link (default udpout:127.0.0.1:14550, where ground stations listen); 'none' for none")
+    ap.add_argument("--can", help="CAN bus for the servos and wheel drivers, python-can keywords: "
+                                  "interface=socketcand,channel=can0,host=127.0.0.1,port=N (default: none)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
     ap.add_argument("--stats", type=Path, help="write timing statistics as JSON here on exit")
     ap.add_argument("--realtime", action="store_true", help="no lockstep flag in HIL_ACTUATOR_CONTROLS")
@@ -513,4 +557,4 @@ def main(argv: list[str] | None = None) -> int:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
     gcs = None if args.gcs == "none" else args.gcs
-    return run(args.link, gcs, params, args.stats, lockstep=not args.realtime)
+    return run(args.link, gcs, params, args.stats, lockstep=not args.realtime, can_spec=args.can)

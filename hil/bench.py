@@ -18,11 +18,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import can
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges.link import LinkClosedError
+from bridges.can.bus import open_bus
 from sim_server.actuators import ActuatorMap
+from sim_server.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
@@ -31,6 +34,11 @@ from .clock import Clock, LockstepClock, RealtimeClock
 from .flight_controllers import FcTarget, make_target
 from .recorder import McapRecorder
 from .vehicle import Vehicle
+
+
+def _can_bytes(m: "can.Message") -> bytes:
+    """A CAN frame as recorded: u32 little-endian id (bit 31 = extended) then the data bytes."""
+    return (m.arbitration_id | (0x80000000 if m.is_extended_id else 0)).to_bytes(4, "little") + bytes(m.data)
 
 
 class FcLinkError(RuntimeError):
@@ -81,6 +89,7 @@ class Bench:
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
+        self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
         self._gcs_queue: list[mavlink.MAVLink_message] = []
         self.fc_stats: dict = {}
         self._queue: list[mavlink.MAVLink_message] = []
@@ -108,6 +117,8 @@ class Bench:
         if links.gcs is not None:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
                                            tap=lambda d, data: self._tap("gcs_" + d, data))
+        if links.can is not None:
+            self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s)
         self._await_heartbeat()
         self.target.link_up()
         self._started = True
@@ -116,6 +127,8 @@ class Bench:
     def close(self) -> None:
         """Stop the FC and finish the recording; safe to call twice and after a failure."""
         try:
+            if self.can_nodes is not None:
+                self.can_nodes.bus.shutdown()
             self.fc_stats = self.target.close()
         finally:
             if self.recorder is not None:
@@ -207,6 +220,8 @@ class Bench:
         t_ns = t_us * 1000
         t1 = pc()
         self.vehicle.on_period(t_us)
+        if self.can_nodes is not None:
+            self.can_nodes.publish(t_us)
         if self._gcs_queue:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
@@ -237,17 +252,35 @@ class Bench:
             self._flush_pending()
             rec.proto("ground_truth", t_ns, vars(ph.ground_truth()))
         t3 = pc()
-        controls = self._await_actuators(t_us)
+        controls = hil_controls = self._await_actuators(t_us)
         if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
             for f in self.gcs.drain():
                 self.vehicle.on_message(f.msg)
+        nodes = self.can_nodes
+        if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
+            try:
+                nodes.take_commands(t_us)
+            except (CanTimeout, OSError, can.CanError) as exc:
+                raise self._fc_error(t_us, str(exc)) from exc
+            controls = list(controls)
+            for i in range(2):
+                controls[hil.CH_TILT[i]] = nodes.tilt_units[i]
+                controls[hil.CH_WHEEL[i]] = nodes.wheel_duty[i]
+            if self.recorder is not None:
+                t_ns_now = t_ns
+                for m in nodes.frames_rx:
+                    self._pending.append(("can_rx", t_ns_now, _can_bytes(m)))
+                for m in nodes.frames_tx:
+                    self._pending.append(("can_tx", t_ns_now, _can_bytes(m)))
+            nodes.frames_rx.clear()
+            nodes.frames_tx.clear()
         t4 = pc()
         cmd = self.actuator_map.command(controls)
         ph.apply(cmd)
         if rec is not None:
             self._pending.append(("actuators", t_ns, {
                 "time_s": t_us * 1e-6, "thrust_n": cmd.thrust_n, "tilt_rad": cmd.tilt_rad,
-                "wheel_voltage_v": cmd.wheel_voltage_v, "controls": controls[:6]}))
+                "wheel_voltage_v": cmd.wheel_voltage_v, "controls": hil_controls[:6]}))
         t5 = pc()
         ph.step()
         t6 = pc()

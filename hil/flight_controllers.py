@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ class FcLinks:
     """The bench's ends of the links to one FC."""
     hil: Link
     gcs: Link | None = None     # the ground-station port, where the bench plays the pilot
+    can: dict | None = None     # python-can keywords of the actuator CAN bus, if there is one
 
 
 class FcTarget(ABC):
@@ -76,33 +78,57 @@ def make_target(spec: str, workdir: Path) -> FcTarget:
 
 @register_target("loopback")
 class LoopbackFc(FcTarget):
-    """The emulated FC (`python -m ci`) in its own process, on a real pty pair."""
+    """The emulated FC (`python -m ci`) in its own process: HIL on a real pty pair, GCS on UDP,
+    servos and wheel drivers on a CAN hub shared with the bench's emulated actuator nodes."""
 
     lockstep = True
 
     def __init__(self, args: str, workdir: Path) -> None:
-        self.args = [a for a in args.split(",") if a]  # extra NAME=VALUE parameter overrides
+        # `loopback:NAME=VALUE,...`: FC parameter overrides, and hub_scale=DTID:FACTOR for the hub
+        items = [a for a in args.split(",") if a]
+        self.hub_scale = next((a.split("=", 1)[1] for a in items if a.startswith("hub_scale=")), None)
+        self.args = [a for a in items if not a.startswith("hub_scale=")]
         self.workdir = workdir
         self.proc: subprocess.Popen | None = None
         self.link: PtyLink | None = None
         self.gcs: UdpInLink | None = None
+        self.hub: subprocess.Popen | None = None
         self.stats_path = workdir / "fc_stats.json"
         self.log_path = workdir / "fc.log"
 
+    def _start_hub(self) -> dict:
+        """The loopback CAN bus: a socketcand hub process on 127.0.0.1 (docs/can.md)."""
+        port_file = self.workdir / "can_hub.port"
+        port_file.unlink(missing_ok=True)
+        self._hub_log = open(self.workdir / "can_hub.log", "wb")
+        cmd = [sys.executable, "-m", "bridges.can.hub", "--port", "0", "--port-file", str(port_file)]
+        if self.hub_scale:
+            cmd += ["--scale", self.hub_scale]
+        self.hub = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._hub_log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 10.0
+        while not (port_file.exists() and port_file.read_text().strip()):
+            if self.hub.poll() is not None or time.monotonic() > deadline:
+                raise FcTargetError(f"loopback CAN hub did not start (see {self.workdir / 'can_hub.log'})")
+            time.sleep(0.01)
+        return {"interface": "socketcand", "channel": "can0", "host": "127.0.0.1",
+                "port": int(port_file.read_text()), "tcp_tune": True}
+
     def open(self) -> FcLinks:
         self.workdir.mkdir(parents=True, exist_ok=True)
+        can_kw = self._start_hub()
         self.link = PtyLink()
         # the GCS port: bound here first (a free port on loopback), the FC sends to it
         gcs = open_link("udpin:127.0.0.1:0")
         assert isinstance(gcs, UdpInLink)
         self.gcs = gcs
+        can_spec = ",".join(f"{k}={v}" for k, v in can_kw.items())
         cmd = [sys.executable, "-m", "ci", "--link", self.link.peer_url, "--gcs", f"udpout:127.0.0.1:{gcs.port}",
-               "--stats", str(self.stats_path)]
+               "--can", can_spec, "--stats", str(self.stats_path)]
         for a in self.args:
             cmd += ["--param", a]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
-        return FcLinks(self.link, gcs)
+        return FcLinks(self.link, gcs, can_kw)
 
     def link_up(self) -> None:
         assert self.link is not None
@@ -130,6 +156,13 @@ class LoopbackFc(FcTarget):
                 self.proc.kill()
                 self.proc.wait()
             self._log.close()
+        if self.hub is not None:
+            self.hub.terminate()
+            try:
+                self.hub.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.hub.kill()
+            self._hub_log.close()
         try:
             return json.loads(self.stats_path.read_text())
         except (OSError, ValueError):

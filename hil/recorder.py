@@ -4,6 +4,8 @@ Channels (docs/recording.md):
 - /hil/mavlink/tx, /hil/mavlink/rx: the exact bytes of each write to / read from the FC's HIL
   link (one or more whole MAVLink 2 frames); concatenated they are the wire stream.
 - /gcs/mavlink/tx, /gcs/mavlink/rx: the same for the ground-station link (one datagram each).
+- /can/frames/tx, /can/frames/rx: every CAN frame the bench's emulated nodes sent / read:
+  u32 little-endian id (bit 31 = extended id), then the data bytes.
 - /sim/ground_truth, /sim/actuators_applied: protobuf, schemas shipped in the file as a
   FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code.
 - /hil/events: JSON with a JSON schema; low rate.
@@ -43,6 +45,8 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "mavlink_rx": ("/hil/mavlink/rx", "mavlink2", None),
     "gcs_tx": ("/gcs/mavlink/tx", "mavlink2", None),
     "gcs_rx": ("/gcs/mavlink/rx", "mavlink2", None),
+    "can_tx": ("/can/frames/tx", "can.frame", None),
+    "can_rx": ("/can/frames/rx", "can.frame", None),
     "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
     "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
     "events": ("/hil/events", "json", "doublebee.Event"),

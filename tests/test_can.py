@@ -9,7 +9,7 @@ import pytest
 
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
-from bridges.can.hub import CanHub, scale_single_frame_command
+from bridges.can.hub import CanHub, ScaleCommand
 
 
 def _roundtrip(payload, node_id=10):
@@ -93,7 +93,7 @@ def test_hub_carries_frames_between_processes():
 
 
 def test_hub_transform_can_scale_a_command_in_flight():
-    halve = scale_single_frame_command(dc.DTID_RAW_COMMAND, "cmd", 0.5)
+    halve = ScaleCommand(dc.DTID_RAW_COMMAND, 0.5)
     hub = CanHub(transform=halve).start()
     try:
         tx, rx = _bus(hub.port), _bus(hub.port)

@@ -30,11 +30,16 @@ def open_bus(interface: str | None = None, channel: str | int | None = None, bit
 
 
 def parse_bus_spec(spec: str) -> dict[str, Any]:
-    """`interface=socketcand,channel=can0,host=127.0.0.1,port=29536` -> keyword arguments."""
+    """`interface=socketcand,channel=can0,host=127.0.0.1,port=29536,tcp_tune=true` -> keyword arguments."""
     out: dict[str, Any] = {}
     for item in filter(None, spec.split(",")):
         key, sep, value = item.partition("=")
         if not sep:
             raise CanConfigError(f"CAN bus spec {spec!r}: {item!r} is not KEY=VALUE")
-        out[key.strip()] = int(value) if value.isdigit() else value
+        v: Any = value
+        if value.isdigit():
+            v = int(value)
+        elif value.lower() in ("true", "false"):
+            v = value.lower() == "true"
+        out[key.strip()] = v
     return out

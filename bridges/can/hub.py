@@ -7,8 +7,8 @@ side of its raw mode (`< hi >`, `< open CH >`, `< rawmode >`, `< send ID LEN B..
 bus does. TCP_NODELAY on every socket: without it a round trip takes ~44 ms.
 Hand-written because no package serves the server side of socketcand in Python.
 
-`transform`, if given, sees each (client, can_id, data) and may return new data or None to
-drop the frame: the hook for fault injection.
+`transform`, if given, sees each (client, can_id, data) and returns the frames to forward
+instead (none, the same, or others): the hook for fault injection.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-Transform = Callable[[int, int, bytes], bytes | None]
+Transform = Callable[[int, int, bytes], list[tuple[int, bytes]]]
 
 
 class _Client:
@@ -127,40 +127,52 @@ class CanHub:
             self.malformed += 1
             return
         ext = len(args[0]) > 3
-        if self.transform is not None:
-            new = self.transform(id(c), can_id, data)
-            if new is None:
-                return
-            data = new
-        self.frames += 1
+        frames = [(can_id, data)] if self.transform is None else self.transform(id(c), can_id, data)
         c.frames_in += 1
-        ident = f"{can_id:08X}" if ext else f"{can_id:03X}"
-        line = f"< frame {ident} {time.time():.6f} {data.hex().upper()} >".encode()
-        for other in list(self._clients.values()):
-            if other is not c and other.state == "raw":
-                try:
-                    other.sock.sendall(line)
-                except OSError:
-                    self._drop(other)
+        for fid, fdata in frames:
+            self.frames += 1
+            ident = f"{fid:08X}" if ext else f"{fid:03X}"
+            line = f"< frame {ident} {time.time():.6f} {fdata.hex().upper()} >".encode()
+            for other in list(self._clients.values()):
+                if other is not c and other.state == "raw":
+                    try:
+                        other.sock.sendall(line)
+                    except OSError:
+                        self._drop(other)
 
 
-def scale_single_frame_command(data_type_id: int, field_name: str, factor: float) -> Transform:
-    """A hub transform that re-encodes single-frame transfers of one type with an array field
-    scaled (e.g. esc.RawCommand `cmd`): corrupt a command in flight, as a fault test needs."""
-    from dronecan.transport import Frame, Transfer
+class ScaleCommand:
+    """A hub transform that scales the commands of one DroneCAN type in flight, re-encoded with
+    the `dronecan` package (multi-frame transfers are collected, re-framed, new CRC): the
+    fault test "corrupt the command on the bus". Handles actuator.ArrayCommand (every
+    command_value) and esc.RawCommand (every cmd)."""
 
-    def transform(client: int, can_id: int, data: bytes) -> bytes | None:
-        if (can_id >> 8) & 0xFFFF != data_type_id or (can_id & 0x80) or not data or (data[-1] & 0xC0) != 0xC0:
-            return data
+    def __init__(self, data_type_id: int, factor: float) -> None:
+        self.data_type_id, self.factor = data_type_id, factor
+        self._partial: dict[tuple[int, int], list] = {}
+
+    def __call__(self, client: int, can_id: int, data: bytes) -> list[tuple[int, bytes]]:
+        from dronecan.transport import Frame, Transfer
+        if (can_id >> 8) & 0xFFFF != self.data_type_id or (can_id & 0x80) or not data:
+            return [(can_id, data)]
+        frame = Frame(can_id, data)
+        key = (client, can_id)
+        if frame.start_of_transfer:
+            self._partial[key] = []
+        self._partial.setdefault(key, []).append(frame)
+        if not frame.end_of_transfer:
+            return []
         t = Transfer()
-        t.from_frames([Frame(can_id, data)])
-        values = getattr(t.payload, field_name)
-        scaled = [type(v)(round(v * factor)) if isinstance(v, int) else v * factor for v in values]
-        setattr(t.payload, field_name, scaled)
-        out = Transfer(transfer_id=t.transfer_id, source_node_id=t.source_node_id, payload=t.payload,
+        t.from_frames(self._partial.pop(key))
+        p = t.payload
+        if hasattr(p, "commands"):
+            for c in p.commands:
+                c.command_value = c.command_value * self.factor
+        else:
+            p.cmd = [max(-8191, min(8191, round(v * self.factor))) for v in p.cmd]
+        out = Transfer(transfer_id=t.transfer_id, source_node_id=t.source_node_id, payload=p,
                        transfer_priority=t.transfer_priority, service_not_message=False).to_frames()
-        return bytes(out[0].bytes) if len(out) == 1 else data
-    return transform
+        return [(f.message_id, bytes(f.bytes)) for f in out]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,8 +180,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0, help="0 = a free port")
     ap.add_argument("--port-file", type=Path, help="write the bound port here once listening")
+    ap.add_argument("--scale", metavar="DTID:FACTOR", help="fault injection: scale commands of this DroneCAN "
+                                                          "type in flight, e.g. 1010:0.5 (ArrayCommand) or 1030:0.5")
     args = ap.parse_args(argv)
-    hub = CanHub(args.host, args.port)
+    transform = None
+    if args.scale:
+        dtid, _, factor = args.scale.partition(":")
+        transform = ScaleCommand(int(dtid), float(factor))
+    hub = CanHub(args.host, args.port, transform=transform)
     if args.port_file:
         args.port_file.write_text(str(hub.port))
     print(f"CAN hub on {hub.host}:{hub.port}", file=sys.stderr, flush=True)

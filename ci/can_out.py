@@ -1,0 +1,52 @@
+"""The FC's CAN side: servo and wheel commands as DroneCAN, and watching the actuator nodes.
+
+As ArduPilot does with CAN_D1_UC_SRV_BM / CAN_D1_UC_ESC_BM: the tilt servos get
+uavcan.equipment.actuator.ArrayCommand (actuator ids 0 left, 1 right, unitless -1..1 of the
+servo range) at CAN_SRV_RT, and the wheel drivers get uavcan.equipment.esc.RawCommand
+(indices 0 left, 1 right, int14 -8191..8191 of full duty, signed: the drivers are
+reversible) at CAN_ESC_RT. NodeStatus once a second. A node whose NodeStatus stops for
+CAN_NODE_TIMEOUT is reported lost (docs/can.md).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+from bridges import mavlink_hil as hil
+from bridges.can import dronecan_codec as dc
+
+from .params import ParamStore
+
+
+class CanActuatorOutput:
+    def __init__(self, params: ParamStore) -> None:
+        self.p = params
+        self._next_srv_us = 0
+        self._next_esc_us = 0
+        self._next_status_us = 0
+        self.last_seen_us: dict[int, int] = {}
+        self.lost: set[int] = set()
+
+    def outputs(self, t_us: int, controls: list[float]) -> list[Any]:
+        """This cycle's DroneCAN payloads, servos before wheels (the bench relies on the order)."""
+        out: list[Any] = []
+        if t_us >= self._next_status_us:
+            self._next_status_us = t_us + 1_000_000
+            out.append(dc.node_status(t_us // 1_000_000))
+        if t_us >= self._next_srv_us:
+            self._next_srv_us = t_us + round(1e6 / self.p["CAN_SRV_RT"])
+            out.append(dc.array_command({0: controls[hil.CH_TILT[0]], 1: controls[hil.CH_TILT[1]]}))
+        if t_us >= self._next_esc_us:
+            self._next_esc_us = t_us + round(1e6 / self.p["CAN_ESC_RT"])
+            out.append(dc.raw_command([controls[hil.CH_WHEEL[0]], controls[hil.CH_WHEEL[1]]]))
+        return out
+
+    def on_transfer(self, r: dc.Received, t_us: int) -> None:
+        if r.data_type_id == dc.DTID_NODE_STATUS:
+            self.last_seen_us[r.source_node_id] = t_us
+            self.lost.discard(r.source_node_id)
+
+    def newly_lost(self, t_us: int) -> list[int]:
+        timeout_us = round(self.p["CAN_NODE_TIMEOUT"] * 1e6)
+        gone = [n for n, seen in self.last_seen_us.items() if n not in self.lost and t_us - seen > timeout_us]
+        self.lost.update(gone)
+        return gone

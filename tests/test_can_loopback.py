@@ -1,0 +1,55 @@
+"""The servo and wheel commands the sim applies really come over CAN, and node loss is handled."""
+import math
+
+import pytest
+from mcap.reader import make_reader
+
+from bridges.can import dronecan_codec as dc
+from bridges.mavlink_hil import Mode
+from hil.recorder import proto_classes
+
+from conftest import ground_scenario
+
+
+def _applied_vs_hil(mcap_path):
+    Applied = proto_classes()["ActuatorsApplied"]
+    with open(mcap_path, "rb") as f:
+        return [Applied.FromString(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/sim/actuators_applied"])]
+
+
+@pytest.mark.parametrize("dtid, what", [(dc.DTID_RAW_COMMAND, "wheel"), (dc.DTID_ARRAY_COMMAND, "servo")])
+def test_scaling_the_can_command_in_the_hub_scales_what_the_sim_applies(make_bench, dtid, what):
+    b = make_bench(f"scaled_{what}", fc=f"loopback:hub_scale={dtid}:0.5")
+    b.place_at_pitch(-math.pi / 2)
+    b.run_for(1.2)
+    b.vehicle.set_sticks(throttle=(-60 / 90 + 1) / 2, pitch=0.3)  # decoupled: tilts and wheels both busy
+    b.vehicle.set_mode(Mode.DECOUPLED)
+    b.vehicle.arm()
+    b.run_for(1.0)
+    b.close()
+    rows = _applied_vs_hil(b.mcap_path)
+    servo_range = b.params.servo.range_rad
+    volt = b.params.wheel_motor.voltage_max_v
+    checked = 0
+    for a in rows[-200:]:
+        # controls[] are what the FC put in HIL_ACTUATOR_CONTROLS; the applied values came from CAN
+        if what == "wheel" and abs(a.controls[4]) > 0.05:
+            assert a.wheel_voltage_v[0] == pytest.approx(0.5 * a.controls[4] * volt, abs=2e-3 * volt)
+            checked += 1
+        if what == "servo" and abs(a.controls[2]) > 0.05:
+            assert a.tilt_rad[0] != pytest.approx(a.controls[2] * servo_range, abs=0.05)  # not what HIL said
+            checked += 1
+    assert checked > 50
+
+
+def test_a_silent_wheel_node_is_reported_and_the_fc_disarms(make_bench):
+    b = make_bench()
+    ground_scenario(b, 1.0)
+    assert b.vehicle.armed
+    b.can_nodes.silence("wheel_left")
+    t0 = b.physics.time_s
+    b.run_until(lambda: any("CAN node 13 lost" in t for t in b.vehicle.status_texts), 5.0, "node-loss report")
+    detect_s = b.physics.time_s - t0
+    assert 1.0 <= detect_s <= 3.5  # CAN_NODE_TIMEOUT = 2 s after the last NodeStatus (sent at 1 Hz)
+    b.run_for(0.05)
+    assert not b.vehicle.armed

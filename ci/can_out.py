@@ -25,6 +25,8 @@ class CanActuatorOutput:
         self._next_status_us = 0
         self.last_seen_us: dict[int, int] = {}
         self.lost: set[int] = set()
+        self.names: dict[int, str] = {}           # from GetNodeInfo
+        self._info_requests: list[int] = []       # nodes to ask, as ArduPilot asks new nodes
 
     def outputs(self, t_us: int, controls: list[float]) -> list[Any]:
         """This cycle's DroneCAN payloads, servos before wheels (the bench relies on the order)."""
@@ -40,10 +42,25 @@ class CanActuatorOutput:
             out.append(dc.raw_command([controls[hil.CH_WHEEL[0]], controls[hil.CH_WHEEL[1]]]))
         return out
 
-    def on_transfer(self, r: dc.Received, t_us: int) -> None:
+    def on_transfer(self, r: dc.Received, t_us: int) -> str | None:
+        """Track nodes; returns a line to report when a node has told its name."""
+        if r.service:
+            if not r.request and r.data_type_id == dc.DTID_GET_NODE_INFO and r.dest_node_id == int(self.p["CAN_NODE"]):
+                name = r.payload.name
+                name = name if isinstance(name, str) else bytes(name).decode(errors="replace")
+                self.names[r.source_node_id] = name
+                return f"CAN node {r.source_node_id}: {name}"
+            return None
         if r.data_type_id == dc.DTID_NODE_STATUS:
+            if r.source_node_id not in self.last_seen_us:
+                self._info_requests.append(r.source_node_id)
             self.last_seen_us[r.source_node_id] = t_us
             self.lost.discard(r.source_node_id)
+        return None
+
+    def take_info_requests(self) -> list[int]:
+        out, self._info_requests = self._info_requests, []
+        return out
 
     def newly_lost(self, t_us: int) -> list[int]:
         timeout_us = round(self.p["CAN_NODE_TIMEOUT"] * 1e6)

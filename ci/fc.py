@@ -114,7 +114,9 @@ class FlightController:
     def can_cycle(self, received: list, t_us: int) -> list:
         """CAN for this cycle: take in what the nodes sent, return the payloads to send."""
         for r in received:
-            self.can.on_transfer(r, t_us)
+            line = self.can.on_transfer(r, t_us)
+            if line:
+                self._broadcast.append(_statustext(line, mavlink.MAV_SEVERITY_INFO))
         for node in self.can.newly_lost(t_us):
             # failsafe: an actuator node is gone, so the outputs it carries are not applied
             self._broadcast.append(_statustext(f"CAN node {node} lost: disarming", mavlink.MAV_SEVERITY_CRITICAL))
@@ -466,7 +468,7 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
     ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID)
     gcs = hil.MavlinkEndpoint(gcs_link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID) if gcs_link else None
     fc = FlightController(params, lockstep=lockstep)
-    busy_s, reply_s, cycles = 0.0, 0.0, 0
+    busy_s, reply_s, can_s, cycles = 0.0, 0.0, 0.0, 0
     fds = [link.fileno()] + ([gcs_link.fileno()] if gcs_link else [])
     hello = [fc.heartbeat()]
     ep.send(hello)
@@ -497,7 +499,9 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
                             gcs_out.extend(fc.handle(g.msg))
                     hil_out.extend(fc.handle(f.msg))
                     if is_sensor and can_bus is not None:
+                        tc = time.perf_counter()
                         can_out.extend(fc.can_cycle(_can_drain(can_bus, can_codec), f.msg.time_usec))
+                        can_s += time.perf_counter() - tc
             common = fc.take_broadcast()
             if gcs:
                 gcs_out = gcs_out + common + fc.take_telemetry()
@@ -505,9 +509,15 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
                     gcs.send(gcs_out)  # before the HIL reply: the bench reads it after that reply
             else:
                 fc.take_telemetry()
+            tc = time.perf_counter()
+            if can_bus is not None:
+                for node in fc.can.take_info_requests():  # GetNodeInfo to each new node
+                    for frame in can_codec.encode_service(dc.uavcan.protocol.GetNodeInfo.Request(), node, request=True):
+                        can_bus.send(frame)
             for payload in can_out:  # before the HIL reply: the bench reads CAN after that reply
                 for frame in can_codec.encode(payload):
                     can_bus.send(frame)
+            can_s += time.perf_counter() - tc
             t1 = time.perf_counter()
             if hil_out or common:
                 ep.send(common + hil_out)
@@ -530,7 +540,7 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
             can_bus.shutdown()
         if stats_path is not None:
             stats_path.write_text(json.dumps({
-                "cycles": cycles, "busy_s": busy_s, "hil_reply_s": reply_s,
+                "cycles": cycles, "busy_s": busy_s, "hil_reply_s": reply_s, "can_s": can_s,
                 "hil_parse_s": ep.stats.parse_s, "hil_pack_s": ep.stats.pack_s, "hil_write_s": ep.stats.write_s,
                 "gcs_parse_s": gcs.stats.parse_s if gcs else 0.0, "gcs_read_s": gcs.stats.read_s if gcs else 0.0,
                 "gcs_pack_s": gcs.stats.pack_s if gcs else 0.0, "gcs_write_s": gcs.stats.write_s if gcs else 0.0,

@@ -68,6 +68,8 @@ class Timing:
     record_s: float = 0.0      # recorder, in the window where the FC computes
     reply_s: float = 0.0       # from the write to the reply in hand (includes record_s and parsing)
     apply_s: float = 0.0       # controls -> actuator set-points
+    can_tx_s: float = 0.0      # emulated nodes: statuses encoded and sent
+    can_rx_s: float = 0.0      # emulated nodes: reading and decoding the FC's CAN commands (inside reply_s)
     physics_s: float = 0.0     # mj_step x substeps
     wall_s: float = 0.0
     sim_s: float = 0.0
@@ -87,6 +89,7 @@ class Bench:
         self.recorder: McapRecorder | None = None
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
+        self._next_can_stats_us = 1_000_000
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
@@ -204,6 +207,8 @@ class Bench:
         for key, t_ns, payload in pending:
             if key == "actuators":
                 rec.proto(key, t_ns, payload)
+            elif key == "can_stats":
+                rec.json(key, t_ns, {"time_s": t_ns * 1e-9, **payload})
             else:
                 rec.raw(key, t_ns, payload)
 
@@ -221,7 +226,9 @@ class Bench:
         t1 = pc()
         self.vehicle.on_period(t_us)
         if self.can_nodes is not None:
+            tc = pc()
             self.can_nodes.publish(t_us)
+            tm.can_tx_s += pc() - tc
         if self._gcs_queue:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
@@ -258,10 +265,12 @@ class Bench:
                 self.vehicle.on_message(f.msg)
         nodes = self.can_nodes
         if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
+            tc = pc()
             try:
                 nodes.take_commands(t_us)
             except (CanTimeout, OSError, can.CanError) as exc:
                 raise self._fc_error(t_us, str(exc)) from exc
+            tm.can_rx_s += pc() - tc
             controls = list(controls)
             for i in range(2):
                 controls[hil.CH_TILT[i]] = nodes.tilt_units[i]
@@ -274,6 +283,9 @@ class Bench:
                     self._pending.append(("can_tx", t_ns_now, _can_bytes(m)))
             nodes.frames_rx.clear()
             nodes.frames_tx.clear()
+            if t_us >= self._next_can_stats_us and self.recorder is not None:
+                self._next_can_stats_us = t_us + 1_000_000
+                self._pending.append(("can_stats", t_ns, nodes.stats(1.0)))
         t4 = pc()
         cmd = self.actuator_map.command(controls)
         ph.apply(cmd)
@@ -314,7 +326,7 @@ class Bench:
                     if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
                         if msg.time_usec == t_us:
                             found = msg.controls
-                    else:
+                    elif self.gcs is None:  # with a GCS link the pilot listens there only
                         self.vehicle.on_message(msg)
                 if found is not None:
                     self._last_controls = list(found)

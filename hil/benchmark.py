@@ -56,14 +56,16 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
     per = lambda s: s / n * 1e6
     fc_busy_us = b.fc_stats.get("busy_s", math.nan) / max(1, b.fc_stats.get("cycles", 1)) * 1e6
     parse_us, pack_us, write_us = per(ls.parse_s), per(ls.pack_s), per(ls.write_s)
-    round_trip_us = per(tm.reply_s) - parse_us  # HIL_SENSOR written -> reply bytes in hand
+    round_trip_us = per(tm.reply_s) - parse_us - per(tm.can_rx_s)  # HIL_SENSOR written -> reply in hand
     return {
         "sim_s": tm.sim_s, "cycles": n, "rtf_full": b.real_time_factor, "rtf_physics": rtf_phys,
         "period_us": per(tm.wall_s), "physics_us": per(tm.physics_s), "sensors_us": per(tm.sensors_s),
-        "build_us": per(tm.send_s) - pack_us - write_us, "pack_us": pack_us, "parse_us": parse_us,
+        "build_us": per(tm.send_s) - pack_us - write_us - per(tm.can_tx_s), "pack_us": pack_us, "parse_us": parse_us,
         "write_us": write_us, "apply_us": per(tm.apply_s), "record_us": per(tm.record_s),
         "round_trip_us": round_trip_us, "fc_busy_us": fc_busy_us,
         "link_and_wakeups_us": round_trip_us - fc_busy_us, "mcap_bytes": mcap_bytes,
+        "can_tx_us": per(tm.can_tx_s), "can_rx_us": per(tm.can_rx_s),
+        "fc_can_us": b.fc_stats.get("can_s", 0.0) / max(1, b.fc_stats.get("cycles", 1)) * 1e6,
         "sim_rate_hz": 1.0 / b.physics.control_period_s,
     }
 
@@ -80,10 +82,15 @@ def format_report(r: dict) -> str:
         f"    link: write to the pty         {r['write_us']:7.1f} us",
         f"    round trip to the FC           {r['round_trip_us']:7.1f} us (written -> reply read)",
         f"      FC process busy              {r['fc_busy_us']:7.1f} us (its parse, estimator, controller, encode, write)",
+        f"        of which CAN (encode, send) {r['fc_can_us']:6.1f} us",
+        f"      CAN: read + decode FC commands {r['can_rx_us']:5.1f} us (after the HIL reply)",
         f"      link hops + wake-ups         {r['link_and_wakeups_us']:7.1f} us",
         f"      recorder, overlapped         {r['record_us']:7.1f} us (hidden while shorter than the round trip)",
         f"    codec: pymavlink parse reply   {r['parse_us']:7.1f} us",
         f"    apply actuator commands        {r['apply_us']:7.1f} us",
+        f"    CAN: node statuses sent        {r['can_tx_us']:7.1f} us",
+        f"  CAN share of the period: {r['can_tx_us'] + r['can_rx_us'] + r['fc_can_us']:.0f} us "
+        f"(bench nodes {r['can_tx_us'] + r['can_rx_us']:.0f}, FC {r['fc_can_us']:.0f}) plus its hub hops",
         f"  recording: {r['mcap_bytes'] / 1e6:.2f} MB",
         f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
     ]

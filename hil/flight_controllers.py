@@ -113,6 +113,11 @@ class LoopbackFc(FcTarget):
         return {"interface": "socketcand", "channel": "can0", "host": "127.0.0.1",
                 "port": int(port_file.read_text()), "tcp_tune": True}
 
+    @staticmethod
+    def bench_can(can_kw: dict) -> dict:
+        """The bench's own connection: with echo, so its frames are known delivered (docs/can.md)."""
+        return {**can_kw, "channel": can_kw["channel"] + "+echo"}
+
     def open(self) -> FcLinks:
         self.workdir.mkdir(parents=True, exist_ok=True)
         can_kw = self._start_hub()
@@ -128,7 +133,7 @@ class LoopbackFc(FcTarget):
             cmd += ["--param", a]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
-        return FcLinks(self.link, gcs, can_kw)
+        return FcLinks(self.link, gcs, self.bench_can(can_kw))
 
     def link_up(self) -> None:
         assert self.link is not None

@@ -36,6 +36,11 @@ PROTO_MESSAGES: dict[str, list[tuple[str, int]]] = {
     "ActuatorsApplied": ACTUATORS_LAYOUT,
 }
 
+CAN_STATS_SCHEMA = {"type": "object", "description": "CAN bus statistics of the last second, from the bench's nodes",
+                    "properties": {k: {"type": "number"} for k in (
+                        "time_s", "frames_rx_per_s", "frames_tx_per_s", "bus_load_pct", "lost_transfers",
+                        "bad_transfers", "error_frames")}}
+
 EVENT_SCHEMA = {"type": "object", "description": "Plan and bench events",
                 "properties": {"time_s": {"type": "number"}, "event": {"type": "string"}}}
 
@@ -50,6 +55,7 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
     "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
     "events": ("/hil/events", "json", "doublebee.Event"),
+    "can_stats": ("/can/stats", "json", "doublebee.CanStats"),
 }
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
@@ -86,6 +92,8 @@ class McapRecorder:
                       for name in PROTO_MESSAGES}
         schema_ids["doublebee.Event"] = self._w.register_schema("doublebee.Event", "jsonschema",
                                                                 json.dumps(EVENT_SCHEMA).encode())
+        schema_ids["doublebee.CanStats"] = self._w.register_schema("doublebee.CanStats", "jsonschema",
+                                                                   json.dumps(CAN_STATS_SCHEMA).encode())
         self._ch = {key: self._w.register_channel(topic, enc, schema_ids[schema] if schema else 0)
                     for key, (topic, enc, schema) in TOPICS.items()}
         self._seq = {key: 0 for key in TOPICS}

@@ -2,7 +2,8 @@
 
 Each node has its own node id and transfer ids, publishes NodeStatus (1 Hz) and its status
 (actuator.Status for a servo, esc.Status for a wheel driver, at STATUS_HZ) with values from
-the sim, and takes its command from the bus: the servo from ArrayCommand (its actuator id),
+the sim, answers GetNodeInfo (name doublebee.<node>, uptime from sim time), and takes its
+command from the bus: the servo from ArrayCommand (its actuator id),
 the wheel driver from RawCommand (its index). The sim applies these, not the HIL channels.
 
 Lockstep rule (docs/can.md): the FC sends its cycle's ArrayCommand (when due) and then its
@@ -62,9 +63,26 @@ class ActuatorNodes:
         self.wheel_duty = [0.0, 0.0]           # last RawCommand per wheel driver, -1..1
         self.frames_rx: list[can.Message] = []  # for the recorder, taken by the bench
         self.frames_tx: list[can.Message] = []
+        self._pending_rx: list[can.Message] = []  # frames read while waiting for echoes
+        self._queued: list[can.Message] = []      # service responses, sent at the next period start
+        self._own_ids = {n.spec.node_id for n in self.nodes}
         self._tilt_range = physics.params.servo.range_rad
         self._volt = physics.params.wheel_motor.voltage_max_v
         self.last_rx = "nothing yet"
+
+    def stats(self, window_s: float, bitrate: float = 1_000_000.0) -> dict:
+        """Bus statistics since the last call: frames/s, load %, lost and bad transfers, error frames."""
+        rx = self.rx.stats
+        tx_frames = sum(n.codec.stats.frames_tx for n in self.nodes)
+        prev = getattr(self, "_prev", (0, 0, 0))
+        d_rx, d_tx, d_bits = rx.frames_rx - prev[0], tx_frames - prev[1], rx.bits_rx - prev[2]
+        self._prev = (rx.frames_rx, tx_frames, rx.bits_rx)
+        # a node's own frames are on the bus too: count them at the FC's average frame size
+        bits = d_bits + d_tx * dc.frame_bits(8)
+        return {"frames_rx_per_s": d_rx / window_s, "frames_tx_per_s": d_tx / window_s,
+                "bus_load_pct": 100.0 * bits / (bitrate * window_s), "lost_transfers": rx.lost_transfers,
+                "bad_transfers": rx.bad_transfers, "error_frames": rx.error_frames,
+                "silent_nodes": [n.spec.name for n in self.nodes if n.silent]}
 
     def silence(self, name: str) -> None:
         """The node stops talking and stops acting on commands (a pulled connector)."""
@@ -79,7 +97,15 @@ class ActuatorNodes:
 
     # --- node -> bus ---------------------------------------------------------------------------
     def publish(self, t_us: int) -> None:
-        """Send what each live node has due at this period start."""
+        """Send what each live node has due at this period start, and wait for the hub's echo.
+
+        The echo means the frames are in the FC's socket before HIL_SENSOR is written, so the
+        FC takes them into this cycle: the run stays deterministic (the bus is opened as
+        `<channel>+echo` on the loopback hub)."""
+        sent: list[can.Message] = list(self._queued)
+        self._queued.clear()
+        for frame in sent:
+            self.bus.send(frame)
         gt = None
         for n in self.nodes:
             if n.silent:
@@ -95,7 +121,24 @@ class ActuatorNodes:
             for p in payloads:
                 for frame in n.codec.encode(p):
                     self.bus.send(frame)
-                    self.frames_tx.append(frame)
+                    sent.append(frame)
+        self.frames_tx.extend(sent)
+        if sent and self.echo:
+            self._await_echo(sent[-1], t_us)
+
+    echo = True
+
+    def _await_echo(self, last: can.Message, t_us: int) -> None:
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
+            if msg is None:
+                raise CanTimeout(f"CAN: the hub did not echo the nodes' frames for time_usec={t_us} within "
+                                 f"{self.timeout_s} s on {self.bus.channel_info}")
+            if msg.arbitration_id == last.arbitration_id and bytes(msg.data) == bytes(last.data):
+                return
+            if (msg.arbitration_id & 0x7F) not in self._own_ids:
+                self._pending_rx.append(msg)
 
     def _status(self, spec: NodeSpec, gt) -> object:
         i = spec.index
@@ -118,18 +161,35 @@ class ActuatorNodes:
         s.power_rating_pct = min(100, round(100 * abs(self.wheel_duty[i])))
         return s
 
+    def _answer_node_info(self, r: dc.Received, t_us: int) -> None:
+        for n in self.nodes:
+            if n.spec.node_id == r.dest_node_id and not n.silent:
+                resp = dc.uavcan.protocol.GetNodeInfo.Response()
+                resp.name = f"doublebee.{n.spec.name}"
+                resp.status.uptime_sec = t_us // 1_000_000
+                resp.software_version.major, resp.software_version.minor = 0, 1
+                resp.hardware_version.major = 1
+                self._queued.extend(n.codec.encode_service(resp, r.source_node_id, request=False,
+                                                           transfer_id=r.transfer_id))
+
     # --- bus -> nodes ------------------------------------------------------------------------
     def take_commands(self, t_us: int) -> None:
         """Read the FC's commands of this cycle (up to its RawCommand); raise CanTimeout."""
         deadline = time.monotonic() + self.timeout_s
         while True:
-            msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
+            msg = self._pending_rx.pop(0) if self._pending_rx else self.bus.recv(max(0.0, deadline - time.monotonic()))
             if msg is None:
                 raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
                                  f"within {self.timeout_s} s on {self.bus.channel_info}; last CAN transfer: {self.last_rx}")
+            if (msg.arbitration_id & 0x7F) in self._own_ids:
+                continue  # an echo of our own frame
             self.frames_rx.append(msg)
             r = self.rx.feed(msg)
             if r is None or r.source_node_id != self.fc_node_id:
+                continue
+            if r.service:
+                if r.request and r.data_type_id == dc.DTID_GET_NODE_INFO:
+                    self._answer_node_info(r, t_us)
                 continue
             self.last_rx = f"type {r.data_type_id} transfer {r.transfer_id}"
             if r.data_type_id == dc.DTID_ARRAY_COMMAND:

@@ -53,3 +53,31 @@ def test_a_silent_wheel_node_is_reported_and_the_fc_disarms(make_bench):
     assert 1.0 <= detect_s <= 3.5  # CAN_NODE_TIMEOUT = 2 s after the last NodeStatus (sent at 1 Hz)
     b.run_for(0.05)
     assert not b.vehicle.armed
+
+
+def test_can_frames_and_bus_statistics_are_recorded(make_bench):
+    import json
+    b = make_bench()
+    ground_scenario(b, 2.0)
+    b.close()
+    with open(b.mcap_path, "rb") as f:
+        msgs = [(ch.topic, m.data) for _, ch, m in make_reader(f).iter_messages()]
+    rx = [d for t, d in msgs if t == "/can/frames/rx"]
+    tx = [d for t, d in msgs if t == "/can/frames/tx"]
+    stats = [json.loads(d) for t, d in msgs if t == "/can/stats"]
+    assert len(rx) > 400 * 3 and len(tx) > 20
+    ids = {int.from_bytes(d[:4], "little") & 0x1FFFFFFF for d in rx}
+    assert any((i >> 8) & 0xFFFF == dc.DTID_RAW_COMMAND for i in ids)
+    assert any((i >> 8) & 0xFFFF == dc.DTID_ARRAY_COMMAND for i in ids)
+    assert len(stats) >= 3
+    last = stats[-1]
+    assert 500 < last["frames_rx_per_s"] < 1500  # RawCommand at 400 Hz + ArrayCommand at 200 Hz (2 frames)
+    assert 0 < last["bus_load_pct"] < 100 and last["lost_transfers"] == 0 and last["bad_transfers"] == 0
+
+
+def test_the_fc_learns_each_node_by_get_node_info(make_bench):
+    b = make_bench()
+    b.run_for(2.5)
+    named = sorted(t for t in b.vehicle.status_texts if t.startswith("CAN node "))
+    assert named == ["CAN node 11: doublebee.tilt_left", "CAN node 12: doublebee.tilt_right",
+                     "CAN node 13: doublebee.wheel_left", "CAN node 14: doublebee.wheel_right"]

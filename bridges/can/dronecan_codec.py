@@ -27,6 +27,9 @@ DTID_RAW_COMMAND = 1030
 DTID_ESC_STATUS = 1034
 
 
+DTID_GET_NODE_INFO = 1     # service
+
+
 @dataclass
 class Received:
     source_node_id: int
@@ -34,6 +37,9 @@ class Received:
     transfer_id: int
     payload: Any            # dronecan CompoundValue
     frames: int
+    service: bool = False
+    request: bool = False
+    dest_node_id: int | None = None
 
 
 @dataclass
@@ -78,6 +84,21 @@ class DroneCanCodec:
         self.stats.transfers_tx += 1
         return out
 
+    def encode_service(self, payload: Any, dest_node_id: int, request: bool, transfer_id: int | None = None) -> list[can.Message]:
+        """A service request (transfer ID advanced) or response (echoing the request's ID)."""
+        dtid = dronecan.get_dronecan_data_type(payload).default_dtid
+        if transfer_id is None:
+            key = -1 - dtid  # separate counters from messages
+            transfer_id = self._tx_tid.get(key, 0)
+            self._tx_tid[key] = (transfer_id + 1) & 0x1F
+        t = Transfer(transfer_id=transfer_id, source_node_id=self.node_id, dest_node_id=dest_node_id, payload=payload,
+                     transfer_priority=self.priority, service_not_message=True, request_not_response=request)
+        out = [can.Message(arbitration_id=f.message_id, data=bytes(f.bytes), is_extended_id=True)
+               for f in t.to_frames()]
+        self.stats.frames_tx += len(out)
+        self.stats.transfers_tx += 1
+        return out
+
     def _error(self, text: str) -> None:
         self.stats.bad_transfers += 1
         if len(self.stats.last_errors) < 20:
@@ -115,9 +136,10 @@ class DroneCanCodec:
         except (TransferError, KeyError, ValueError, IndexError, struct_error) as exc:
             self._error(f"transfer {msg.arbitration_id:x}: {exc}")
             return None
-        if t.service_not_message:
-            return None  # services (GetNodeInfo) are handled by the node layer, later
         st.transfers_rx += 1
+        if t.service_not_message:
+            return Received(t.source_node_id, t.data_type_id, t.transfer_id, t.payload, len(frames),
+                            service=True, request=bool(t.request_not_response), dest_node_id=t.dest_node_id)
         src, dtid, tid = t.source_node_id, t.data_type_id, t.transfer_id
         prev = self._rx_tid.get((src, dtid))
         if prev is not None:

@@ -9,6 +9,11 @@ Hand-written because no package serves the server side of socketcand in Python.
 
 `transform`, if given, sees each (client, can_id, data) and returns the frames to forward
 instead (none, the same, or others): the hook for fault injection.
+
+A client that opens channel `<name>+echo` also gets each of its own frames back, after the
+hub has written it to every other client. On loopback TCP a written frame is in the peer's
+socket buffer, so the echo tells the sender its frames are there to be read: the bench uses
+this to keep lockstep deterministic with CAN (docs/can.md).
 """
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ class _Client:
         self.buf = b""
         self.state = "hi"     # hi -> open -> raw
         self.frames_in = 0
+        self.echo = False     # opened as "<channel>+echo": gets its own frames back, after everyone else
 
 
 class CanHub:
@@ -107,6 +113,7 @@ class CanHub:
             return
         if words[0] == "open" and c.state == "hi":
             c.state = "open"
+            c.echo = len(words) > 1 and words[1].endswith("+echo")
             c.sock.sendall(b"< ok >")
         elif words[0] == "rawmode" and c.state == "open":
             c.state = "raw"
@@ -139,6 +146,8 @@ class CanHub:
                         other.sock.sendall(line)
                     except OSError:
                         self._drop(other)
+            if c.echo:  # written to every other socket first: the echo proves the frame is there
+                c.sock.sendall(line)
 
 
 class ScaleCommand:

@@ -26,6 +26,9 @@ class CanActuatorOutput:
         self.last_seen_us: dict[int, int] = {}
         self.lost: set[int] = set()
         self.names: dict[int, str] = {}           # from GetNodeInfo
+        # built once and updated in place: building dronecan objects costs ~150 us an ArrayCommand
+        self._array = dc.array_command({0: 0.0, 1: 0.0})
+        self._raw = dc.raw_command([0.0, 0.0])
         self._info_requests: list[int] = []       # nodes to ask, as ArduPilot asks new nodes
 
     def outputs(self, t_us: int, controls: list[float]) -> list[Any]:
@@ -36,10 +39,14 @@ class CanActuatorOutput:
             out.append(dc.node_status(t_us // 1_000_000))
         if t_us >= self._next_srv_us:
             self._next_srv_us = t_us + round(1e6 / self.p["CAN_SRV_RT"])
-            out.append(dc.array_command({0: controls[hil.CH_TILT[0]], 1: controls[hil.CH_TILT[1]]}))
+            for i in (0, 1):
+                self._array.commands[i].command_value = controls[hil.CH_TILT[i]]
+            out.append(self._array)
         if t_us >= self._next_esc_us:
             self._next_esc_us = t_us + round(1e6 / self.p["CAN_ESC_RT"])
-            out.append(dc.raw_command([controls[hil.CH_WHEEL[0]], controls[hil.CH_WHEEL[1]]]))
+            for i in (0, 1):
+                self._raw.cmd[i] = max(-8191, min(8191, round(controls[hil.CH_WHEEL[i]] * 8191)))
+            out.append(self._raw)
         return out
 
     def on_transfer(self, r: dc.Received, t_us: int) -> str | None:

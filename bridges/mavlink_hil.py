@@ -75,7 +75,8 @@ class RxFrame:
 class MavlinkEndpoint:
     """Encode, send, receive and decode MAVLink 2 on one link.
 
-    `tap(direction, data)`, if set, sees every byte written ("tx") or read ("rx"), for recording.
+    `tap(direction, data)`, if set, sees every write ("tx") and every frame parsed ("rx",
+    bad data included), for recording.
     """
 
     def __init__(self, link: Link, system_id: int, component_id: int,
@@ -115,13 +116,14 @@ class MavlinkEndpoint:
         st.read_s += t1 - t0
         if not data:
             return []
-        if self.tap is not None:
-            self.tap("rx", data)
         st.bytes_rx += len(data)
         out: list[RxFrame] = []
         parsed = self.mav.parse_buffer(data) or ()
         st.parse_s += perf_counter() - t1
+        tap = self.tap
         for msg in parsed:
+            if tap is not None:  # per frame: how a stream splits into reads is timing, not data
+                tap("rx", bytes(msg.get_msgbuf()))
             if msg.get_type() == "BAD_DATA":
                 self.stats.bad_frames += 1
                 if len(self.bad) < 100:

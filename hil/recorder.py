@@ -1,8 +1,9 @@
 """MCAP recording of a run. log_time is sim time in ns, so a recording replays deterministically.
 
 Channels (docs/recording.md):
-- /hil/mavlink/tx, /hil/mavlink/rx: the exact bytes of each write to / read from the FC's HIL
-  link (one or more whole MAVLink 2 frames); concatenated they are the wire stream.
+- /hil/mavlink/tx: the exact bytes of each write to the FC's HIL link (one or more whole
+  MAVLink 2 frames). /hil/mavlink/rx: each frame received, byte-exact (and any bad data as
+  pymavlink delimited it). Concatenated, each is the wire stream of its direction.
 - /gcs/mavlink/tx, /gcs/mavlink/rx: the same for the ground-station link (one datagram each).
 - /can/frames/tx, /can/frames/rx: every CAN frame the bench's emulated nodes sent / read:
   u32 little-endian id (bit 31 = extended id), then the data bytes.

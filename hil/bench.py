@@ -54,6 +54,7 @@ class BenchConfig:
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
+    real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
 
 
 @dataclass
@@ -121,7 +122,9 @@ class Bench:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
                                            tap=lambda d, data: self._tap("gcs_" + d, data))
         if links.can is not None:
-            self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s)
+            self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s,
+                                           real=self.config.real_can_nodes)
+            self.can_nodes.bus_kwargs = {**links.can, "channel": links.can["channel"].removesuffix("+echo")}
         self._await_heartbeat()
         self.target.link_up()
         self._started = True
@@ -272,8 +275,11 @@ class Bench:
                 raise self._fc_error(t_us, str(exc)) from exc
             tm.can_rx_s += pc() - tc
             controls = list(controls)
+            tilt_range = self.params.servo.range_rad
             for i in range(2):
-                controls[hil.CH_TILT[i]] = nodes.tilt_units[i]
+                # a real servo's measured angle replaces the modelled servo's command
+                measured = nodes.measured_tilt_rad.get(i)
+                controls[hil.CH_TILT[i]] = nodes.tilt_units[i] if measured is None else measured / tilt_range
                 controls[hil.CH_WHEEL[i]] = nodes.wheel_duty[i]
             if self.recorder is not None:
                 t_ns_now = t_ns

@@ -29,6 +29,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     g.addoption("--out", default="runs/pytest", help="output folder: OUT/<plan>/run.mcap and OUT/report.json")
     g.addoption("--seed", type=int, default=1, help="seed of sensor noise and biases (default 1)")
     g.addoption("--vehicle", default=str(DEFAULT_VEHICLE), help="vehicle parameter file")
+    g.addoption("--real-can-node", action="append", default=[], metavar="NAME",
+                help="a CAN actuator node that is real hardware (not emulated; its measured angle drives the sim): "
+                     "tilt_left or tilt_right; repeatable")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -73,7 +76,8 @@ def measure(plan_record: PlanRecord, record_property: Callable) -> Callable[...,
 def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[Bench]:
     opt = request.config.getoption
     out_dir = Path(opt("--out")) / plan_record.name.replace("::", "__")
-    b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle"))))
+    b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
+                          real_can_nodes=tuple(opt("--real-can-node"))))
     wall0 = time.perf_counter()
     b.start()
     try:

@@ -51,13 +51,26 @@ class _Node:
 
 
 class ActuatorNodes:
+    """The emulated nodes; a node named in `real` is not emulated: the bench listens to the real
+    node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
+
     def __init__(self, physics: DoubleBeePhysics, bus: can.BusABC, fc_node_id: int = 10,
-                 nodes: tuple[NodeSpec, ...] = DEFAULT_NODES, timeout_s: float = 2.0) -> None:
+                 nodes: tuple[NodeSpec, ...] = DEFAULT_NODES, timeout_s: float = 2.0,
+                 real: tuple[str, ...] = ()) -> None:
         self.physics = physics
         self.bus = bus
+        self.bus_kwargs: dict = {}  # how the bench opened the bus (for tools that join it)
         self.fc_node_id = fc_node_id
         self.timeout_s = timeout_s
-        self.nodes = [_Node(n, dc.DroneCanCodec(n.node_id)) for n in nodes]
+        unknown = set(real) - {n.name for n in nodes}
+        if unknown:
+            raise KeyError(f"real CAN nodes {sorted(unknown)} unknown; nodes: {[n.name for n in nodes]}")
+        for n in nodes:
+            if n.name in real and n.kind != "servo":
+                raise ValueError(f"real CAN node {n.name}: real-actuator mode is implemented for servos only")
+        self.real = {n.node_id: n for n in nodes if n.name in real}
+        self.measured_tilt_rad: dict[int, float] = {}   # actuator id -> angle reported by a real node
+        self.nodes = [_Node(n, dc.DroneCanCodec(n.node_id)) for n in nodes if n.name not in real]
         self.rx = dc.DroneCanCodec(0)          # decoding side, shared by all emulated nodes
         self.tilt_units = [0.0, 0.0]           # last ArrayCommand per servo, -1..1
         self.wheel_duty = [0.0, 0.0]           # last RawCommand per wheel driver, -1..1
@@ -178,6 +191,9 @@ class ActuatorNodes:
         deadline = time.monotonic() + self.timeout_s
         while True:
             msg = self._pending_rx.pop(0) if self._pending_rx else self.bus.recv(max(0.0, deadline - time.monotonic()))
+            if msg is not None and msg.is_error_frame:
+                self.rx.feed(msg)  # counted
+                continue
             if msg is None:
                 raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
                                  f"within {self.timeout_s} s on {self.bus.channel_info}; last CAN transfer: {self.last_rx}")
@@ -185,6 +201,10 @@ class ActuatorNodes:
                 continue  # an echo of our own frame
             self.frames_rx.append(msg)
             r = self.rx.feed(msg)
+            if r is not None and r.source_node_id in self.real:
+                if r.data_type_id == dc.DTID_ACTUATOR_STATUS:
+                    self.measured_tilt_rad[self.real[r.source_node_id].index] = float(r.payload.position)
+                continue
             if r is None or r.source_node_id != self.fc_node_id:
                 continue
             if r.service:

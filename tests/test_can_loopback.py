@@ -81,3 +81,26 @@ def test_the_fc_learns_each_node_by_get_node_info(make_bench):
     named = sorted(t for t in b.vehicle.status_texts if t.startswith("CAN node "))
     assert named == ["CAN node 11: doublebee.tilt_left", "CAN node 12: doublebee.tilt_right",
                      "CAN node 13: doublebee.wheel_left", "CAN node 14: doublebee.wheel_right"]
+
+
+def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path):
+    """A separate process plays the real left tilt servo; the bench does not emulate it."""
+    import subprocess
+    import sys
+    from hil.bench import Bench, BenchConfig
+    b = Bench(BenchConfig(out_dir=tmp_path / "real", real_can_nodes=("tilt_left",))).start()
+    try:
+        spec = ",".join(f"{k}={v}" for k, v in b.can_nodes.bus_kwargs.items())
+        player = subprocess.Popen([sys.executable, "-m", "bridges.can.play_node", "--bus", spec, "--node-id", "11",
+                                   "--actuator-id", "0", "--offset-rad", "0.3", "--seconds", "20"])
+        b.run_for(1.0)  # idle: the FC commands 0 tilt; the real servo reports 0 + 0.3 rad
+        b.run_until(lambda: 0 in b.can_nodes.measured_tilt_rad, 5.0, "a Status from the real node")
+        b.run_for(0.5)
+        gt = b.physics.ground_truth()
+        assert b.can_nodes.measured_tilt_rad[0] == pytest.approx(0.3, abs=0.02)
+        assert gt.tilt_rad[0] == pytest.approx(0.3, abs=0.05)   # the sim follows the measurement
+        assert gt.tilt_rad[1] == pytest.approx(0.0, abs=0.02)   # the emulated right servo follows the FC
+        player.terminate()
+        player.wait(timeout=5)
+    finally:
+        b.close()

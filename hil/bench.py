@@ -291,7 +291,7 @@ class Bench:
             nodes.frames_tx.clear()
             if t_us >= self._next_can_stats_us and self.recorder is not None:
                 self._next_can_stats_us = t_us + 1_000_000
-                self._pending.append(("can_stats", t_ns, nodes.stats(1.0)))
+                self._pending.append(("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate)))
         t4 = pc()
         cmd = self.actuator_map.command(controls)
         ph.apply(cmd)

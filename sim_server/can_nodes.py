@@ -1,7 +1,7 @@
 """Emulated CAN actuator nodes: the tilt servos and the wheel drivers as DroneCAN nodes.
 
 Each node has its own node id and transfer ids, publishes NodeStatus (1 Hz) and its status
-(actuator.Status for a servo, esc.Status for a wheel driver, at STATUS_HZ) with values from
+(actuator.Status for a servo, esc.Status for a wheel driver, at [can] status_rate_hz) with values from
 the sim, answers GetNodeInfo (name doublebee.<node>, uptime from sim time), and takes its
 command from the bus: the servo from ArrayCommand (its actuator id),
 the wheel driver from RawCommand (its index). The sim applies these, not the HIL channels.
@@ -22,9 +22,6 @@ from bridges.can import dronecan_codec as dc
 
 from .physics import DoubleBeePhysics
 
-STATUS_HZ = 10.0
-
-
 @dataclass
 class NodeSpec:
     name: str
@@ -33,8 +30,11 @@ class NodeSpec:
     index: int       # actuator id or esc index; 0 = left, 1 = right
 
 
-DEFAULT_NODES = (NodeSpec("tilt_left", 11, "servo", 0), NodeSpec("tilt_right", 12, "servo", 1),
-                 NodeSpec("wheel_left", 13, "esc", 0), NodeSpec("wheel_right", 14, "esc", 1))
+def nodes_from_params(p) -> tuple[NodeSpec, ...]:
+    """The four actuator nodes with the ids of the vehicle file's [can] table."""
+    c = p.can
+    return (NodeSpec("tilt_left", c.tilt_left_node, "servo", 0), NodeSpec("tilt_right", c.tilt_right_node, "servo", 1),
+            NodeSpec("wheel_left", c.wheel_left_node, "esc", 0), NodeSpec("wheel_right", c.wheel_right_node, "esc", 1))
 
 
 class CanTimeout(RuntimeError):
@@ -55,8 +55,10 @@ class ActuatorNodes:
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
 
     def __init__(self, physics: DoubleBeePhysics, bus: can.BusABC, fc_node_id: int = 10,
-                 nodes: tuple[NodeSpec, ...] = DEFAULT_NODES, timeout_s: float = 2.0,
+                 nodes: tuple[NodeSpec, ...] | None = None, timeout_s: float = 2.0,
                  real: tuple[str, ...] = ()) -> None:
+        nodes = nodes_from_params(physics.params) if nodes is None else nodes
+        self.status_period_us = round(1e6 / physics.params.can.status_rate_hz)
         self.physics = physics
         self.bus = bus
         self.bus_kwargs: dict = {}  # how the bench opened the bus (for tools that join it)
@@ -128,7 +130,7 @@ class ActuatorNodes:
                 n.next_node_status_us = t_us + 1_000_000
                 payloads.append(dc.node_status(t_us // 1_000_000))
             if t_us >= n.next_status_us:
-                n.next_status_us = t_us + round(1e6 / STATUS_HZ)
+                n.next_status_us = t_us + self.status_period_us
                 gt = gt or self.physics.ground_truth()
                 payloads.append(self._status(n.spec, gt))
             for p in payloads:

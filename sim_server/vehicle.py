@@ -134,6 +134,16 @@ class SensorParams:
 
 
 @dataclass(frozen=True)
+class CanParams:
+    bitrate: int
+    status_rate_hz: float
+    tilt_left_node: int
+    tilt_right_node: int
+    wheel_left_node: int
+    wheel_right_node: int
+
+
+@dataclass(frozen=True)
 class PhysicsParams:
     timestep_s: float
     control_rate_hz: float
@@ -154,6 +164,7 @@ class VehicleParams:
     servo: ServoParams
     propeller: PropellerParams
     sensors: SensorParams
+    can: CanParams
     physics: PhysicsParams
     source: str = field(default="<memory>", compare=False)
 
@@ -208,6 +219,12 @@ def _build(path: Path, prefix: str, cls: type, table: dict) -> typing.Any:
 
 def _check(path: Path, p: VehicleParams) -> None:
     """Physical sanity checks that a type check cannot catch."""
+    ids = [p.can.tilt_left_node, p.can.tilt_right_node, p.can.wheel_left_node, p.can.wheel_right_node]
+    for name, nid in zip(("tilt_left_node", "tilt_right_node", "wheel_left_node", "wheel_right_node"), ids):
+        if not 1 <= nid <= 125:
+            raise ConfigError(path, f"can.{name}", f"node id {nid} outside 1..125")
+    if len(set(ids)) != len(ids):
+        raise ConfigError(path, "can", f"node ids {ids} are not distinct")
     if p.chassis_mass_kg <= 0:
         raise ConfigError(path, "vehicle.mass_total_kg", "smaller than wheels plus propeller pods")
     ratio = 1.0 / (p.physics.control_rate_hz * p.physics.timestep_s)

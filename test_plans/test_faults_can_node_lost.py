@@ -4,13 +4,11 @@ The bench's emulated left wheel node stops talking (a pulled connector). The FC 
 lost node by STATUSTEXT on the GCS link within its CAN_NODE_TIMEOUT of the last NodeStatus
 (1 Hz) and disarms. Measured from what the pilot's ground station receives.
 """
-import math
-
 import pytest
 
-pytestmark = pytest.mark.hil
-
 from bridges.mavlink_hil import Mode
+
+pytestmark = pytest.mark.hil
 
 
 def test_faults_can_node_lost(bench, vehicle, measure):
@@ -24,7 +22,8 @@ def test_faults_can_node_lost(bench, vehicle, measure):
     bench.can_nodes.silence("wheel_left")
     bench.event("fault", what="CAN node wheel_left silent")
     t0 = bench.physics.time_s
-    bench.run_until(lambda: any("CAN node 13 lost" in t for t in vehicle.status_texts), timeout_s + 2.0,
+    node = bench.params.can.wheel_left_node
+    bench.run_until(lambda: any(f"CAN node {node} lost" in t for t in vehicle.status_texts), timeout_s + 2.0,
                     "STATUSTEXT reporting the lost node")
     measure("node_loss_report_s", bench.physics.time_s - t0, "s", low=timeout_s - 1.0, high=timeout_s + 1.0)
     bench.run_until(lambda: not vehicle.armed, 0.1, "disarm after the node loss")

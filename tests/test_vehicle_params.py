@@ -56,6 +56,8 @@ def test_a_step_coarser_than_1khz_is_refused(tmp_path):
     (r"^size_m = .*$", "size_m = [0.1, 0.2]", r"vehicle.size_m: expected a list of 3"),
     (r"^rate_hz = 50.0.*$", "rate_hz = 70.0", r"sensors.rangefinder.rate_hz: .*does not divide"),
     (r"^\[wheels\]$", "[wheels", r"<syntax>"),
+    (r"^wheel_left_node = .*$", "wheel_left_node = 11", r"can: node ids \[11, 12, 11, 14\] are not distinct"),
+    (r"^tilt_left_node = .*$", "tilt_left_node = 200", r"can.tilt_left_node: node id 200 outside"),
 ])
 def test_bad_files_give_one_line_naming_file_and_field(tmp_path, pattern, replacement, message):
     path = _variant(tmp_path, pattern, replacement)

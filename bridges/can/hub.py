@@ -53,6 +53,7 @@ class CanHub:
         self._thread: threading.Thread | None = None
         self.frames = 0
         self.malformed = 0
+        self._out: dict[_Client, list[bytes]] = {}
 
     # --- life cycle ----------------------------------------------------------------------
     def start(self) -> "CanHub":
@@ -99,14 +100,22 @@ class CanHub:
             self._drop(c)
             return
         c.buf += data
+        self._out: dict[_Client, list[bytes]] = {}
         while True:
             start = c.buf.find(b"<")
             end = c.buf.find(b">", start + 1)
             if start < 0 or end < 0:
                 c.buf = c.buf[start:] if start >= 0 else b""
-                return
+                break
             self._command(c, c.buf[start + 1:end].decode("ascii", "replace").split())
             c.buf = c.buf[end + 1:]
+        # one write per receiver for everything this read carried: fewer syscalls and wake-ups
+        for other, lines in self._out.items():
+            if other.sock in self._clients:
+                try:
+                    other.sock.sendall(b"".join(lines))
+                except OSError:
+                    self._drop(other)
 
     def _command(self, c: _Client, words: list[str]) -> None:
         if not words:
@@ -140,14 +149,11 @@ class CanHub:
             self.frames += 1
             ident = f"{fid:08X}" if ext else f"{fid:03X}"
             line = f"< frame {ident} {time.time():.6f} {fdata.hex().upper()} >".encode()
-            for other in list(self._clients.values()):
+            for other in self._clients.values():
                 if other is not c and other.state == "raw":
-                    try:
-                        other.sock.sendall(line)
-                    except OSError:
-                        self._drop(other)
-            if c.echo:  # written to every other socket first: the echo proves the frame is there
-                c.sock.sendall(line)
+                    self._out.setdefault(other, []).append(line)
+        if c.echo and frames:  # queued after every other client: the echo proves the frames are there
+            self._out.setdefault(c, []).append(line)
 
 
 class ScaleCommand:

@@ -282,11 +282,8 @@ class Bench:
                 controls[hil.CH_TILT[i]] = nodes.tilt_units[i] if measured is None else measured / tilt_range
                 controls[hil.CH_WHEEL[i]] = nodes.wheel_duty[i]
             if self.recorder is not None:
-                t_ns_now = t_ns
-                for m in nodes.frames_rx:
-                    self._pending.append(("can_rx", t_ns_now, _can_bytes(m)))
-                for m in nodes.frames_tx:
-                    self._pending.append(("can_tx", t_ns_now, _can_bytes(m)))
+                self._pending += [("can_rx", t_ns, _can_bytes(m)) for m in nodes.frames_rx]
+                self._pending += [("can_tx", t_ns, _can_bytes(m)) for m in nodes.frames_tx]
             nodes.frames_rx.clear()
             nodes.frames_tx.clear()
             if t_us >= self._next_can_stats_us and self.recorder is not None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import can
 
@@ -53,6 +53,8 @@ class _Node:
 class ActuatorNodes:
     """The emulated nodes; a node named in `real` is not emulated: the bench listens to the real
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
+
+    echo = True  # the bus echoes our frames (the loopback hub's `+echo` channel); see publish()
 
     def __init__(self, physics: DoubleBeePhysics, bus: can.BusABC, fc_node_id: int = 10,
                  nodes: tuple[NodeSpec, ...] | None = None, timeout_s: float = 2.0,
@@ -140,8 +142,6 @@ class ActuatorNodes:
         self.frames_tx.extend(sent)
         if sent and self.echo:
             self._await_echo(sent[-1], t_us)
-
-    echo = True
 
     def _await_echo(self, last: can.Message, t_us: int) -> None:
         deadline = time.monotonic() + self.timeout_s

@@ -84,7 +84,11 @@ class Bench:
         self.sensors = SensorSuite(self.physics, config.seed)
         self.actuator_map = ActuatorMap(self.params)
         self.target: FcTarget = make_target(config.fc, config.out_dir)
-        self.clock: Clock = LockstepClock() if self.target.lockstep else RealtimeClock()
+        self.clock: Clock = (LockstepClock() if self.target.lockstep
+                             else RealtimeClock(self.physics.control_period_s))
+        self.rtt_s: list[float] = []               # real time: HIL_SENSOR written -> its reply read
+        self._sent_at: dict[int, float] = {}
+        self._last_reply_wall = 0.0
         self.vehicle = Vehicle(self)
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
@@ -125,6 +129,7 @@ class Bench:
             self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s,
                                            real=self.config.real_can_nodes)
             self.can_nodes.bus_kwargs = {**links.can, "channel": links.can["channel"].removesuffix("+echo")}
+            self.can_nodes.lockstep = self.clock.lockstep
         self._await_heartbeat()
         self.target.link_up()
         self._started = True
@@ -222,7 +227,7 @@ class Bench:
         tm = self.timing
         t0 = pc()
         ph = self.physics
-        self.clock.wait_until(ph.time_s)
+        self.clock.wait_until(ph.time_s, None if self.clock.lockstep else self._idle_realtime)
         s = self.sensors.sample()
         t_us = s.time_us
         t_ns = t_us * 1000
@@ -262,7 +267,11 @@ class Bench:
             self._flush_pending()
             rec.proto("ground_truth", t_ns, vars(ph.ground_truth()))
         t3 = pc()
-        controls = hil_controls = self._await_actuators(t_us)
+        if self.clock.lockstep:
+            controls = hil_controls = self._await_actuators(t_us)
+        else:
+            self._sent_at[t_us] = t2
+            controls = hil_controls = self._latest_actuators(t_us)
         if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
             for f in self.gcs.drain():
                 self.vehicle.on_message(f.msg)
@@ -270,7 +279,7 @@ class Bench:
         if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
             tc = pc()
             try:
-                nodes.take_commands(t_us)
+                nodes.take_commands(t_us, block=self.clock.lockstep)
             except (CanTimeout, OSError, can.CanError) as exc:
                 raise self._fc_error(t_us, str(exc)) from exc
             tm.can_rx_s += pc() - tc
@@ -340,6 +349,48 @@ class Bench:
                 reason = self.target.health()
                 if reason:
                     raise self._fc_error(t_us, reason)
+
+    def _idle_realtime(self, timeout_s: float) -> None:
+        """Real time, between periods: read replies as they arrive, so round trips are true."""
+        assert self.endpoint is not None
+        try:
+            frames = self.endpoint.receive(timeout_s)
+        except LinkClosedError as exc:
+            raise self._fc_error(-1, str(exc)) from exc
+        self._take_replies(frames)
+
+    def _take_replies(self, frames: list) -> None:
+        now = time.perf_counter()
+        for f in frames:
+            msg = f.msg
+            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                sent = self._sent_at.pop(msg.time_usec, None)
+                if sent is not None:
+                    self.rtt_s.append(time.perf_counter() - sent)
+                self._last_controls = list(msg.controls)
+                self._last_reply_wall = now
+            elif self.gcs is None:
+                self.vehicle.on_message(msg)
+
+    def _latest_actuators(self, t_us: int) -> list[float]:
+        """Real time: whatever replies have arrived, without waiting; the latest wins."""
+        assert self.endpoint is not None
+        now = time.perf_counter()
+        try:
+            self._take_replies(self.endpoint.drain())
+        except LinkClosedError as exc:
+            raise self._fc_error(t_us, str(exc)) from exc
+        if len(self._sent_at) > 1000:  # replies that never came: keep the map bounded
+            for k in sorted(self._sent_at)[:-1000]:
+                del self._sent_at[k]
+        if self._last_reply_wall and now - self._last_reply_wall > self.config.fc_timeout_s:
+            raise self._fc_error(t_us, f"no reply within {self.config.fc_timeout_s} s (wall, real time)")
+        if not self._last_reply_wall:
+            self._last_reply_wall = now
+        reason = self.target.health()
+        if reason:
+            raise self._fc_error(t_us, reason)
+        return self._last_controls
 
     def _fc_error(self, t_us: int, why: str) -> FcLinkError:
         assert self.endpoint is not None

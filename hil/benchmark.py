@@ -95,3 +95,46 @@ def format_report(r: dict) -> str:
         f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
     ]
     return "\n".join(lines)
+
+
+def _quantile_ms(xs: list[float], q: float) -> float:
+    if not xs:
+        return math.nan
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))] * 1e3
+
+
+def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
+                           vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
+    """The ground-recovery scenario on the wall clock: period error and round-trip statistics."""
+    with tempfile.TemporaryDirectory() as tmp:
+        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path))
+        with b:
+            b.hold_at_pitch(math.radians(-20.0))
+            b.run_for(1.2)
+            b.vehicle.set_mode(Mode.GROUND)
+            b.vehicle.arm()
+            b.release()
+            clock = b.clock
+            n0, r0 = len(clock.errors_s), len(b.rtt_s)  # type: ignore[attr-defined]
+            missed0 = clock.missed_deadlines  # type: ignore[attr-defined]
+            b.run_for(sim_s)
+    errors = clock.errors_s[n0:]  # type: ignore[attr-defined]
+    rtt = b.rtt_s[r0:]
+    return {"periods": len(errors), "replies": len(rtt), "pitch_deg": math.degrees(b.physics.pitch_rad()),
+            "period_err_p50_ms": _quantile_ms(errors, 0.5), "period_err_p99_ms": _quantile_ms(errors, 0.99),
+            "period_err_max_ms": max(errors) * 1e3 if errors else math.nan,
+            "rtt_p50_ms": _quantile_ms(rtt, 0.5), "rtt_p99_ms": _quantile_ms(rtt, 0.99),
+            "missed_deadlines": clock.missed_deadlines - missed0,  # type: ignore[attr-defined]
+            "rate_hz": 1.0 / b.physics.control_period_s}
+
+
+def format_realtime_report(r: dict) -> str:
+    return "\n".join([
+        f"real time, {r['rate_hz']:.0f} Hz sensor packets on the wall clock, emulated FC without lockstep, pty link:",
+        f"  {r['periods']} periods, {r['replies']} replies matched to their HIL_SENSOR, {r['missed_deadlines']} missed deadlines",
+        f"  period error p50 {r['period_err_p50_ms']:.3f} ms, p99 {r['period_err_p99_ms']:.3f} ms, max {r['period_err_max_ms']:.3f} ms",
+        f"  round trip (HIL_SENSOR written -> its HIL_ACTUATOR_CONTROLS read) p50 {r['rtt_p50_ms']:.3f} ms, p99 {r['rtt_p99_ms']:.3f} ms",
+        f"  pitch at the end {r['pitch_deg']:.2f} deg (balancing on a one-period-late command)",
+        f"period_err_p99_ms={r['period_err_p99_ms']:.3f} rtt_p50_ms={r['rtt_p50_ms']:.3f} rtt_p99_ms={r['rtt_p99_ms']:.3f}",
+    ])

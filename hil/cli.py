@@ -35,8 +35,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .benchmark import format_report, run_benchmark
+    from .benchmark import format_realtime_report, format_report, run_benchmark, run_realtime_benchmark
     kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
+    if args.realtime:
+        fc = args.fc if args.fc != "loopback" else "loopback:realtime"
+        print(format_realtime_report(run_realtime_benchmark(sim_s=min(args.seconds, 10.0), fc=fc, **kw)))
+        return 0
     r = run_benchmark(sim_s=args.seconds, fc=args.fc, **kw)
     print(format_report(r))
     return 0
@@ -62,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--seconds", type=float, default=20.0, help="sim seconds of the full-stack run")
     b.add_argument("--fc", default="loopback")
     b.add_argument("--vehicle", help="vehicle parameter file (its [physics] sets the rates)")
+    b.add_argument("--realtime", action="store_true",
+                   help="wall-clock mode, as with real hardware: period error and round-trip statistics")
     b.set_defaults(func=cmd_bench)
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")

@@ -85,9 +85,11 @@ class LoopbackFc(FcTarget):
 
     def __init__(self, args: str, workdir: Path) -> None:
         # `loopback:NAME=VALUE,...`: FC parameter overrides, and hub_scale=DTID:FACTOR for the hub
+        # `realtime`: the FC runs on the wall clock with no lockstep flag, as real hardware does
         items = [a for a in args.split(",") if a]
         self.hub_scale = next((a.split("=", 1)[1] for a in items if a.startswith("hub_scale=")), None)
-        self.args = [a for a in items if not a.startswith("hub_scale=")]
+        self.lockstep = "realtime" not in items
+        self.args = [a for a in items if not a.startswith("hub_scale=") and a != "realtime"]
         self.workdir = workdir
         self.proc: subprocess.Popen | None = None
         self.link: PtyLink | None = None
@@ -131,6 +133,8 @@ class LoopbackFc(FcTarget):
                "--can", can_spec, "--stats", str(self.stats_path)]
         for a in self.args:
             cmd += ["--param", a]
+        if not self.lockstep:
+            cmd.append("--realtime")
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
         return FcLinks(self.link, gcs, self.bench_can(can_kw))

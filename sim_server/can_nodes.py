@@ -55,6 +55,7 @@ class ActuatorNodes:
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
 
     echo = True  # the bus echoes our frames (the loopback hub's `+echo` channel); see publish()
+    lockstep = True  # in real time nobody waits: no echo wait, commands taken as they come
 
     def __init__(self, physics: DoubleBeePhysics, bus: can.BusABC, fc_node_id: int = 10,
                  nodes: tuple[NodeSpec, ...] | None = None, timeout_s: float = 2.0,
@@ -140,7 +141,7 @@ class ActuatorNodes:
                     self.bus.send(frame)
                     sent.append(frame)
         self.frames_tx.extend(sent)
-        if sent and self.echo:
+        if sent and self.echo and self.lockstep:
             self._await_echo(sent[-1], t_us)
 
     def _await_echo(self, last: can.Message, t_us: int) -> None:
@@ -188,18 +189,23 @@ class ActuatorNodes:
                                                            transfer_id=r.transfer_id))
 
     # --- bus -> nodes ------------------------------------------------------------------------
-    def take_commands(self, t_us: int) -> None:
-        """Read the FC's commands of this cycle (up to its RawCommand); raise CanTimeout."""
+    def take_commands(self, t_us: int, block: bool = True) -> None:
+        """Read the FC's commands of this cycle (up to its RawCommand); raise CanTimeout.
+
+        With block=False (real time) take whatever has arrived and keep the latest."""
         deadline = time.monotonic() + self.timeout_s
         while True:
-            msg = self._pending_rx.pop(0) if self._pending_rx else self.bus.recv(max(0.0, deadline - time.monotonic()))
+            wait = max(0.0, deadline - time.monotonic()) if block else 0.0
+            msg = self._pending_rx.pop(0) if self._pending_rx else self.bus.recv(wait)
             if msg is not None and msg.is_error_frame:
                 self.rx.feed(msg)  # counted
                 continue
+            if msg is None and not block:
+                return
             if msg is None:
                 raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
                                  f"within {self.timeout_s} s on {self.bus.channel_info}; last CAN transfer: {self.last_rx}")
-            if (msg.arbitration_id & 0x7F) in self._own_ids:
+            if (msg.arbitration_id & 0x7F) in self._own_ids and msg.is_extended_id:
                 continue  # an echo of our own frame
             self.frames_rx.append(msg)
             r = self.rx.feed(msg)
@@ -225,4 +231,5 @@ class ActuatorNodes:
                         self.wheel_duty[i] = max(-1.0, min(1.0, cmd[i] / 8191.0))
                     elif not self._live("esc", i):
                         self.wheel_duty[i] = 0.0  # a dead driver drives nothing
-                return
+                if block:
+                    return

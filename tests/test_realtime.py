@@ -1,0 +1,40 @@
+"""Real-time mode, as with real hardware: wall-clock sensor packets, no lockstep flag, the
+latest command applied. Run against the emulated FC over a pty; no timing is asserted here
+(figures come from `hil bench --realtime`)."""
+import math
+
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink
+
+from conftest import ground_scenario
+
+
+def test_realtime_loop_against_the_emulated_fc_without_lockstep(make_bench):
+    b = make_bench("rt", fc="loopback:realtime")
+    assert not b.clock.lockstep and b.endpoint.link.url.startswith("pty:/dev/pts/")
+    ground_scenario(b, 2.0)
+    assert abs(math.degrees(b.physics.pitch_rad())) < 5.0  # balances on one-period-late commands
+    periods = b.timing.cycles
+    assert len(b.clock.errors_s) >= periods - 1 and len(b.rtt_s) > 0.9 * periods
+    assert all(r > 0 for r in b.rtt_s)
+    b.close()
+    mav = mavlink.MAVLink(None, 1, 1)
+    mav.robust_parsing = True
+    with open(b.mcap_path, "rb") as f:
+        replies = [m for _, ch, msg in make_reader(f).iter_messages(topics=["/hil/mavlink/rx"])
+                   for m in mav.parse_buffer(msg.data) or [] if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
+    assert len(replies) > 0.9 * periods
+    assert all(not (m.flags & 1) for m in replies)  # no lockstep flag from a real-time FC
+
+
+def test_hil_bench_realtime_prints_the_figures_line():
+    import subprocess
+    import sys
+    from pathlib import Path
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "--realtime", "--seconds", "2"],
+                       cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    last = r.stdout.strip().splitlines()[-1]
+    keys = [kv.split("=")[0] for kv in last.split()]
+    assert keys == ["period_err_p99_ms", "rtt_p50_ms", "rtt_p99_ms"]
+    assert all(float(kv.split("=")[1]) >= 0 for kv in last.split())

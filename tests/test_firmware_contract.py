@@ -1,0 +1,117 @@
+"""The emulated FC against docs/firmware-contract.md: the machine-read block is the contract."""
+import json
+import re
+from collections import Counter
+from pathlib import Path
+
+import can as pycan
+import pytest
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges import mavlink_hil as hil
+from bridges.can import dronecan_codec as dc
+from ci.params import PARAM_DEFS
+
+from conftest import ground_scenario
+
+DOC = Path(__file__).resolve().parent.parent / "docs" / "firmware-contract.md"
+
+
+@pytest.fixture(scope="module")
+def contract():
+    block = re.search(r"```json\n(.*?)```", DOC.read_text(), re.S)
+    return json.loads(block.group(1))
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A 3 s loopback run; its recording, decoded."""
+    from hil.bench import Bench, BenchConfig
+    b = Bench(BenchConfig(out_dir=tmp_path_factory.mktemp("contract"))).start()
+    try:
+        ground_scenario(b, 3.0)
+        t_end = b.physics.time_s
+    finally:
+        b.close()
+    mav = {k: mavlink.MAVLink(None, 1, 1) for k in ("hil_tx", "hil_rx", "gcs_rx")}
+    for m in mav.values():
+        m.robust_parsing = True
+    out = {"hil_tx": [], "hil_rx": [], "gcs_rx": [], "can_rx": [], "t_end": t_end}
+    topics = {"/hil/mavlink/tx": "hil_tx", "/hil/mavlink/rx": "hil_rx", "/gcs/mavlink/rx": "gcs_rx"}
+    with open(b.mcap_path, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages():
+            if ch.topic in topics:
+                key = topics[ch.topic]
+                out[key] += [(msg.log_time * 1e-9, m) for m in mav[key].parse_buffer(msg.data) or []]
+            elif ch.topic == "/can/frames/rx":
+                out["can_rx"].append((msg.log_time * 1e-9, msg.data))
+    return out
+
+
+def test_static_parts_match_the_code(contract):
+    assert contract["channels"] == {"thrust": list(hil.CH_THRUST), "tilt": list(hil.CH_TILT), "wheel": list(hil.CH_WHEEL)}
+    assert contract["modes"] == {m.name: int(m) for m in hil.Mode}
+    assert contract["mavlink"]["fc_compid"] == hil.FC_COMPONENT_ID and contract["mavlink"]["sim_compid"] == hil.SIM_COMPONENT_ID
+    assert contract["hil_link"]["fields_updated"] == hil.FIELDS_ALL_SIM
+    c = contract["can"]
+    assert c["fc_node_id"] == PARAM_DEFS["CAN_NODE"][0]
+    assert c["array_command_hz"] == PARAM_DEFS["CAN_SRV_RT"][0] and c["raw_command_hz"] == PARAM_DEFS["CAN_ESC_RT"][0]
+    assert c["node_timeout_s"] == PARAM_DEFS["CAN_NODE_TIMEOUT"][0]
+
+
+def test_one_reply_per_hil_sensor_with_its_time_and_the_lockstep_flag(contract, run):
+    sensors = [m for _, m in run["hil_tx"] if m.get_type() == "HIL_SENSOR"]
+    replies = [m for _, m in run["hil_rx"] if m.get_type() == contract["hil_link"]["fc_replies_per_hil_sensor"]]
+    assert [m.time_usec for m in replies] == [m.time_usec for m in sensors]
+    bit = 1 << contract["hil_link"]["lockstep_flag_bit"]
+    assert all(m.flags & bit for m in replies)
+    for name, (lo, hi) in contract["channel_ranges"].items():
+        for ch in contract["channels"][name]:
+            assert all(lo <= m.controls[ch] <= hi for m in replies)
+    flags = 0
+    for f in contract["hil_link"]["fc_base_mode_flags"]:
+        flags |= getattr(mavlink, f)
+    assert all(m.mode & flags == flags for m in replies)
+    assert {m.get_type() for _, m in run["hil_tx"]} == set(contract["hil_link"]["bench_sends"])
+
+
+def _rate(items, t_end, t_from=0.5):
+    return sum(1 for t, _ in items if t >= t_from) / (t_end - t_from)
+
+
+def test_heartbeat_and_telemetry_rates(contract, run):
+    t_end = run["t_end"]
+    hb = [(t, m) for t, m in run["hil_rx"] if m.get_type() == "HEARTBEAT"]
+    # periodic at 1 Hz plus one per mode or arming change (two in the scenario)
+    assert abs(_rate(hb, t_end) - contract["hil_link"]["fc_heartbeat_hz"]) <= 1.0
+    by_type: dict[str, list] = {}
+    for t, m in run["gcs_rx"]:
+        by_type.setdefault(m.get_type(), []).append((t, m))
+    for name, hz in contract["gcs_link"]["telemetry_hz"].items():
+        got = _rate(by_type.get(name, []), t_end)
+        assert abs(got - hz) <= max(1.0, 0.1 * hz), f"{name}: {got:.1f} Hz, contract {hz} Hz"
+
+
+def test_can_rates_and_order(contract, run):
+    c = contract["can"]
+    dec = dc.DroneCanCodec(0)
+    transfers = []
+    for t, data in run["can_rx"]:
+        can_id = int.from_bytes(data[:4], "little") & 0x1FFFFFFF
+        r = dec.feed(pycan.Message(arbitration_id=can_id, data=data[4:], is_extended_id=True))
+        if r is not None and r.source_node_id == c["fc_node_id"] and not r.service:
+            transfers.append((t, r.data_type_id))
+    counts = Counter(d for t, d in transfers if t >= 0.5)
+    span = run["t_end"] - 0.5
+    assert abs(counts[dc.DTID_RAW_COMMAND] / span - c["raw_command_hz"]) <= 0.02 * c["raw_command_hz"]
+    assert abs(counts[dc.DTID_ARRAY_COMMAND] / span - c["array_command_hz"]) <= 0.02 * c["array_command_hz"]
+    assert abs(counts[dc.DTID_NODE_STATUS] / span - c["node_status_hz"]) <= 1.0
+    # within a cycle (one sim time stamp) the order is NodeStatus, ArrayCommand, RawCommand
+    names = {dc.DTID_NODE_STATUS: "NodeStatus", dc.DTID_ARRAY_COMMAND: "ArrayCommand", dc.DTID_RAW_COMMAND: "RawCommand"}
+    by_cycle: dict[float, list[str]] = {}
+    for t, d in transfers:
+        by_cycle.setdefault(t, []).append(names[d])
+    order = c["order_per_cycle"]
+    for seq in by_cycle.values():
+        assert seq == [n for n in order if n in seq] and seq[-1] == "RawCommand"

@@ -115,6 +115,8 @@ class Bench:
         return self.config.out_dir / "run.mcap"
 
     def start(self) -> "Bench":
+        if self._started:
+            return self
         if self.config.record:
             self.recorder = McapRecorder(self.mcap_path, {
                 "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,

@@ -7,6 +7,7 @@ Targets are registered by name, like python-can interfaces.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -65,7 +66,10 @@ def register_target(name: str) -> Callable:
 
 
 def check_target_spec(spec: str) -> Callable[[str, Path], FcTarget]:
-    """The factory for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets."""
+    """The factory for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets.
+    A bare device path (`/dev/ttyACM0,921600`) means `serial:`, as in MAVProxy."""
+    if spec.startswith("/"):
+        return _TARGETS["serial"]
     factory = _TARGETS.get(spec.partition(":")[0])
     if factory is None:
         raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(sorted(_TARGETS))}")
@@ -73,7 +77,37 @@ def check_target_spec(spec: str) -> Callable[[str, Path], FcTarget]:
 
 
 def make_target(spec: str, workdir: Path) -> FcTarget:
-    return check_target_spec(spec)(spec.partition(":")[2], workdir)
+    args = spec if spec.startswith("/") else spec.partition(":")[2]
+    return check_target_spec(spec)(args, workdir)
+
+
+@register_target("serial")
+class SerialFc(FcTarget):
+    """A real flight controller on a serial port (a Cube Orange's USB): `serial:/dev/ttyACM0,921600`.
+
+    Real hardware cannot lockstep, so the bench runs in real time. Ground-station traffic
+    shares the port, as on a Cube's USB; CAN is not bridged from here."""
+
+    lockstep = False
+
+    def __init__(self, args: str, workdir: Path) -> None:
+        self.url = args
+        self.link: Link | None = None
+
+    def open(self) -> FcLinks:
+        self.link = open_link(self.url if "," in self.url else self.url + ",921600")
+        return FcLinks(self.link)
+
+    def health(self) -> str | None:
+        return None
+
+    def close(self) -> dict:
+        if self.link is not None:
+            self.link.close()
+        return {}
+
+    def describe(self) -> str:
+        return f"flight controller on serial {self.url}"
 
 
 @register_target("loopback")
@@ -103,7 +137,8 @@ class LoopbackFc(FcTarget):
         port_file = self.workdir / "can_hub.port"
         port_file.unlink(missing_ok=True)
         self._hub_log = open(self.workdir / "can_hub.log", "wb")
-        cmd = [sys.executable, "-m", "bridges.can.hub", "--port", "0", "--port-file", str(port_file)]
+        cmd = [sys.executable, "-m", "bridges.can.hub", "--port", "0", "--port-file", str(port_file),
+               "--parent-pid", str(os.getpid())]
         if self.hub_scale:
             cmd += ["--scale", self.hub_scale]
         self.hub = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._hub_log, stderr=subprocess.STDOUT)

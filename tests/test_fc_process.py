@@ -91,3 +91,12 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
         except (McapError, EOFError):
             pass  # the unfinished tail
     assert n > 1000  # ~3 s at 400 Hz, minus at most the open chunk
+    # and nothing of the bench is left running: the FC sees its pty close, the CAN hub its parent go
+    import time
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        left = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True).stdout.split()
+        if not left:
+            break
+        time.sleep(0.1)
+    assert not left, f"processes left behind: {left}"

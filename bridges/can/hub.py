@@ -18,6 +18,7 @@ this to keep lockstep deterministic with CAN (docs/can.md).
 from __future__ import annotations
 
 import argparse
+import os
 import selectors
 import socket
 import sys
@@ -70,8 +71,11 @@ class CanHub:
             c.sock.close()
         self._server.close()
 
-    def serve_forever(self) -> None:
+    def serve_forever(self, parent_pid: int | None = None) -> None:
+        """Serve until stop(), or until the parent process is gone (no orphan hubs)."""
         while not self._stop.is_set():
+            if parent_pid is not None and os.getppid() != parent_pid:
+                return
             for key, _ in self._sel.select(timeout=0.1):
                 if key.fileobj is self._server:
                     self._accept()
@@ -195,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0, help="0 = a free port")
     ap.add_argument("--port-file", type=Path, help="write the bound port here once listening")
+    ap.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
     ap.add_argument("--scale", metavar="DTID:FACTOR", help="fault injection: scale commands of this DroneCAN "
                                                           "type in flight, e.g. 1010:0.5 (ArrayCommand) or 1030:0.5")
     args = ap.parse_args(argv)
@@ -207,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         args.port_file.write_text(str(hub.port))
     print(f"CAN hub on {hub.host}:{hub.port}", file=sys.stderr, flush=True)
     try:
-        hub.serve_forever()
+        hub.serve_forever(parent_pid=args.parent_pid)
     except KeyboardInterrupt:
         pass
     return 0

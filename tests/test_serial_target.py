@@ -1,0 +1,51 @@
+"""`--fc serial:/dev/...`: the bench opens a serial device as it would a Cube Orange. Here the
+device is one end of a null-modem made of two real pty pairs, with the emulated FC in
+real-time mode (no lockstep, GCS on the same port) on the other end."""
+import math
+import os
+import select
+import subprocess
+import sys
+import threading
+
+from bridges.link import PtyLink
+from bridges.mavlink_hil import Mode
+from hil.bench import Bench, BenchConfig
+
+
+def _relay(a: PtyLink, b: PtyLink, stop: threading.Event) -> None:
+    fds = {a.fileno(): b, b.fileno(): a}
+    while not stop.is_set():
+        ready, _, _ = select.select(list(fds), [], [], 0.05)
+        for fd in ready:
+            try:
+                data = os.read(fd, 65536)
+            except OSError:
+                return
+            fds[fd].write(data)
+
+
+def test_serial_target_runs_real_time_against_a_device_path(tmp_path):
+    fc_side, bench_side = PtyLink(), PtyLink()
+    stop = threading.Event()
+    relay = threading.Thread(target=_relay, args=(fc_side, bench_side, stop), daemon=True)
+    relay.start()
+    fc = subprocess.Popen([sys.executable, "-m", "ci", "--link", fc_side.peer_url, "--realtime", "--gcs", "none"])
+    try:
+        b = Bench(BenchConfig(out_dir=tmp_path, fc=bench_side.slave_path + ",921600")).start()
+        assert not b.clock.lockstep and b.endpoint.link.url == f"serial:{bench_side.slave_path},921600"
+        with b:
+            b.hold_at_pitch(0.0)
+            b.run_for(1.2)
+            b.vehicle.set_mode(Mode.GROUND)  # commands on the same port, as on a Cube's USB
+            b.vehicle.arm()
+            b.release()
+            b.run_for(2.0)
+            assert abs(math.degrees(b.physics.pitch_rad())) < 5.0
+            assert len(b.rtt_s) > 0.9 * b.timing.cycles - 10
+    finally:
+        stop.set()
+        fc.terminate()
+        fc.wait(timeout=5)
+        fc_side.close()
+        bench_side.close()

@@ -51,6 +51,28 @@ def cmd_paper_table(args: argparse.Namespace) -> int:
     return main_paper_table(Path(args.report), Path(args.out) if args.out else None)
 
 
+def cmd_sitl_json(args: argparse.Namespace) -> int:
+    """Serve the physics to ArduPilot SITL (`sim_vehicle.py --model JSON:127.0.0.1`) until Ctrl-C."""
+    import math
+    from sim_server.physics import DoubleBeePhysics
+    from sim_server.sensors import SensorSuite
+    from sim_server.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
+    from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+    ph = DoubleBeePhysics(load_vehicle(args.vehicle or DEFAULT_VEHICLE))
+    srv = SitlJsonServer(ph, SensorSuite(ph, args.seed), ServoMap.load(Path(args.servo_map or DEFAULT_SERVO_MAP)),
+                         host=args.host, port=args.port, initial_pitch_rad=math.radians(args.pitch_deg))
+    print(f"JSON SITL physics on udp {args.host}:{srv.port}; run: sim_vehicle.py --model JSON:{args.host}", flush=True)
+    try:
+        while True:
+            srv.serve_once(1.0)
+    except KeyboardInterrupt:
+        st = srv.stats
+        print(f"frames {st.frames}, duplicates {st.duplicates}, lost {st.lost}, resets {st.resets}, bad {st.bad_packets}")
+        return 0
+    finally:
+        srv.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="hil", description="DoubleBee hardware-in-the-loop bench")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -69,6 +91,14 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--realtime", action="store_true",
                    help="wall-clock mode, as with real hardware: period error and round-trip statistics")
     b.set_defaults(func=cmd_bench)
+    j = sub.add_parser("sitl-json", help="serve the physics to ArduPilot SITL over its JSON backend (UDP 9002)")
+    j.add_argument("--host", default="127.0.0.1")
+    j.add_argument("--port", type=int, default=9002)
+    j.add_argument("--servo-map", help="SITL output -> actuator map (default fixtures/sitl/servo_map.toml)")
+    j.add_argument("--vehicle")
+    j.add_argument("--seed", type=int, default=1)
+    j.add_argument("--pitch-deg", type=float, default=0.0, help="start pitch on the wheels")
+    j.set_defaults(func=cmd_sitl_json)
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")
     t.add_argument("--out", help="write here (default: stdout)")

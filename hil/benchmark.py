@@ -31,14 +31,20 @@ def physics_rtf(vehicle_path: Path, sim_s: float) -> float:
     return n * ph.model.opt.timestep / (time.perf_counter() - t)
 
 
+def start_ground_recovery(b: Bench) -> None:
+    """The ground-recovery scenario up to the release: held still at -20 deg while the FC
+    calibrates its gyros, ground mode, armed, let go."""
+    b.hold_at_pitch(math.radians(-20.0))
+    b.run_for(1.2)
+    b.vehicle.set_mode(Mode.GROUND)
+    b.vehicle.arm()
+    b.release()
+
+
 def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str) -> Bench:
     b = Bench(BenchConfig(out_dir=out_dir, fc=fc, vehicle_path=vehicle_path))
     with b:
-        b.hold_at_pitch(math.radians(-20.0))
-        b.run_for(1.2)
-        b.vehicle.set_mode(Mode.GROUND)
-        b.vehicle.arm()
-        b.release()
+        start_ground_recovery(b)
         b.reset_timing()  # measure steady stepping only, not the start-up
         b.run_for(sim_s)
     return b
@@ -110,11 +116,7 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path))
         with b:
-            b.hold_at_pitch(math.radians(-20.0))
-            b.run_for(1.2)
-            b.vehicle.set_mode(Mode.GROUND)
-            b.vehicle.arm()
-            b.release()
+            start_ground_recovery(b)
             clock = b.clock
             n0, r0 = len(clock.errors_s), len(b.rtt_s)  # type: ignore[attr-defined]
             missed0 = clock.missed_deadlines  # type: ignore[attr-defined]

@@ -1,19 +1,14 @@
-import math
 from pathlib import Path
 
 import pytest
 
-from bridges.mavlink_hil import Mode
 from hil.bench import Bench, BenchConfig
+from hil.benchmark import start_ground_recovery
 
 
 def ground_scenario(bench: Bench, seconds: float) -> None:
     """The ground-recovery scenario, shortened: hold at -20 deg, ground mode, arm, release, run."""
-    bench.hold_at_pitch(math.radians(-20.0))
-    bench.run_for(1.2)  # still: the FC calibrates its gyros
-    bench.vehicle.set_mode(Mode.GROUND)
-    bench.vehicle.arm()
-    bench.release()
+    start_ground_recovery(bench)
     bench.run_for(seconds)
 
 

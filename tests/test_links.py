@@ -1,6 +1,5 @@
 """Links: a real pty pair with pyserial on the far end, UDP and TCP on loopback, the registry."""
 import socket
-import threading
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink

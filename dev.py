@@ -16,6 +16,8 @@ ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 STAMP = VENV / ".installed"
+# a test peer, installed without its map/video dependencies (hundreds of MB the console never imports)
+MAVPROXY = ["MAVProxy==1.8.75", "defusedxml>=0.7.1", "pynmeagps"]
 
 
 def sh(*cmd: str | Path) -> None:
@@ -35,6 +37,7 @@ def setup() -> None:
     if not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime:
         sh(BIN / "python", "-m", "pip", "install", "--upgrade", "pip")
         sh(BIN / "python", "-m", "pip", "install", "-e", ROOT)
+        sh(BIN / "python", "-m", "pip", "install", "--no-deps", *MAVPROXY)
         STAMP.touch()
 
 

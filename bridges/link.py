@@ -25,6 +25,11 @@ class LinkClosedError(LinkError):
     """The peer went away (EOF, hang-up, connection reset)."""
 
 
+class PeerUnreachable(LinkClosedError):
+    """UDP: the port we send to has nobody listening (yet). For a ground-station port that is
+    normal until the ground station starts; the caller decides whether it is the end."""
+
+
 _REGISTRY: dict[str, type["Link"]] = {}
 
 
@@ -240,13 +245,13 @@ class UdpOutLink(_SocketLink):
         try:
             return self._sock.recv(65536)
         except ConnectionRefusedError as exc:
-            raise LinkClosedError(f"link {self.url}: nobody listening") from exc
+            raise PeerUnreachable(f"link {self.url}: nobody listening") from exc
 
     def write(self, data: bytes) -> None:
         try:
             self._sock.send(data)
         except ConnectionRefusedError as exc:
-            raise LinkClosedError(f"link {self.url}: nobody listening") from exc
+            raise PeerUnreachable(f"link {self.url}: nobody listening") from exc
 
 
 class _TcpStream(_SocketLink):

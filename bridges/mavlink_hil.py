@@ -14,6 +14,7 @@ from typing import Callable, Iterable
 from pymavlink.dialects.v20 import common as mavlink
 
 from .link import Link
+from .signing import SigningConfig, rejected_counts
 
 # HIL_ACTUATOR_CONTROLS.controls[] channel map (docs/wire.md)
 CH_THRUST = (0, 1)   # propeller throttle 0..1, left, right
@@ -56,7 +57,9 @@ class LinkStats:
     frames_tx: int = 0
     bytes_rx: int = 0
     bytes_tx: int = 0
-    bad_frames: int = 0
+    bad_frames: int = 0          # everything pymavlink could not accept, rejected signatures included
+    unsigned_rejected: int = 0   # with signing on: unsigned frames rejected
+    badsig_rejected: int = 0     # with signing on: frames with a wrong signature (key or timestamp)
     last_rx: str = "nothing yet"
     # wall time spent, for benchmarks: packing, writing, waiting + reading, parsing
     pack_s: float = 0.0
@@ -80,11 +83,14 @@ class MavlinkEndpoint:
     """
 
     def __init__(self, link: Link, system_id: int, component_id: int,
-                 tap: Callable[[str, bytes], None] | None = None) -> None:
+                 tap: Callable[[str, bytes], None] | None = None, signing: SigningConfig | None = None) -> None:
         self.link = link
         self.tap = tap
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
+        self.signing = signing
+        if signing is not None:
+            signing.apply(self.mav)
         self.stats = LinkStats()
         self.bad: list[bytes] = []  # the first 100 bad frames, for error messages
 
@@ -107,6 +113,17 @@ class MavlinkEndpoint:
         st.bytes_tx += len(data)
         return data
 
+    def send_raw(self, data: bytes, frames: int) -> None:
+        """Write frames another codec packed (MAVSDK's, relayed by the bench), as they are."""
+        st = self.stats
+        t1 = perf_counter()
+        self.link.write(data)
+        st.write_s += perf_counter() - t1
+        if self.tap is not None:
+            self.tap("tx", data)
+        st.frames_tx += frames
+        st.bytes_tx += len(data)
+
     def receive(self, timeout_s: float | None) -> list[RxFrame]:
         """Frames that arrive within timeout_s; bad frames are counted and kept in `bad`."""
         st = self.stats
@@ -121,6 +138,8 @@ class MavlinkEndpoint:
         parsed = self.mav.parse_buffer(data) or ()
         st.parse_s += perf_counter() - t1
         tap = self.tap
+        if self.signing is not None:
+            st.unsigned_rejected, st.badsig_rejected = rejected_counts(self.mav)
         for msg in parsed:
             if tap is not None:  # per frame: how a stream splits into reads is timing, not data
                 tap("rx", bytes(msg.get_msgbuf()))

@@ -11,6 +11,7 @@ sends, with no I/O of its own, so a process loop (`run`) or a test can drive it.
 from __future__ import annotations
 
 import argparse
+import logging
 import json
 import math
 import select
@@ -24,8 +25,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import mavlink_hil as hil
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
-from bridges.link import LinkClosedError, LinkError, open_link
+from bridges.link import LinkClosedError, LinkError, PeerUnreachable, open_link
 from bridges.mavlink_hil import Mode
+from bridges.signing import SigningConfig, SigningError
 
 from .can_out import CanActuatorOutput
 from .controllers import (AerialController, DecoupledController, GroundController, Outputs, PilotInput,
@@ -43,6 +45,10 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
     mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50_000,   # TRANS_C, the transition scale
 }
+_HEALTHY = 0xFFFFFFFF
+# AUTOPILOT_VERSION: what a ground station (MAVSDK, QGC) asks on connect. Only what the FC does.
+CAPABILITIES = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255   # 0.1.0, FIRMWARE_VERSION_TYPE_OFFICIAL
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION)
@@ -88,7 +94,9 @@ class FlightController:
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
+            "PING": self._on_ping,
         }
+        self._sender = (0, 0)
 
     # --- state reported on the wire ------------------------------------------------------
     @property
@@ -133,7 +141,10 @@ class FlightController:
     def handle(self, msg: mavlink.MAVLink_message) -> list[mavlink.MAVLink_message]:
         """Replies to the sender of msg. See take_broadcast/take_telemetry for the rest."""
         handler = self._handlers.get(msg.get_type())
-        return handler(msg) if handler else []
+        if handler is None:
+            return []
+        self._sender = (msg.get_srcSystem(), msg.get_srcComponent())  # acks go back to whoever asked
+        return handler(msg)
 
     def _on_wheel_distance(self, msg: mavlink.MAVLink_message) -> list:
         dist = (msg.distance[0], msg.distance[1])
@@ -223,12 +234,20 @@ class FlightController:
             self._next_due.pop(msg_id, None)
             self._next_any_due_us = 0
             return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
-        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            out = self._message(int(msg.param1))
+        if cmd in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            wanted = (int(msg.param1) if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE
+                      else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            out = self._message(wanted)
             if out is None:
                 return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED, f"Message {int(msg.param1)} not available")
             return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED) + [out]
         return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
+
+    def _on_ping(self, msg: mavlink.MAVLink_message) -> list:
+        """A ping request (target 0/0) is answered with the same time and sequence (MAVLink ping protocol)."""
+        if msg.target_system or msg.target_component:
+            return []
+        return [mavlink.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())]
 
     def _arm(self, arm: bool) -> list:
         cmd = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -299,7 +318,8 @@ class FlightController:
         self.decoupled.reset()
 
     def _ack(self, command: int, result: int, text: str | None = None) -> list:
-        out: list[mavlink.MAVLink_message] = [mavlink.MAVLink_command_ack_message(command, result, 0, 0, 0, 0)]
+        sysid, compid = self._sender
+        out: list[mavlink.MAVLink_message] = [mavlink.MAVLink_command_ack_message(command, result, 0, 0, sysid, compid)]
         if text:
             out.append(_statustext(text))
         return out
@@ -397,13 +417,21 @@ class FlightController:
             g = self._gyro
             return mavlink.MAVLink_attitude_message(t_ms, roll, pitch, yaw, g[0], g[1], g[2])
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
-            health = _SENSORS if self.ahrs.initialised else _SENSORS & ~mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            # health: 1 = no error, also for what is not present (a 0 there reads as a failed fence, say)
+            health = _HEALTHY if self.ahrs.initialised else _HEALTHY & ~mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             # no battery monitor yet (issue 7): voltage and current unknown
             return mavlink.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if msg_id == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
             return mavlink.MAVLink_named_value_float_message(t_ms & 0xFFFFFFFF, b"TRANS_C", float(self.transition_scale))
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return mavlink.MAVLink_autopilot_version_message(
+                CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0, 0, 0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_HOME_POSITION:
+            # no GPS indoors: home is the local origin (NED 0,0,0); latitude and longitude unknown (0)
+            return mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                                         0.0, 0.0, 0.0, (self.last_time_us or 0))
         if msg_id == mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW:
             c = self.controls
             pwm = [round(1000 + 1000 * c[0]), round(1000 + 1000 * c[1])] + [round(1500 + 500 * v) for v in c[2:6]]
@@ -454,61 +482,85 @@ def _statustext(text: str, severity: int = mavlink.MAV_SEVERITY_WARNING) -> mavl
     return mavlink.MAVLink_statustext_message(severity, text.encode()[:50], 0, 0)
 
 
-def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path | None, lockstep: bool,
-        can_spec: str | None = None) -> int:
-    """Serve the FC on its links until the bench goes away."""
+def _gcs_send(g: hil.MavlinkEndpoint, msgs: list, lockstep: bool) -> None:
+    """In real time a ground station may not be listening yet (hil serve); in lockstep the bench
+    is the listener, and its going away ends the run."""
+    try:
+        g.send(msgs)
+    except PeerUnreachable:
+        if lockstep:
+            raise
+
+
+def _gcs_drain(g: hil.MavlinkEndpoint, lockstep: bool) -> list:
+    try:
+        return g.drain()
+    except PeerUnreachable:
+        if lockstep:
+            raise
+        return []
+
+
+def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path | None, lockstep: bool,
+        can_spec: str | None = None, signing: SigningConfig | None = None) -> int:
+    """Serve the FC on its links until the bench goes away.
+
+    Every GCS link (a ground station, an API link such as MAVSDK's) gets the broadcast and the
+    telemetry; a reply goes back on the link its request came in on."""
     try:
         link = open_link(link_url)
-        gcs_link = open_link(gcs_url) if gcs_url else None
+        gcs_links = [open_link(u) for u in gcs_urls]
         can_bus = open_bus(**parse_bus_spec(can_spec)) if can_spec else None
     except (LinkError, CanConfigError) as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
     can_codec = dc.DroneCanCodec(int(params["CAN_NODE"]))
-    ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID)
-    gcs = hil.MavlinkEndpoint(gcs_link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID) if gcs_link else None
+    ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, signing=signing)
+    gcss = [hil.MavlinkEndpoint(g, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, signing=signing) for g in gcs_links]
+    by_fd = {g.link.fileno(): g for g in gcss}
     fc = FlightController(params, lockstep=lockstep)
     busy_s, reply_s, can_s, cycles = 0.0, 0.0, 0.0, 0
-    fds = [link.fileno()] + ([gcs_link.fileno()] if gcs_link else [])
+    fds = [link.fileno()] + list(by_fd)
     hello = [fc.heartbeat()]
     ep.send(hello)
-    if gcs:
-        gcs.send(hello)
+    for g in gcss:
+        _gcs_send(g, hello, lockstep)
     try:
         while True:
             ready, _, _ = select.select(fds, (), (), 1.0)
             if not ready:
                 if fc.last_time_us is None:  # announce until the bench starts the clock
                     ep.send([fc.heartbeat()])
-                    if gcs:
-                        gcs.send([fc.heartbeat()])
+                    for g in gcss:
+                        _gcs_send(g, [fc.heartbeat()], lockstep)
                 continue
             t0 = time.perf_counter()
             hil_out: list = []
-            gcs_out: list = []
-            if gcs and gcs_link and (gcs_link.fileno() in ready):
-                for f in gcs.drain():
-                    gcs_out.extend(fc.handle(f.msg))
+            gcs_out: dict[int, list] = {fd: [] for fd in by_fd}
+            for fd, g in by_fd.items():
+                if fd in ready:
+                    for f in _gcs_drain(g, lockstep):
+                        gcs_out[fd].extend(fc.handle(f.msg))
             can_out: list = []
             if link.fileno() in ready:
                 for f in ep.receive(0.0):
                     is_sensor = f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
-                    if is_sensor and gcs:
+                    if is_sensor:
                         # lockstep: GCS input sent before this HIL_SENSOR belongs to this cycle
-                        for g in gcs.drain():
-                            gcs_out.extend(fc.handle(g.msg))
+                        for fd, g in by_fd.items():
+                            for m in _gcs_drain(g, lockstep):
+                                gcs_out[fd].extend(fc.handle(m.msg))
                     hil_out.extend(fc.handle(f.msg))
                     if is_sensor and can_bus is not None:
                         tc = time.perf_counter()
                         can_out.extend(fc.can_cycle(_can_drain(can_bus, can_codec), f.msg.time_usec))
                         can_s += time.perf_counter() - tc
             common = fc.take_broadcast()
-            if gcs:
-                gcs_out = gcs_out + common + fc.take_telemetry()
-                if gcs_out:
-                    gcs.send(gcs_out)  # before the HIL reply: the bench reads it after that reply
-            else:
-                fc.take_telemetry()
+            telemetry = fc.take_telemetry()
+            for fd, g in by_fd.items():
+                out = gcs_out[fd] + common + telemetry
+                if out:
+                    _gcs_send(g, out, lockstep)  # before the HIL reply: the bench reads it after that reply
             tc = time.perf_counter()
             if can_bus is not None:
                 for node in fc.can.take_info_requests():  # GetNodeInfo to each new node
@@ -534,37 +586,55 @@ def run(link_url: str, gcs_url: str | None, params: ParamStore, stats_path: Path
         code = 3
     finally:
         link.close()
-        if gcs_link:
-            gcs_link.close()
+        for g in gcs_links:
+            g.close()
         if can_bus is not None:
             can_bus.shutdown()
         if stats_path is not None:
+            first = gcss[0].stats if gcss else None
             stats_path.write_text(json.dumps({
                 "cycles": cycles, "busy_s": busy_s, "hil_reply_s": reply_s, "can_s": can_s,
                 "hil_parse_s": ep.stats.parse_s, "hil_pack_s": ep.stats.pack_s, "hil_write_s": ep.stats.write_s,
-                "gcs_parse_s": gcs.stats.parse_s if gcs else 0.0, "gcs_read_s": gcs.stats.read_s if gcs else 0.0,
-                "gcs_pack_s": gcs.stats.pack_s if gcs else 0.0, "gcs_write_s": gcs.stats.write_s if gcs else 0.0,
+                "gcs_parse_s": first.parse_s if first else 0.0, "gcs_read_s": first.read_s if first else 0.0,
+                "gcs_pack_s": first.pack_s if first else 0.0, "gcs_write_s": first.write_s if first else 0.0,
                 "bad_frames": ep.stats.bad_frames, "can": vars(can_codec.stats),
-                "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx}))
+                "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx,
+                # MAVLink signing: frames rejected, all links, and [unsigned, badly signed] per GCS link
+                "unsigned_rejected": ep.stats.unsigned_rejected + sum(g.stats.unsigned_rejected for g in gcss),
+                "badsig_rejected": ep.stats.badsig_rejected + sum(g.stats.badsig_rejected for g in gcss),
+                "gcs_rejected": [[g.stats.unsigned_rejected, g.stats.badsig_rejected] for g in gcss]}))
     return code
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ci", description="Emulated DoubleBee flight controller")
     ap.add_argument("--link", required=True, help="HIL link, e.g. /dev/pts/3,921600 or udpout:127.0.0.1:14560")
-    ap.add_argument("--gcs", default="udpout:127.0.0.1:14550",
-                    help="GCS link (default udpout:127.0.0.1:14550, where ground stations listen); 'none' for none")
+    ap.add_argument("--gcs", action="append", default=None,
+                    help="GCS link, repeatable (default udpout:127.0.0.1:14550, where ground stations listen; "
+                         "add udpout:127.0.0.1:14540 for MAVSDK); 'none' for none")
     ap.add_argument("--can", help="CAN bus for the servos and wheel drivers, python-can keywords: "
                                   "interface=socketcand,channel=can0,host=127.0.0.1,port=N (default: none)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
     ap.add_argument("--stats", type=Path, help="write timing statistics as JSON here on exit")
     ap.add_argument("--realtime", action="store_true", help="no lockstep flag in HIL_ACTUATOR_CONTROLS")
+    ap.add_argument("--signing-key", type=Path, help="MAVLink 2 signing on every link, with this key file "
+                                                       "(docs/wire.md, signing); unsigned frames are rejected")
     args = ap.parse_args(argv)
+    # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it
+    # then waits for the rest, which is normal on a stream. Keep real errors only.
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
     params = ParamStore.defaults()
     try:
         params.apply_overrides(args.param)
     except (KeyError, ValueError) as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
-    gcs = None if args.gcs == "none" else args.gcs
-    return run(args.link, gcs, params, args.stats, lockstep=not args.realtime, can_spec=args.can)
+    gcs_urls = [u for u in (args.gcs or ["udpout:127.0.0.1:14550"]) if u != "none"]
+    try:
+        signing = (SigningConfig.from_key_file(args.signing_key, wall_clock=args.realtime)
+                   if args.signing_key else None)
+    except SigningError as exc:
+        print(f"emulated FC: {exc}", file=sys.stderr)
+        return 2
+    return run(args.link, gcs_urls, params, args.stats, lockstep=not args.realtime, can_spec=args.can,
+               signing=signing)

@@ -23,6 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges.link import LinkClosedError
+from bridges.signing import SigningConfig
 from bridges.can.bus import open_bus
 from sim_server.actuators import ActuatorMap
 from sim_server.can_nodes import ActuatorNodes, CanTimeout
@@ -31,9 +32,9 @@ from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .clock import Clock, LockstepClock, RealtimeClock
-from .flight_controllers import FcTarget, make_target
+from .flight_controllers import FcTarget, TargetOptions, make_target
 from .recorder import McapRecorder
-from .vehicle import Vehicle
+from .vehicle import GcsPeer, make_client
 
 
 def _can_bytes(m: "can.Message") -> bytes:
@@ -55,6 +56,10 @@ class BenchConfig:
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
+    gcs_client: str = "pymavlink"   # the plan's ground station: pymavlink or mavsdk (hil/vehicle.py)
+    signing_key: Path | None = None  # MAVLink 2 signing on the HIL and GCS links (bridges/signing.py)
+    realtime: bool = False           # ask the target for wall-clock running even if it could lockstep
+    gcs_urls: tuple[str, ...] = ()   # the FC's GCS links go to these ports, not to the bench (hil serve)
 
 
 @dataclass
@@ -83,13 +88,15 @@ class Bench:
         self.physics = DoubleBeePhysics(self.params)
         self.sensors = SensorSuite(self.physics, config.seed)
         self.actuator_map = ActuatorMap(self.params)
-        self.target: FcTarget = make_target(config.fc, config.out_dir)
+        self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
+        self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
+            signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
         self.clock: Clock = (LockstepClock() if self.target.lockstep
                              else RealtimeClock(self.physics.control_period_s))
         self.rtt_s: list[float] = []               # real time: HIL_SENSOR written -> its reply read
         self._sent_at: dict[int, float] = {}
         self._last_reply_wall = 0.0
-        self.vehicle = Vehicle(self)
+        self.vehicle: GcsPeer = make_client(config.gcs_client, self)
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
@@ -99,6 +106,7 @@ class Bench:
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
         self._gcs_queue: list[mavlink.MAVLink_message] = []
+        self._gcs_raw: list[tuple[bytes, int]] = []  # frames packed by another codec (MAVSDK), relayed
         self.fc_stats: dict = {}
         self._queue: list[mavlink.MAVLink_message] = []
         self._cycle = 0
@@ -123,10 +131,13 @@ class Bench:
                 "timestep_s": repr(self.params.physics.timestep_s),
                 "control_rate_hz": repr(self.params.physics.control_rate_hz)})
         links = self.target.open()
-        self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap)
+        # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
+        signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
+        self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
+                                            signing=signing)
         if links.gcs is not None:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
-                                           tap=lambda d, data: self._tap("gcs_" + d, data))
+                                           tap=lambda d, data: self._tap("gcs_" + d, data), signing=signing)
         if links.can is not None:
             self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s,
                                            real=self.config.real_can_nodes)
@@ -134,12 +145,14 @@ class Bench:
             self.can_nodes.lockstep = self.clock.lockstep
         self._await_heartbeat()
         self.target.link_up()
+        self.vehicle.connect()
         self._started = True
         return self
 
     def close(self) -> None:
         """Stop the FC and finish the recording; safe to call twice and after a failure."""
         try:
+            self.vehicle.close()
             if self.can_nodes is not None:
                 self.can_nodes.bus.shutdown()
             self.fc_stats = self.target.close()
@@ -160,14 +173,12 @@ class Bench:
         while time.monotonic() < deadline:
             try:
                 frames = self.endpoint.receive(0.1)
-                if self.gcs is not None:
-                    frames += self.gcs.drain()
+                gcs_frames = self.gcs.drain() if self.gcs is not None else frames
             except LinkClosedError as exc:
                 raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
-            for f in frames:
-                self.vehicle.on_message(f.msg)
-                if f.msg.get_type() == "HEARTBEAT":
-                    return
+            self.vehicle.on_frames(gcs_frames)
+            if any(f.msg.get_type() == "HEARTBEAT" for f in frames + gcs_frames):
+                return
             reason = self.target.health()
             if reason:
                 raise FcLinkError(f"{self.target.describe()}: {reason} before its first HEARTBEAT")
@@ -198,6 +209,11 @@ class Bench:
         """Send this message to the FC at the start of the next control period, as the ground
         station (on the GCS link; on the HIL link if the target has none)."""
         (self._gcs_queue if self.gcs is not None else self._queue).append(msg)
+
+    def queue_raw(self, data: bytes, frames: int) -> None:
+        """Relay frames another client packed (MAVSDK, a routed GCS) to the FC at the next period,
+        on its GCS link, or on the HIL link if it has none (a Cube's shared USB port)."""
+        self._gcs_raw.append((data, frames))
 
     # --- stepping --------------------------------------------------------------------------
     def _tap(self, direction: str, data: bytes) -> None:
@@ -243,6 +259,9 @@ class Bench:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
             self.gcs.send(gcs_msgs)  # before HIL_SENSOR: the FC takes it into this cycle
+        if self._gcs_raw:
+            raw, self._gcs_raw = self._gcs_raw, []
+            (self.gcs or self.endpoint).send_raw(b"".join(d for d, _ in raw), sum(n for _, n in raw))
         msgs = self._queue
         self._queue = []
         cyc = self._cycle
@@ -275,8 +294,7 @@ class Bench:
             self._sent_at[t_us] = t2
             controls = hil_controls = self._latest_actuators(t_us)
         if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
-            for f in self.gcs.drain():
-                self.vehicle.on_message(f.msg)
+            self.vehicle.on_frames(self.gcs.drain())
         nodes = self.can_nodes
         if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
             tc = pc()
@@ -341,7 +359,7 @@ class Bench:
                         if msg.time_usec == t_us:
                             found = msg.controls
                     elif self.gcs is None:  # with a GCS link the pilot listens there only
-                        self.vehicle.on_message(msg)
+                        self.vehicle.on_frames([f])
                 if found is not None:
                     self._last_controls = list(found)
                     return self._last_controls
@@ -372,7 +390,7 @@ class Bench:
                 self._last_controls = list(msg.controls)
                 self._last_reply_wall = now
             elif self.gcs is None:
-                self.vehicle.on_message(msg)
+                self.vehicle.on_frames([f])
 
     def _latest_actuators(self, t_us: int) -> list[float]:
         """Real time: whatever replies have arrived, without waiting; the latest wins."""

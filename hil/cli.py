@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import math
 import sys
 from pathlib import Path
 
@@ -31,6 +33,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         pytest_args += ["--vehicle", args.vehicle]
     if args.k:
         pytest_args += ["-k", args.k]
+    if args.gcs_client:
+        pytest_args += ["--gcs-client", args.gcs_client]
+    if args.signing_key:
+        pytest_args += ["--signing-key", args.signing_key]
     return int(pytest.main(pytest_args))
 
 
@@ -51,26 +57,25 @@ def cmd_paper_table(args: argparse.Namespace) -> int:
     return main_paper_table(Path(args.report), Path(args.out) if args.out else None)
 
 
+def _serve_config(args: argparse.Namespace, fc: str):
+    from .serve import ServeConfig
+    return ServeConfig(fc=fc, out_dir=Path(args.out), gcs_url=getattr(args, "gcs", ServeConfig.gcs_url),
+                       api_url=getattr(args, "api", ServeConfig.api_url), seed=args.seed,
+                       vehicle_path=Path(args.vehicle) if args.vehicle else None, pitch_deg=args.pitch_deg,
+                       seconds=args.seconds if args.seconds is not None else math.inf,
+                       signing_key=Path(args.signing_key) if getattr(args, "signing_key", None) else None,
+                       servo_map=Path(args.servo_map) if args.servo_map else None)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from .serve import serve
+    return serve(_serve_config(args, args.fc), say=lambda line: print(line, flush=True))
+
+
 def cmd_sitl_json(args: argparse.Namespace) -> int:
-    """Serve the physics to ArduPilot SITL (`sim_vehicle.py --model JSON:127.0.0.1`) until Ctrl-C."""
-    import math
-    from sim_server.physics import DoubleBeePhysics
-    from sim_server.sensors import SensorSuite
-    from sim_server.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
-    from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
-    ph = DoubleBeePhysics(load_vehicle(args.vehicle or DEFAULT_VEHICLE))
-    srv = SitlJsonServer(ph, SensorSuite(ph, args.seed), ServoMap.load(Path(args.servo_map or DEFAULT_SERVO_MAP)),
-                         host=args.host, port=args.port, initial_pitch_rad=math.radians(args.pitch_deg))
-    print(f"JSON SITL physics on udp {args.host}:{srv.port}; run: sim_vehicle.py --model JSON:{args.host}", flush=True)
-    try:
-        while True:
-            srv.serve_once(1.0)
-    except KeyboardInterrupt:
-        st = srv.stats
-        print(f"frames {st.frames}, duplicates {st.duplicates}, lost {st.lost}, resets {st.resets}, bad {st.bad_packets}")
-        return 0
-    finally:
-        srv.close()
+    """`hil sitl-json` = `hil serve --fc sitl-json:HOST:PORT`."""
+    from .serve import serve
+    return serve(_serve_config(args, f"sitl-json:{args.host}:{args.port}"), say=lambda line: print(line, flush=True))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seed", type=int, default=1)
     r.add_argument("--vehicle", help="vehicle parameter file (default: fixtures/vehicles/doublebee.toml)")
     r.add_argument("-k", help="only plans matching this pytest -k expression")
+    r.add_argument("--gcs-client", choices=("pymavlink", "mavsdk"),
+                   help="ground station of every plan (default: each plan's own choice)")
+    r.add_argument("--signing-key", help="MAVLink 2 signing on the HIL and GCS links, with this key file")
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="benchmark the bench: real-time factors and a per-period breakdown")
     b.add_argument("--seconds", type=float, default=20.0, help="sim seconds of the full-stack run")
@@ -91,26 +99,43 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--realtime", action="store_true",
                    help="wall-clock mode, as with real hardware: period error and round-trip statistics")
     b.set_defaults(func=cmd_bench)
-    j = sub.add_parser("sitl-json", help="serve the physics to ArduPilot SITL over its JSON backend (UDP 9002)")
+    s = sub.add_parser("serve", help="the sim and a flight controller in real time until Ctrl-C, for QGroundControl, "
+                                     "MAVProxy or MAVSDK")
+    s.add_argument("--fc", default="loopback", help="loopback (default), sitl-json[:HOST[:PORT]], or a serial FC "
+                                                    "(/dev/ttyACM0,921600)")
+    s.add_argument("--gcs", default="udpout:127.0.0.1:14550", help="ground-station link (default %(default)s)")
+    s.add_argument("--api", default="udpout:127.0.0.1:14540", help="API link for MAVSDK (default %(default)s)")
+    j = sub.add_parser("sitl-json", help="serve the physics to ArduPilot SITL over its JSON backend (UDP 9002); "
+                                         "the same as hil serve --fc sitl-json")
     j.add_argument("--host", default="127.0.0.1")
     j.add_argument("--port", type=int, default=9002)
-    j.add_argument("--servo-map", help="SITL output -> actuator map (default fixtures/sitl/servo_map.toml)")
-    j.add_argument("--vehicle")
-    j.add_argument("--seed", type=int, default=1)
-    j.add_argument("--pitch-deg", type=float, default=0.0, help="start pitch on the wheels")
+    for p in (s, j):
+        p.add_argument("--out", default="runs/serve", help="recording folder (default %(default)s)")
+        p.add_argument("--servo-map", help="sitl-json: SITL output -> actuator map (default fixtures/sitl/servo_map.toml)")
+        p.add_argument("--vehicle", help="vehicle parameter file")
+        p.add_argument("--seed", type=int, default=1)
+        p.add_argument("--pitch-deg", type=float, default=-90.0,
+                       help="start pitch on the wheels (default -90: lying on its back; stand up in DECOUPLED)")
+        p.add_argument("--seconds", type=float, help="stop after this much sim time (default: run until Ctrl-C)")
+    s.add_argument("--signing-key", help="MAVLink 2 signing on the FC links, with this key file")
+    s.set_defaults(func=cmd_serve)
     j.set_defaults(func=cmd_sitl_json)
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")
     t.add_argument("--out", help="write here (default: stdout)")
     t.set_defaults(func=cmd_paper_table)
     args = ap.parse_args(argv)
+    # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it
+    # then waits for the rest, which is normal on a stream. Keep real errors only.
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
     from bridges.link import LinkError
+    from bridges.signing import SigningError
     from sim_server.vehicle import ConfigError
     from .bench import FcLinkError
     from .flight_controllers import FcTargetError
     try:
         return args.func(args)
-    except (ConfigError, LinkError, FcLinkError, FcTargetError) as exc:
+    except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError) as exc:
         print(f"hil: {exc}", file=sys.stderr)  # one line, no traceback: the message names what and where
         return 2
     except KeyboardInterrupt:

@@ -31,10 +31,19 @@ class FcLinks:
     can: dict | None = None     # python-can keywords of the actuator CAN bus, if there is one
 
 
+@dataclass(frozen=True)
+class TargetOptions:
+    """What the bench asks of every target, beyond its own `--fc` arguments."""
+    signing_key: Path | None = None      # MAVLink 2 signing key file, for FCs the bench starts
+    gcs_urls: tuple[str, ...] = ()       # loopback: the FC's GCS links go here, not to the bench (hil serve)
+    realtime: bool = False               # loopback: run on the wall clock, no lockstep, as hardware does
+
+
 class FcTarget(ABC):
     """One flight controller and the links to it."""
 
     lockstep: bool = True
+    own_gcs_links: bool = False   # can send its GCS traffic to given addresses itself (TargetOptions.gcs_urls)
 
     @abstractmethod
     def open(self) -> FcLinks:
@@ -55,17 +64,17 @@ class FcTarget(ABC):
     def describe(self) -> str: ...
 
 
-_TARGETS: dict[str, Callable[[str, Path], FcTarget]] = {}
+_TARGETS: dict[str, Callable[[str, Path, TargetOptions], FcTarget]] = {}
 
 
 def register_target(name: str) -> Callable:
-    def deco(factory: Callable[[str, Path], FcTarget]) -> Callable[[str, Path], FcTarget]:
+    def deco(factory: Callable[[str, Path, TargetOptions], FcTarget]) -> Callable[[str, Path, TargetOptions], FcTarget]:
         _TARGETS[name] = factory
         return factory
     return deco
 
 
-def check_target_spec(spec: str) -> Callable[[str, Path], FcTarget]:
+def check_target_spec(spec: str) -> Callable[[str, Path, TargetOptions], FcTarget]:
     """The factory for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets.
     A bare device path (`/dev/ttyACM0,921600`) means `serial:`, as in MAVProxy."""
     if spec.startswith("/"):
@@ -76,9 +85,9 @@ def check_target_spec(spec: str) -> Callable[[str, Path], FcTarget]:
     return factory
 
 
-def make_target(spec: str, workdir: Path) -> FcTarget:
+def make_target(spec: str, workdir: Path, options: TargetOptions = TargetOptions()) -> FcTarget:
     args = spec if spec.startswith("/") else spec.partition(":")[2]
-    return check_target_spec(spec)(args, workdir)
+    return check_target_spec(spec)(args, workdir, options)
 
 
 @register_target("serial")
@@ -90,7 +99,7 @@ class SerialFc(FcTarget):
 
     lockstep = False
 
-    def __init__(self, args: str, workdir: Path) -> None:
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         self.url = args
         self.link: Link | None = None
 
@@ -116,13 +125,15 @@ class LoopbackFc(FcTarget):
     servos and wheel drivers on a CAN hub shared with the bench's emulated actuator nodes."""
 
     lockstep = True
+    own_gcs_links = True
 
-    def __init__(self, args: str, workdir: Path) -> None:
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
+        self.options = options
         # `loopback:NAME=VALUE,...`: FC parameter overrides, and hub_scale=DTID:FACTOR for the hub
         # `realtime`: the FC runs on the wall clock with no lockstep flag, as real hardware does
         items = [a for a in args.split(",") if a]
         self.hub_scale = next((a.split("=", 1)[1] for a in items if a.startswith("hub_scale=")), None)
-        self.lockstep = "realtime" not in items
+        self.lockstep = "realtime" not in items and not options.realtime
         self.args = [a for a in items if not a.startswith("hub_scale=") and a != "realtime"]
         self.workdir = workdir
         self.proc: subprocess.Popen | None = None
@@ -159,20 +170,26 @@ class LoopbackFc(FcTarget):
         self.workdir.mkdir(parents=True, exist_ok=True)
         can_kw = self._start_hub()
         self.link = PtyLink()
-        # the GCS port: bound here first (a free port on loopback), the FC sends to it
-        gcs = open_link("udpin:127.0.0.1:0")
-        assert isinstance(gcs, UdpInLink)
-        self.gcs = gcs
+        if self.options.gcs_urls:  # ground stations of their own (hil serve): the bench is not one
+            gcs_args = [a for u in self.options.gcs_urls for a in ("--gcs", u)]
+        else:
+            # the GCS port: bound here first (a free port on loopback), the FC sends to it
+            gcs = open_link("udpin:127.0.0.1:0")
+            assert isinstance(gcs, UdpInLink)
+            self.gcs = gcs
+            gcs_args = ["--gcs", f"udpout:127.0.0.1:{gcs.port}"]
         can_spec = ",".join(f"{k}={v}" for k, v in can_kw.items())
-        cmd = [sys.executable, "-m", "ci", "--link", self.link.peer_url, "--gcs", f"udpout:127.0.0.1:{gcs.port}",
+        cmd = [sys.executable, "-m", "ci", "--link", self.link.peer_url, *gcs_args,
                "--can", can_spec, "--stats", str(self.stats_path)]
+        if self.options.signing_key is not None:
+            cmd += ["--signing-key", str(self.options.signing_key)]
         for a in self.args:
             cmd += ["--param", a]
         if not self.lockstep:
             cmd.append("--realtime")
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
-        return FcLinks(self.link, gcs, self.bench_can(can_kw))
+        return FcLinks(self.link, self.gcs, self.bench_can(can_kw))
 
     def link_up(self) -> None:
         assert self.link is not None
@@ -214,3 +231,32 @@ class LoopbackFc(FcTarget):
 
     def describe(self) -> str:
         return f"loopback emulated FC on {self.link.url if self.link else 'pty (not open)'}"
+
+
+@register_target("sitl-json")
+class SitlJsonFc(FcTarget):
+    """ArduPilot SITL over its JSON backend (`sitl-json:HOST[:PORT]`, sim_server/sitl_json.py).
+
+    SITL is the FC and paces the physics itself, one step per servo frame, so it is served by
+    `hil serve --fc sitl-json`, not stepped by a Bench; its MAVLink ports are its own."""
+
+    lockstep = False
+
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
+        self.args = args
+
+    def open(self) -> FcLinks:
+        raise FcTargetError(
+            f"--fc sitl-json:{self.args}: ArduPilot SITL paces the physics over its JSON backend; serve it with "
+            f"`hil serve --fc sitl-json` and connect to SITL's own MAVLink port (test plans against SITL are "
+            f"not supported yet: docs/sitl.md)")
+
+    def health(self) -> str | None:
+        return None
+
+    def close(self) -> dict:
+        return {}
+
+    def describe(self) -> str:
+        return f"ArduPilot SITL over JSON ({self.args or '127.0.0.1'})"
+

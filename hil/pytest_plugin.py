@@ -13,6 +13,7 @@ from typing import Callable, Iterator
 
 import pytest
 
+from bridges.signing import SigningConfig, SigningError
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from .bench import Bench, BenchConfig
@@ -32,16 +33,24 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     g.addoption("--real-can-node", action="append", default=[], metavar="NAME",
                 help="a CAN actuator node that is real hardware (not emulated; its measured angle drives the sim): "
                      "tilt_left or tilt_right; repeatable")
+    g.addoption("--gcs-client", default=None, choices=("pymavlink", "mavsdk"),
+                help="ground-station client of every plan (default: what the plan's gcs_client marker asks, "
+                     "else pymavlink)")
+    g.addoption("--signing-key", default=None, help="MAVLink 2 signing key file for the HIL and GCS links "
+                                                    "(64 hex digits or a passphrase)")
 
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: a HIL test plan; it runs against the --fc flight controller")
+    config.addinivalue_line("markers", "gcs_client(name): the plan's ground station: pymavlink or mavsdk")
     config.stash[RECORDS] = []
     # wrong options fail once, in one line, before any plan runs
     try:
         load_vehicle(config.getoption("--vehicle"))
         check_target_spec(config.getoption("--fc"))
-    except (ConfigError, FcTargetError) as exc:
+        if config.getoption("--signing-key"):
+            SigningConfig.from_key_file(config.getoption("--signing-key"))
+    except (ConfigError, FcTargetError, SigningError) as exc:
         raise pytest.UsageError(str(exc)) from None
 
 
@@ -76,8 +85,13 @@ def measure(plan_record: PlanRecord, record_property: Callable) -> Callable[...,
 def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[Bench]:
     opt = request.config.getoption
     out_dir = Path(opt("--out")) / plan_record.name.replace("::", "__")
+    marker = request.node.get_closest_marker("gcs_client")
+    client = opt("--gcs-client") or (marker.args[0] if marker else "pymavlink")
+    key = opt("--signing-key")
     b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
-                          real_can_nodes=tuple(opt("--real-can-node"))))
+                          real_can_nodes=tuple(opt("--real-can-node")), gcs_client=client,
+                          signing_key=Path(key) if key else None))
+    plan_record.artifacts["gcs_client"] = client
     wall0 = time.perf_counter()
     b.start()
     try:

@@ -4,12 +4,18 @@ Everything goes over MAVLink on the FC's ground-station link: COMMAND_LONG, MANU
 sticks, the PARAM protocol; telemetry comes back the same way. Messages are queued to the
 start of the next control period, so in lockstep a command lands on a known cycle and a run
 replays exactly. Waits are in sim time.
+
+`GroundStation` is the capability; its clients are registered by name: `pymavlink` (this
+file, the bench's own codec) and `mavsdk` (hil/mavsdk_vehicle.py, MAVSDK's C++ core). A plan
+asks for one with `@pytest.mark.gcs_client("mavsdk")` and sees the same methods either way.
 """
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -37,7 +43,101 @@ class Attitude:
     yaw_rad: float = math.nan
 
 
-class Vehicle:
+class GcsPeer(ABC):
+    """Whatever the bench puts on the FC's ground-station side: it hears the FC's GCS frames
+    each period and may queue frames for the next one."""
+
+    def connect(self) -> None:
+        """Called once the FC's first HEARTBEAT is in."""
+
+    def close(self) -> None:
+        """Release the client; the bench calls it before closing the links."""
+
+    @abstractmethod
+    def on_period(self, t_us: int) -> None:
+        """At each period start, before the bench writes to the FC: queue what is due."""
+
+    @abstractmethod
+    def on_frames(self, frames: list) -> None:
+        """The FC's GCS frames of this period (bridges.mavlink_hil.RxFrame)."""
+
+
+class GroundStation(GcsPeer):
+    """What a plan may do with the vehicle and what it hears back; sim-time waits."""
+
+    mode: Mode | None
+    armed: bool
+    mode_changes: list[tuple[float, Mode]]
+    status_texts: list[str]
+    named_values: dict[str, list[tuple[float, float]]]
+
+    @abstractmethod
+    def try_command(self, command: int, *params: float, timeout_s: float = 1.0) -> int: ...
+
+    @abstractmethod
+    def arm(self) -> None: ...
+
+    @abstractmethod
+    def disarm(self) -> None: ...
+
+    @abstractmethod
+    def set_sticks(self, roll: float = 0.0, pitch: float = 0.0, throttle: float = 0.0, yaw: float = 0.0) -> None: ...
+
+    @abstractmethod
+    def get_param(self, name: str, timeout_s: float = 1.0) -> float: ...
+
+    @abstractmethod
+    def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> None: ...
+
+    def command(self, command: int, *params: float, timeout_s: float = 1.0) -> None:
+        """Send COMMAND_LONG and wait, in sim time, for an ACCEPTED ack."""
+        result = self.try_command(command, *params, timeout_s=timeout_s)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            last = f" ({self.status_texts[-1]})" if self.status_texts else ""
+            raise VehicleCommandError(f"command {command} refused: {_RESULTS.get(result, result)}{last}")
+
+    def set_mode(self, mode: Mode) -> None:
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
+
+    def try_set_mode(self, mode: Mode) -> int:
+        return self.try_command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
+
+
+_CLIENTS: dict[str, Callable[["Bench"], GcsPeer]] = {}
+
+
+def register_client(name: str) -> Callable:
+    def deco(factory: Callable[["Bench"], GcsPeer]) -> Callable[["Bench"], GcsPeer]:
+        _CLIENTS[name] = factory
+        return factory
+    return deco
+
+
+# clients in modules of their own, imported when first asked for: MAVSDK loads a native library
+_LAZY_CLIENTS = {"mavsdk": "hil.mavsdk_vehicle", "router": "hil.serve"}
+
+
+def make_client(name: str, bench: "Bench") -> GcsPeer:
+    if name not in _CLIENTS and name in _LAZY_CLIENTS:
+        importlib.import_module(_LAZY_CLIENTS[name])  # registers itself
+    factory = _CLIENTS.get(name)
+    if factory is None:
+        known = sorted(set(_CLIENTS) | set(_LAZY_CLIENTS))
+        raise ValueError(f"ground-station client {name!r} unknown; known: {', '.join(known)}")
+    return factory(bench)
+
+
+def sticks_to_manual_control(roll: float, pitch: float, throttle: float, yaw: float) -> tuple[int, int, int, int]:
+    """MANUAL_CONTROL x (pitch), y (roll), z (throttle 0..1000), r (yaw), each in -1000..1000."""
+    clamp = lambda v, lo, hi: max(lo, min(hi, v))
+    return (round(clamp(pitch, -1, 1) * 1000), round(clamp(roll, -1, 1) * 1000),
+            round(clamp(throttle, 0, 1) * 1000), round(clamp(yaw, -1, 1) * 1000))
+
+
+@register_client("pymavlink")
+class Vehicle(GroundStation):
+    """The bench's own ground station: pymavlink messages, queued to the next period."""
+
     def __init__(self, bench: "Bench") -> None:
         self._bench = bench
         self.mode: Mode | None = None
@@ -91,12 +191,9 @@ class Vehicle:
             self._bench.queue(mavlink.MAVLink_manual_control_message(hil.FC_SYSTEM_ID, x, y, z, r, 0))
 
     # --- commands ------------------------------------------------------------------------
-    def command(self, command: int, *params: float, timeout_s: float = 1.0) -> None:
-        """Send COMMAND_LONG and wait, in sim time, for an ACCEPTED ack."""
-        result = self.try_command(command, *params, timeout_s=timeout_s)
-        if result != mavlink.MAV_RESULT_ACCEPTED:
-            last = f" ({self.status_texts[-1]})" if self.status_texts else ""
-            raise VehicleCommandError(f"command {command} refused: {_RESULTS.get(result, result)}{last}")
+    def on_frames(self, frames: list) -> None:
+        for f in frames:
+            self.on_message(f.msg)
 
     def try_command(self, command: int, *params: float, timeout_s: float = 1.0) -> int:
         """Send COMMAND_LONG, wait for its ack in sim time, return the MAV_RESULT."""
@@ -107,12 +204,6 @@ class Vehicle:
         self._bench.run_until(lambda: command in self._acks, timeout_s, f"COMMAND_ACK for command {command}")
         return self._acks[command]
 
-    def set_mode(self, mode: Mode) -> None:
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
-
-    def try_set_mode(self, mode: Mode) -> int:
-        return self.try_command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
-
     def arm(self) -> None:
         self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
 
@@ -121,9 +212,7 @@ class Vehicle:
 
     def set_sticks(self, roll: float = 0.0, pitch: float = 0.0, throttle: float = 0.0, yaw: float = 0.0) -> None:
         """Sticks in -1..1 (throttle 0..1), sent as MANUAL_CONTROL from the next period on."""
-        clamp = lambda v, lo, hi: max(lo, min(hi, v))
-        self._sticks = (round(clamp(pitch, -1, 1) * 1000), round(clamp(roll, -1, 1) * 1000),
-                        round(clamp(throttle, 0, 1) * 1000), round(clamp(yaw, -1, 1) * 1000))
+        self._sticks = sticks_to_manual_control(roll, pitch, throttle, yaw)
         self._sticks_due_us = 0  # now
 
     # --- parameters ------------------------------------------------------------------------

@@ -13,7 +13,7 @@ import pytest
 from bridges.mavlink_hil import Mode
 from hil.pilot import AltitudePilot, roll_pitch_deg
 
-pytestmark = pytest.mark.hil
+pytestmark = [pytest.mark.hil, pytest.mark.gcs_client("mavsdk")]  # MAVSDK's C++ core as the ground station
 
 HOVER_M = 1.0
 ANGLE_MAX_DEG = 30.0          # PILOT_ANGLE_MAX: full stick

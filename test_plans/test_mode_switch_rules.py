@@ -10,7 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.mavlink_hil import Mode
 
-pytestmark = pytest.mark.hil
+pytestmark = [pytest.mark.hil, pytest.mark.gcs_client("mavsdk")]  # MAVSDK's C++ core as the ground station
 
 PERIOD_S = 0.0025
 

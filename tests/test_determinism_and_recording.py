@@ -21,6 +21,18 @@ def _digest(messages):
     return h.hexdigest()
 
 
+def _first_difference(a, b):
+    """Where two recordings part: the topic and the first message that differs, for the failure message."""
+    for topic in sorted({m[0] for m in a} | {m[0] for m in b}):
+        x, y = [m for m in a if m[0] == topic], [m for m in b if m[0] == topic]
+        for i, (p, q) in enumerate(zip(x, y)):
+            if p != q:
+                return f"{topic} message {i}: {p[1:3]} {p[3][:60]!r} vs {q[1:3]} {q[3][:60]!r}"
+        if len(x) != len(y):
+            return f"{topic}: {len(x)} vs {len(y)} messages"
+    return "no difference found"
+
+
 def test_same_seed_same_recording_other_seed_other_recording(make_bench):
     runs = {}
     for name, seed in (("a", 5), ("b", 5), ("c", 6)):
@@ -29,7 +41,7 @@ def test_same_seed_same_recording_other_seed_other_recording(make_bench):
         b.close()
         runs[name] = _messages(b.mcap_path)
     assert len(runs["a"]) > 1000
-    assert _digest(runs["a"]) == _digest(runs["b"])
+    assert _digest(runs["a"]) == _digest(runs["b"]), _first_difference(runs["a"], runs["b"])
     assert _digest(runs["a"]) != _digest(runs["c"])
 
 

@@ -115,3 +115,40 @@ def test_can_rates_and_order(contract, run):
     order = c["order_per_cycle"]
     for seq in by_cycle.values():
         assert seq == [n for n in order if n in seq] and seq[-1] == "RawCommand"
+
+
+def test_connect_requests_commands_and_ping(contract, make_bench):
+    """What a ground station asks on connect is answered; every listed command is acknowledged
+    (accepted or refused, never UNSUPPORTED), to its sender; a ping request is echoed."""
+    g = contract["gcs_link"]
+    b = make_bench()
+    v = b.vehicle
+    heard = []
+    orig = v.on_message
+    v.on_message = lambda m: (heard.append(m), orig(m))
+    b.run_for(0.1)
+    for name in g["connect_requests"]:
+        v.command(mavlink.MAV_CMD_REQUEST_MESSAGE, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
+    v.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+    b.queue(mavlink.MAVLink_ping_message(123456, 7, 0, 0))
+    b.run_for(0.01)
+    got = {m.get_type() for m in heard}
+    assert set(g["connect_requests"]) <= got
+    versions = [m for m in heard if m.get_type() == "AUTOPILOT_VERSION"]
+    caps = 0
+    for c in g["autopilot_capabilities"]:
+        caps |= getattr(mavlink, c)
+    assert len(versions) == 2 and all(m.capabilities == caps for m in versions)
+    pings = [m for m in heard if m.get_type() == "PING"]
+    assert pings and (pings[0].time_usec, pings[0].seq, pings[0].target_system) == (123456, 7, hil.GCS_SYSTEM_ID)
+    commands = {getattr(mavlink, c) for c in g["commands"]}
+    args = {mavlink.MAV_CMD_COMPONENT_ARM_DISARM: (1,), mavlink.MAV_CMD_DO_SET_MODE: (1, 1),
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000),
+            mavlink.MAV_CMD_REQUEST_MESSAGE: (mavlink.MAVLINK_MSG_ID_HEARTBEAT,),
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (1,)}
+    assert set(args) == commands
+    for cmd in commands:
+        assert v.try_command(cmd, *args[cmd]) != mavlink.MAV_RESULT_UNSUPPORTED, cmd
+    acks = [m for m in heard if m.get_type() == "COMMAND_ACK"]
+    assert acks and all((a.target_system, a.target_component) == (hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID)
+                        for a in acks)

@@ -1,0 +1,167 @@
+"""`hil serve`: the sim and a flight controller in real time until Ctrl-C, for people and scripts.
+
+Like PX4 SITL, the vehicle's ground-station link sends to 127.0.0.1:14550 (QGroundControl,
+MAVProxy) and a second, API link to 127.0.0.1:14540, where MAVSDK listens by default
+(`udpin://127.0.0.1:14540`). What reaches those ports depends on the target:
+- loopback: the emulated FC sends its GCS traffic there itself, in real time, no lockstep;
+- a serial FC (a Cube on USB): the bench shares the port with the HIL traffic, so it routes
+  every non-HIL frame between the port and the two UDP links, as mavlink-router would;
+- sitl-json: ArduPilot SITL is the FC and drives the physics over UDP 9002; its MAVLink ports
+  are its own (sim_vehicle.py starts MAVProxy with `--out 127.0.0.1:14550`).
+The run is recorded; Ctrl-C closes the recording cleanly.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges.link import Link, open_link
+
+from .bench import Bench, BenchConfig
+from .flight_controllers import check_target_spec
+from .vehicle import GcsPeer, register_client
+
+# frames that belong to the bench on a shared port, never routed to a ground station
+_HIL_ONLY = {mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, mavlink.MAVLINK_MSG_ID_HIL_SENSOR,
+             mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIL_GPS}
+
+
+@dataclass
+class ServeConfig:
+    fc: str = "loopback"
+    out_dir: Path = Path("runs/serve")
+    gcs_url: str = "udpout:127.0.0.1:14550"
+    api_url: str = "udpout:127.0.0.1:14540"
+    seed: int = 1
+    vehicle_path: Path | None = None
+    pitch_deg: float = -90.0     # lying on its back, stable: stand it up in DECOUPLED, as the paper does
+    seconds: float = math.inf    # stop after this much sim time (tests); Ctrl-C otherwise
+    signing_key: Path | None = None
+    servo_map: Path | None = None  # sitl-json: SITL output -> actuator (fixtures/sitl/servo_map.toml)
+
+
+class _Stop(Exception):
+    pass
+
+
+@register_client("router")
+class GcsRouter(GcsPeer):
+    """Routes ground-station frames between a shared FC port and UDP links (serial targets)."""
+
+    def __init__(self, bench: Bench) -> None:
+        self._bench = bench
+        self.links: list[Link] = []
+        self.routed_to_gcs = 0
+        self.routed_to_fc = 0
+
+    def open(self, urls: list[str]) -> None:
+        self.links = [open_link(u) for u in urls]
+
+    def on_period(self, t_us: int) -> None:
+        for link in self.links:
+            while data := link.read(0.0):
+                self._bench.queue_raw(data, 1)
+                self.routed_to_fc += 1
+
+    def on_frames(self, frames: list) -> None:
+        out = b"".join(f.raw for f in frames if f.msg.get_msgId() not in _HIL_ONLY)
+        if out:
+            for link in self.links:
+                link.write(out)
+            self.routed_to_gcs += len(frames)
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+
+
+def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
+    """Run until Ctrl-C or SIGTERM (or cfg.seconds of sim time); return the exit code."""
+    if cfg.fc.partition(":")[0] == "sitl-json":
+        return serve_sitl_json(cfg, say)
+    kw = {"vehicle_path": cfg.vehicle_path} if cfg.vehicle_path else {}
+    # a target that can point its own GCS links somewhere (loopback) sends to the ports itself;
+    # for the others (a serial FC) the bench routes the shared port's GCS frames
+    own = getattr(check_target_spec(cfg.fc), "own_gcs_links", False)
+    bench = Bench(BenchConfig(out_dir=cfg.out_dir, fc=cfg.fc, seed=cfg.seed, signing_key=cfg.signing_key,
+                              realtime=True, gcs_client="pymavlink" if own else "router",
+                              gcs_urls=(cfg.gcs_url, cfg.api_url) if own else (), **kw))
+    if isinstance(bench.vehicle, GcsRouter):
+        bench.vehicle.open([cfg.gcs_url, cfg.api_url])
+
+    def on_sigterm(signum: int, frame: FrameType | None) -> None:
+        raise _Stop()
+
+    old = signal.signal(signal.SIGTERM, on_sigterm)
+    wall0 = time.monotonic()
+    try:
+        bench.start()
+        bench.place_at_pitch(math.radians(cfg.pitch_deg))
+        say(f"hil serve: {bench.target.describe()}, real time, "
+            f"{bench.params.physics.control_rate_hz:g} Hz sensors")
+        say(f"  ground station (QGroundControl, MAVProxy): {cfg.gcs_url}  -> mavproxy.py --master "
+            f"{_listen_url(cfg.gcs_url, 'udpin:')}")
+        say(f"  API (MAVSDK): {cfg.api_url}  -> add_any_connection(\"{_listen_url(cfg.api_url, 'udpin://')}\")")
+        say(f"  recording: {bench.mcap_path}   (Ctrl-C to stop)")
+        while bench.physics.time_s < cfg.seconds:
+            bench.step()
+    except (KeyboardInterrupt, _Stop):
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        bench.close()
+    clock = bench.clock
+    errs = sorted(abs(e) for e in getattr(clock, "errors_s", []))
+    p99 = errs[int(0.99 * (len(errs) - 1))] * 1e3 if errs else math.nan
+    say(f"hil serve: stopped after {bench.physics.time_s:.1f} s sim ({time.monotonic() - wall0:.1f} s wall); "
+        f"period error p99 {p99:.3f} ms; missed deadlines {getattr(clock, 'missed_deadlines', 0)}; "
+        f"recording closed: {bench.mcap_path}")
+    return 0
+
+
+def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
+    """The physics for ArduPilot SITL (`sim_vehicle.py --model JSON:127.0.0.1`), until Ctrl-C.
+
+    `--fc sitl-json[:HOST[:PORT]]`, default 127.0.0.1:9002. SITL paces the physics: one step per
+    servo frame, so there is no clock here."""
+    from sim_server.physics import DoubleBeePhysics
+    from sim_server.sensors import SensorSuite
+    from sim_server.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
+    from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+
+    host, _, port = cfg.fc.partition(":")[2].partition(":")
+    host = host or "127.0.0.1"
+    ph = DoubleBeePhysics(load_vehicle(cfg.vehicle_path or DEFAULT_VEHICLE))
+    srv = SitlJsonServer(ph, SensorSuite(ph, cfg.seed), ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP),
+                         host=host, port=int(port or 9002), initial_pitch_rad=math.radians(cfg.pitch_deg))
+
+    def on_sigterm(signum: int, frame: FrameType | None) -> None:
+        raise _Stop()
+
+    old = signal.signal(signal.SIGTERM, on_sigterm)
+    say(f"hil serve: JSON SITL physics on udp {host}:{srv.port}; run: sim_vehicle.py -v ArduCopter "
+        f"--model JSON:{host}  (its MAVLink: MAVProxy on 127.0.0.1:14550; Ctrl-C to stop)")
+    try:
+        while ph.time_s < cfg.seconds:
+            srv.serve_once(1.0)
+    except (KeyboardInterrupt, _Stop):
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        srv.close()
+    st = srv.stats
+    say(f"hil serve: frames {st.frames}, duplicates {st.duplicates}, lost {st.lost}, resets {st.resets}, "
+        f"bad packets {st.bad_packets}")
+    return 0
+
+
+def _listen_url(url: str, scheme: str) -> str:
+    """The address a peer listens on to hear a `udpout:HOST:PORT` link."""
+    return scheme + url.split(":", 1)[1]

@@ -1,0 +1,89 @@
+"""MAVLink 2 signing on the HIL and GCS links: key files, signed frames, rejected frames counted."""
+import hashlib
+import json
+
+import pytest
+from mcap.reader import make_reader
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges.mavlink_hil import Mode
+from bridges.signing import SigningConfig, SigningError
+from hil.bench import FcLinkError
+from hil.benchmark import start_ground_recovery
+from hil.flight_controllers import TargetOptions
+
+SIGNED = 0x01  # MAVLINK_IFLAG_SIGNED
+
+
+def test_key_file_forms(tmp_path):
+    hexkey = tmp_path / "hex.key"
+    hexkey.write_text("00" * 31 + "ff\n")
+    assert SigningConfig.from_key_file(hexkey).key == bytes(31) + b"\xff"
+    phrase = tmp_path / "phrase.key"
+    phrase.write_text("doublebee bench\n")
+    assert SigningConfig.from_key_file(phrase).key == hashlib.sha256(b"doublebee bench").digest()  # as MAVProxy
+    empty = tmp_path / "empty.key"
+    empty.write_text("")
+    with pytest.raises(SigningError, match="empty.key.*empty"):
+        SigningConfig.from_key_file(empty)
+    with pytest.raises(SigningError, match="missing.key"):
+        SigningConfig.from_key_file(tmp_path / "missing.key")
+
+
+def _raw(path, topic):
+    with open(path, "rb") as f:
+        return [m.data for _, _, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def test_signed_links_work_and_unsigned_or_badly_signed_frames_are_rejected_and_counted(make_bench, tmp_path):
+    key = tmp_path / "bench.key"
+    key.write_text("correct horse battery staple")
+    b = make_bench(signing_key=key)
+    start_ground_recovery(b)  # arms and sets a mode over the signed GCS link: accepted
+    b.run_for(0.5)
+    assert b.vehicle.mode == Mode.GROUND and b.vehicle.armed
+    # a ground station without the key: an unsigned disarm, then one signed with another key
+    intruder = mavlink.MAVLink(None, 255, 190)
+    unsigned = mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
+    b.queue_raw(unsigned.pack(intruder), 1)
+    b.run_for(0.05)
+    SigningConfig(hashlib.sha256(b"wrong").digest(), wall_clock=False).apply(intruder)
+    b.queue_raw(unsigned.pack(intruder), 1)
+    b.run_for(0.05)
+    assert b.vehicle.armed, "a frame without the key disarmed the FC"
+    assert b.endpoint.stats.unsigned_rejected == 0 and b.endpoint.stats.badsig_rejected == 0
+    b.close()
+    stats = b.fc_stats
+    assert stats["gcs_rejected"] == [[1, 1]]  # the unsigned one and the badly signed one
+    assert stats["unsigned_rejected"] == 1 and stats["badsig_rejected"] == 1
+    for topic in ("/hil/mavlink/tx", "/hil/mavlink/rx", "/gcs/mavlink/rx"):
+        frames = _raw(b.mcap_path, topic)
+        assert frames and all(f[0] == 0xFD and f[2] & SIGNED for f in frames), topic
+
+
+def test_bench_rejects_an_fc_with_another_key(make_bench, tmp_path):
+    mine, theirs = tmp_path / "mine.key", tmp_path / "theirs.key"
+    mine.write_text("mine")
+    theirs.write_text("theirs")
+    from hil.bench import Bench, BenchConfig
+    b = Bench(BenchConfig(out_dir=tmp_path / "r", signing_key=mine, connect_timeout_s=2.0))
+    b.target.options = TargetOptions(signing_key=theirs)  # the FC was provisioned with another key
+    try:
+        with pytest.raises(FcLinkError, match="no HEARTBEAT"):
+            b.start()
+        assert b.endpoint.stats.badsig_rejected >= 1
+    finally:
+        b.close()
+
+
+def test_signed_lockstep_run_replays_byte_for_byte(make_bench, tmp_path):
+    key = tmp_path / "k"
+    key.write_text("replay")
+    runs = []
+    for name in ("a", "b"):
+        b = make_bench(name, signing_key=key)
+        start_ground_recovery(b)
+        b.run_for(0.3)
+        b.close()
+        runs.append(_raw(b.mcap_path, "/hil/mavlink/tx") + _raw(b.mcap_path, "/hil/mavlink/rx"))
+    assert runs[0] == runs[1]

@@ -557,6 +557,14 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                         can_s += time.perf_counter() - tc
             common = fc.take_broadcast()
             telemetry = fc.take_telemetry()
+            sent_early = False
+            if not lockstep and hil_out:
+                # real time: the actuator reply first, as a fast loop writes its outputs first;
+                # the order below (GCS and CAN before the reply) is what lockstep needs
+                t1 = time.perf_counter()
+                ep.send(common + hil_out)
+                reply_s += time.perf_counter() - t1
+                sent_early = True
             for fd, g in by_fd.items():
                 out = gcs_out[fd] + common + telemetry
                 if out:
@@ -571,7 +579,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     can_bus.send(frame)
             can_s += time.perf_counter() - tc
             t1 = time.perf_counter()
-            if hil_out or common:
+            if (hil_out or common) and not sent_early:
                 ep.send(common + hil_out)
             t2 = time.perf_counter()
             busy_s += t2 - t0

@@ -53,6 +53,7 @@ class BenchConfig:
     seed: int = 1
     vehicle_path: Path = DEFAULT_VEHICLE
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
+    reply_window_s: float = 0.0005  # real time: how long a period waits for its own reply before going on
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
@@ -102,6 +103,9 @@ class Bench:
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self._next_can_stats_us = 1_000_000
+        self._next_rt_stats_us = 1_000_000
+        self._rt_marks = (0, 0, 0, 0)   # errors, round trips, missed deadlines, stale commands at the last stats
+        self.stale_commands = 0         # real time: periods that went on with an older period's command
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
@@ -233,7 +237,7 @@ class Bench:
         for key, t_ns, payload in pending:
             if key == "actuators":
                 rec.proto(key, t_ns, payload)
-            elif key == "can_stats":
+            elif key in ("can_stats", "realtime"):
                 rec.json(key, t_ns, {"time_s": t_ns * 1e-9, **payload})
             else:
                 rec.raw(key, t_ns, payload)
@@ -291,8 +295,8 @@ class Bench:
         if self.clock.lockstep:
             controls = hil_controls = self._await_actuators(t_us)
         else:
-            self._sent_at[t_us] = t2
-            controls = hil_controls = self._latest_actuators(t_us)
+            self._sent_at.setdefault(t_us, t2)
+            controls = hil_controls = self._latest_actuators(t_us, t2 + self.config.reply_window_s)
         if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
             self.vehicle.on_frames(self.gcs.drain())
         nodes = self.can_nodes
@@ -392,14 +396,22 @@ class Bench:
             elif self.gcs is None:
                 self.vehicle.on_frames([f])
 
-    def _latest_actuators(self, t_us: int) -> list[float]:
-        """Real time: whatever replies have arrived, without waiting; the latest wins."""
+    def _latest_actuators(self, t_us: int, until: float) -> list[float]:
+        """Real time: the latest reply in hand. Wait for this period's reply until `until` (wall),
+        as a firmware's fast loop answers within its period; late, the previous command stands."""
         assert self.endpoint is not None
-        now = time.perf_counter()
         try:
             self._take_replies(self.endpoint.drain())
+            while t_us in self._sent_at and (left := until - time.perf_counter()) > 0:
+                self._take_replies(self.endpoint.receive(left))
         except LinkClosedError as exc:
             raise self._fc_error(t_us, str(exc)) from exc
+        now = time.perf_counter()
+        if t_us in self._sent_at:
+            self.stale_commands += 1
+        if t_us >= self._next_rt_stats_us:
+            self._next_rt_stats_us = t_us + 1_000_000
+            self._pending.append(("realtime", t_us * 1000, self._realtime_stats()))
         if len(self._sent_at) > 1000:  # replies that never came: keep the map bounded
             for k in sorted(self._sent_at)[:-1000]:
                 del self._sent_at[k]
@@ -411,6 +423,21 @@ class Bench:
         if reason:
             raise self._fc_error(t_us, reason)
         return self._last_controls
+
+    def _realtime_stats(self) -> dict:
+        """Jitter since the last call: period error (start minus deadline), sensor-to-actuator
+        latency (HIL_SENSOR written to its reply read), missed deadlines, stale commands."""
+        clock = self.clock
+        e0, r0, m0, s0 = self._rt_marks
+        errs = sorted(getattr(clock, "errors_s", [])[e0:])
+        rtts = sorted(self.rtt_s[r0:])
+        missed = getattr(clock, "missed_deadlines", 0)
+        self._rt_marks = (e0 + len(errs), r0 + len(rtts), missed, self.stale_commands)
+        q = lambda xs, p: xs[round(p * (len(xs) - 1))] * 1e3 if xs else math.nan
+        return {"periods": len(errs), "period_err_p50_ms": q(errs, 0.5), "period_err_p99_ms": q(errs, 0.99),
+                "period_err_max_ms": errs[-1] * 1e3 if errs else math.nan, "latency_p50_ms": q(rtts, 0.5),
+                "latency_p99_ms": q(rtts, 0.99), "latency_max_ms": rtts[-1] * 1e3 if rtts else math.nan,
+                "missed_deadlines": missed - m0, "stale_commands": self.stale_commands - s0}
 
     def _fc_error(self, t_us: int, why: str) -> FcLinkError:
         assert self.endpoint is not None

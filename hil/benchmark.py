@@ -137,6 +137,6 @@ def format_realtime_report(r: dict) -> str:
         f"  {r['periods']} periods, {r['replies']} replies matched to their HIL_SENSOR, {r['missed_deadlines']} missed deadlines",
         f"  period error p50 {r['period_err_p50_ms']:.3f} ms, p99 {r['period_err_p99_ms']:.3f} ms, max {r['period_err_max_ms']:.3f} ms",
         f"  round trip (HIL_SENSOR written -> its HIL_ACTUATOR_CONTROLS read) p50 {r['rtt_p50_ms']:.3f} ms, p99 {r['rtt_p99_ms']:.3f} ms",
-        f"  pitch at the end {r['pitch_deg']:.2f} deg (balancing on a one-period-late command)",
+        f"  pitch at the end {r['pitch_deg']:.2f} deg (balancing on the latest command received)",
         f"period_err_p99_ms={r['period_err_p99_ms']:.3f} rtt_p50_ms={r['rtt_p50_ms']:.3f} rtt_p99_ms={r['rtt_p99_ms']:.3f}",
     ])

@@ -18,7 +18,6 @@ Modes are DoubleBee custom modes, so they go as COMMAND_LONG DO_SET_MODE through
 """
 from __future__ import annotations
 
-import concurrent.futures
 import ctypes
 import json
 import math
@@ -76,7 +75,6 @@ class MavsdkVehicle(GroundStation):
         self._answers: list[tuple[str, dict]] = []    # COMMAND_ACK and PARAM_VALUE heard, in order
         self._sticks = (0.0, 0.0, 0.0, 0.0)
         self._sticks_due_us = 0
-        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mavsdk-call")
         self._log_handle = log_subscribe(self._on_log)
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         # MAVSDK retransmits a request after 0.5 s of wall time. The FC answers on its next period,
@@ -177,7 +175,6 @@ class MavsdkVehicle(GroundStation):
     def close(self) -> None:
         from mavsdk.logging import log_unsubscribe
 
-        self._pool.shutdown(wait=False, cancel_futures=True)
         self._mavsdk.destroy()
         log_unsubscribe()
         self._flush_log()
@@ -307,9 +304,17 @@ class MavsdkVehicle(GroundStation):
                   answer: Callable[[str, dict], bool], what: str, timeout_s: float) -> Any:
         """A blocking MAVSDK call (the param plugin has no async form), on a worker thread."""
         def start(done: Callable[..., None]) -> None:
-            self._pool.submit(fn).add_done_callback(done)
-        (fut,) = self._call(start, sent, answer, what, timeout_s)
-        return fut.result()
+            def work() -> None:
+                try:
+                    done(fn(), None)
+                except Exception as exc:  # handed to the plan's thread
+                    done(None, exc)
+            # a daemon thread: a call MAVSDK never finishes (its core destroyed) must not hold up exit
+            threading.Thread(target=work, name=f"mavsdk {what}", daemon=True).start()
+        value, error = self._call(start, sent, answer, what, timeout_s)
+        if error is not None:
+            raise error
+        return value
 
     def get_param(self, name: str, timeout_s: float = 1.0) -> float:
         return float(self._blocking(lambda: self._param.get_param_float(name),

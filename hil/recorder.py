@@ -42,6 +42,12 @@ CAN_STATS_SCHEMA = {"type": "object", "description": "CAN bus statistics of the 
                         "time_s", "frames_rx_per_s", "frames_tx_per_s", "bus_load_pct", "lost_transfers",
                         "bad_transfers", "error_frames")}}
 
+REALTIME_SCHEMA = {"type": "object", "description": "Real-time jitter of the last second of wall-clock running",
+                   "properties": {k: {"type": "number"} for k in (
+                       "time_s", "periods", "period_err_p50_ms", "period_err_p99_ms", "period_err_max_ms",
+                       "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "missed_deadlines",
+                       "stale_commands")}}
+
 EVENT_SCHEMA = {"type": "object", "description": "Plan and bench events",
                 "properties": {"time_s": {"type": "number"}, "event": {"type": "string"}}}
 
@@ -57,7 +63,9 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
     "events": ("/hil/events", "json", "doublebee.Event"),
     "can_stats": ("/can/stats", "json", "doublebee.CanStats"),
+    "realtime": ("/hil/realtime", "json", "doublebee.RealtimeStats"),
 }
+REALTIME_ONLY = {"realtime"}  # channels that only wall-clock runs fill
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     fdp = descriptor_pb2.FileDescriptorProto(name=f"{PROTO_PACKAGE}/hil.proto", package=PROTO_PACKAGE,
@@ -95,6 +103,8 @@ class McapRecorder:
                                                                 json.dumps(EVENT_SCHEMA).encode())
         schema_ids["doublebee.CanStats"] = self._w.register_schema("doublebee.CanStats", "jsonschema",
                                                                    json.dumps(CAN_STATS_SCHEMA).encode())
+        schema_ids["doublebee.RealtimeStats"] = self._w.register_schema("doublebee.RealtimeStats", "jsonschema",
+                                                                        json.dumps(REALTIME_SCHEMA).encode())
         self._ch = {key: self._w.register_channel(topic, enc, schema_ids[schema] if schema else 0)
                     for key, (topic, enc, schema) in TOPICS.items()}
         self._seq = {key: 0 for key in TOPICS}

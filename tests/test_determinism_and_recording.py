@@ -4,7 +4,7 @@ import hashlib
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.recorder import TOPICS, proto_classes
+from hil.recorder import REALTIME_ONLY, TOPICS, proto_classes
 
 from conftest import ground_scenario
 
@@ -53,7 +53,7 @@ def test_recording_layout_and_contents(make_bench):
     b.close()
     msgs = _messages(b.mcap_path)
     topics = {t for t, *_ in msgs}
-    assert {spec[0] for spec in TOPICS.values()} <= topics
+    assert {spec[0] for key, spec in TOPICS.items() if key not in REALTIME_ONLY} <= topics
     # log_time is sim time: monotonic per topic and never beyond the end of the run
     for topic in topics:
         times = [t for tp, t, *_ in msgs if tp == topic]

@@ -1,6 +1,7 @@
 """Real-time mode, as with real hardware: wall-clock sensor packets, no lockstep flag, the
 latest command applied. Run against the emulated FC over a pty; no timing is asserted here
 (figures come from `hil bench --realtime`)."""
+import json
 import math
 
 from mcap.reader import make_reader
@@ -13,7 +14,7 @@ def test_realtime_loop_against_the_emulated_fc_without_lockstep(make_bench):
     b = make_bench("rt", fc="loopback:realtime")
     assert not b.clock.lockstep and b.endpoint.link.url.startswith("pty:/dev/pts/")
     ground_scenario(b, 2.0)
-    assert abs(math.degrees(b.physics.pitch_rad())) < 5.0  # balances on one-period-late commands
+    assert abs(math.degrees(b.physics.pitch_rad())) < 5.0  # balances on the latest command received
     periods = b.timing.cycles
     assert len(b.clock.errors_s) >= periods - 1 and len(b.rtt_s) > 0.9 * periods
     assert all(r > 0 for r in b.rtt_s)
@@ -25,6 +26,14 @@ def test_realtime_loop_against_the_emulated_fc_without_lockstep(make_bench):
                    for m in mav.parse_buffer(msg.data) or [] if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
     assert len(replies) > 0.9 * periods
     assert all(not (m.flags & 1) for m in replies)  # no lockstep flag from a real-time FC
+    with open(b.mcap_path, "rb") as f:
+        stats = [json.loads(msg.data) for _, _, msg in make_reader(f).iter_messages(topics=["/hil/realtime"])]
+    assert len(stats) >= 3  # once a second: the scenario's 1.2 s hold and 2 s of balancing
+    assert sum(s["periods"] for s in stats) <= periods and stats[-1]["periods"] >= 390
+    for s in stats[1:]:
+        assert 0 <= s["period_err_p50_ms"] <= s["period_err_p99_ms"] <= s["period_err_max_ms"]
+        assert 0 < s["latency_p50_ms"] <= s["latency_p99_ms"] <= s["latency_max_ms"]
+        assert s["missed_deadlines"] >= 0 and 0 <= s["stale_commands"] <= s["periods"]
 
 
 def test_hil_bench_realtime_prints_the_figures_line():

@@ -57,6 +57,7 @@ class Pid:
 
     def reset(self) -> None:
         self.integral = 0.0
+        self.pitch_target_rad = 0.0
         self._prev = None
 
     def update(self, error: float, dt_s: float, error_rate: float | None = None) -> float:
@@ -120,7 +121,8 @@ class GroundController:
     def update(self, s: VehicleState, pilot: PilotInput, dt_s: float, speed_accel_m_s2: float) -> Outputs:
         p = self.p
         kv = p["GND_KV"]
-        theta_e = kv * (pilot.speed_m_s - s.speed_m_s) - s.pitch_rad
+        self.pitch_target_rad = kv * (pilot.speed_m_s - s.speed_m_s)  # the speed loop's pitch set-point
+        theta_e = self.pitch_target_rad - s.pitch_rad
         # d(theta_e)/dt from the gyro and the filtered speed derivative, not a noisy difference
         theta_e_rate = -kv * speed_accel_m_s2 - s.pitch_rate_rad_s
         i_max = p["GND_I_MAX"]

@@ -44,8 +44,11 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 100_000,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
     mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50_000,   # TRANS_C, the transition scale
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 100_000,    # the active controller's set-points
 }
 _HEALTHY = 0xFFFFFFFF
+# ATTITUDE_TARGET.type_mask: body rates not set (bits 0-2), attitude and thrust are
+ATTITUDE_TARGET_IGNORE_RATES = 0b111
 # AUTOPILOT_VERSION: what a ground station (MAVSDK, QGC) asks on connect. Only what the FC does.
 CAPABILITIES = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255   # 0.1.0, FIRMWARE_VERSION_TYPE_OFFICIAL
@@ -71,6 +74,7 @@ class FlightController:
         self.last_time_us: int | None = None
         self.cycles = 0
         self.outputs = Outputs()
+        self.setpoint = (0.0, 0.0, 0.0, 0.0)   # roll, theta (paper pitch), yaw NWU, thrust: rad, 0..1
         self.controls: list[float] = [0.0] * 16
         self._intervals = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, int] = {}
@@ -382,8 +386,20 @@ class FlightController:
         if self.mode not in (Mode.TRANSITION, Mode.AERIAL):
             self.transition.scale = 0.0
         if not self.armed or self.mode == Mode.IDLE:
+            self.setpoint = (0.0, 0.0, 0.0, 0.0)
             return Outputs()
         pilot = self._pilot()
+        out = self._mode_control(s, pilot, dt)
+        # (roll, theta, yaw NWU, thrust) as the active controller sees them, for ATTITUDE_TARGET
+        if self.mode in (Mode.AERIAL, Mode.TRANSITION):
+            self.setpoint = (pilot.roll_rad, pilot.pitch_rad, self.aerial.yaw_d, pilot.throttle)
+        elif self.mode == Mode.DECOUPLED:
+            self.setpoint = (0.0, pilot.pitch_setpoint_rad, 0.0, 0.5 * (out.thrust[0] + out.thrust[1]))
+        else:
+            self.setpoint = (0.0, self.ground.pitch_target_rad, 0.0, 0.0)
+        return out
+
+    def _mode_control(self, s: VehicleState, pilot: PilotInput, dt: float) -> Outputs:
         if self.mode == Mode.GROUND:
             return self.ground.update(s, pilot, dt, self._speed_accel)
         if self.mode == Mode.DECOUPLED:
@@ -425,6 +441,12 @@ class FlightController:
             return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if msg_id == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
             return mavlink.MAVLink_named_value_float_message(t_ms & 0xFFFFFFFF, b"TRANS_C", float(self.transition_scale))
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            roll, theta, yaw_nwu, thrust = self.setpoint
+            # aviation FRD -> NED: roll as is, pitch = -theta, yaw = -yaw about up (docs/frames.md)
+            q = _quat_from_euler(roll, -theta, -yaw_nwu)
+            return mavlink.MAVLink_attitude_target_message(t_ms & 0xFFFFFFFF, ATTITUDE_TARGET_IGNORE_RATES, q,
+                                                           0.0, 0.0, 0.0, float(thrust))
         if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return mavlink.MAVLink_autopilot_version_message(
                 CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, b"\0" * 8, b"\0" * 8, b"\0" * 8, 0, 0, 0)
@@ -460,6 +482,15 @@ class FlightController:
                     self._telemetry.append(m)
         due = [self._next_due.get(i, 0) for i, iv in self._intervals.items() if iv > 0]
         self._next_any_due_us = min(due) if due else 1 << 62
+
+
+def _quat_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
+    """w, x, y, z of the ZYX (yaw, pitch, roll) rotation, MAVLink's convention."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy]
 
 
 def _can_drain(bus: can.BusABC, codec: dc.DroneCanCodec) -> list:

@@ -27,19 +27,36 @@ from bridges.signing import SigningConfig
 from bridges.can.bus import open_bus
 from sim_server.actuators import ActuatorMap
 from sim_server.can_nodes import ActuatorNodes, CanTimeout
-from sim_server.physics import DoubleBeePhysics
+from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .clock import Clock, LockstepClock, RealtimeClock
 from .flight_controllers import FcTarget, TargetOptions, make_target
+from .provenance import git_revision, package_versions, vehicle_metadata
 from .recorder import McapRecorder
+from .telemetry import TelemetryDecoder
 from .vehicle import GcsPeer, make_client
 
 
 def _can_bytes(m: "can.Message") -> bytes:
     """A CAN frame as recorded: u32 little-endian id (bit 31 = extended) then the data bytes."""
     return (m.arbitration_id | (0x80000000 if m.is_extended_id else 0)).to_bytes(4, "little") + bytes(m.data)
+
+
+TF_RATE_HZ = 100.0   # /tf, foxglove.FrameTransforms: enough for a 3-D view, a quarter of the control rate
+_PROTO_KEYS = {"actuators", "fc_state", "setpoints", "sticks"}
+
+
+def _about_y(angle_rad: float) -> tuple[float, float, float, float]:
+    """w, x, y, z of a rotation about +y (the hinges of pods and wheels)."""
+    return (math.cos(angle_rad / 2), 0.0, math.sin(angle_rad / 2), 0.0)
+
+
+def _sensor_values(s: Any) -> list[float]:
+    """A SensorSample as the flat doubles of doublebee.Sensors (hil/recorder.py)."""
+    return [s.time_us * 1e-6, *s.accel_frd_m_s2, *s.gyro_frd_rad_s, *s.mag_frd_gauss, s.abs_pressure_hpa,
+            s.pressure_alt_m, s.temperature_c, math.nan if s.range_m is None else s.range_m, *s.wheel_distance_m]
 
 
 class FcLinkError(RuntimeError):
@@ -58,6 +75,7 @@ class BenchConfig:
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
     gcs_client: str = "pymavlink"   # the plan's ground station: pymavlink or mavsdk (hil/vehicle.py)
+    plan: str = ""                  # the plan's name, for the recording's metadata
     signing_key: Path | None = None  # MAVLink 2 signing on the HIL and GCS links (bridges/signing.py)
     realtime: bool = False           # ask the target for wall-clock running even if it could lockstep
     gcs_urls: tuple[str, ...] = ()   # the FC's GCS links go to these ports, not to the bench (hil serve)
@@ -104,6 +122,10 @@ class Bench:
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self._next_can_stats_us = 1_000_000
         self._next_rt_stats_us = 1_000_000
+        self._next_link_stats_us = 0
+        self._decoder = TelemetryDecoder()
+        self._tf_div = max(1, round(self.params.physics.control_rate_hz / TF_RATE_HZ))
+        self._child_frames = self.physics.child_frames()
         self._rt_marks = (0, 0, 0, 0)   # errors, round trips, missed deadlines, stale commands at the last stats
         self.stale_commands = 0         # real time: periods that went on with an older period's command
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
@@ -132,8 +154,11 @@ class Bench:
         if self.config.record:
             self.recorder = McapRecorder(self.mcap_path, {
                 "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,
+                "plan": self.config.plan, "gcs_client": self.config.gcs_client, "git_revision": git_revision(),
                 "timestep_s": repr(self.params.physics.timestep_s),
-                "control_rate_hz": repr(self.params.physics.control_rate_hz)})
+                "control_rate_hz": repr(self.params.physics.control_rate_hz)},
+                extra_metadata={"vehicle": vehicle_metadata(self.params.source), "versions": package_versions()},
+                attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())})
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
@@ -180,7 +205,7 @@ class Bench:
                 gcs_frames = self.gcs.drain() if self.gcs is not None else frames
             except LinkClosedError as exc:
                 raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
-            self.vehicle.on_frames(gcs_frames)
+            self._hear(gcs_frames)
             if any(f.msg.get_type() == "HEARTBEAT" for f in frames + gcs_frames):
                 return
             reason = self.target.health()
@@ -204,10 +229,18 @@ class Bench:
         self.physics.hold(False)
         self.event("release")
 
-    def event(self, name: str, **fields: Any) -> None:
+    def event(self, kind: str, /, **fields: Any) -> None:
+        """A plan or bench event: on /hil/events as JSON, and as a line on /hil/log."""
         if self.recorder is not None and not self.recorder.closed:
             t = self.physics.time_s
-            self.recorder.json("events", round(t * 1e9), {"time_s": t, "event": name, **fields})
+            t_ns = round(t * 1e9)
+            self.recorder.json("events", t_ns, {"time_s": t, "event": kind, **fields})
+            if kind == "statustext":
+                return  # the FC's STATUSTEXT is on /hil/log already, with its severity (hil/telemetry.py)
+            detail = " ".join(f"{k}={v}" for k, v in fields.items())
+            level = "WARNING" if kind in ("fc_lost", "fault") else "INFO"
+            source = {"measurement": "plan", "mavsdk_log": "mavsdk"}.get(kind, "bench")
+            self.recorder.log(t_ns, level, f"{kind} {detail}".strip(), source)
 
     def queue(self, msg: mavlink.MAVLink_message) -> None:
         """Send this message to the FC at the start of the next control period, as the ground
@@ -235,12 +268,32 @@ class Bench:
         if rec is None:
             return
         for key, t_ns, payload in pending:
-            if key == "actuators":
+            if key in _PROTO_KEYS:
                 rec.proto(key, t_ns, payload)
-            elif key in ("can_stats", "realtime"):
+            elif key == "sensors":
+                rec.proto_flat(key, t_ns, _sensor_values(payload))
+            elif key == "log":
+                rec.log(t_ns, *payload)
+            elif key in ("can_stats", "realtime", "link_stats"):
                 rec.json(key, t_ns, {"time_s": t_ns * 1e-9, **payload})
             else:
                 rec.raw(key, t_ns, payload)
+        rec.maybe_flush(round(self.physics.time_s * 1e9))
+
+    def _hear(self, frames: list) -> None:
+        """The FC's ground-station frames: to the plan's client, and decoded into the recording."""
+        self.vehicle.on_frames(frames)
+        if self.recorder is not None and frames:
+            t_ns = round(self.physics.time_s * 1e9)
+            self._pending += [(k, t_ns, v) for k, v in self._decoder.from_fc([f.msg for f in frames], t_ns * 1e-9)]
+
+    def _said(self, msgs: list | None = None, raw: bytes | None = None) -> None:
+        """What the ground-station side sent this period, decoded (the sticks) into the recording."""
+        if self.recorder is None:
+            return
+        t_ns = round(self.physics.time_s * 1e9)
+        rows = self._decoder.from_gcs(msgs, t_ns * 1e-9) if msgs else self._decoder.from_gcs_bytes(raw or b"", t_ns * 1e-9)
+        self._pending += [(k, t_ns, v) for k, v in rows]
 
     def step(self) -> None:
         """One control period."""
@@ -263,11 +316,16 @@ class Bench:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
             self.gcs.send(gcs_msgs)  # before HIL_SENSOR: the FC takes it into this cycle
+            self._said(gcs_msgs)
         if self._gcs_raw:
             raw, self._gcs_raw = self._gcs_raw, []
-            (self.gcs or self.endpoint).send_raw(b"".join(d for d, _ in raw), sum(n for _, n in raw))
+            data = b"".join(d for d, _ in raw)
+            (self.gcs or self.endpoint).send_raw(data, sum(n for _, n in raw))
+            self._said(raw=data)
         msgs = self._queue
         self._queue = []
+        if msgs:
+            self._said(msgs)
         cyc = self._cycle
         if t_us >= self._next_heartbeat_us:
             self._next_heartbeat_us = t_us + 1_000_000
@@ -289,8 +347,15 @@ class Bench:
         # last period's applied actuators) and the ground truth the sensors saw.
         rec = self.recorder
         if rec is not None:
+            self._pending.append(("sensors", t_ns, s))
             self._flush_pending()
-            rec.proto("ground_truth", t_ns, vars(ph.ground_truth()))
+            gt_flat = ph.ground_truth_vector()
+            rec.proto_flat("ground_truth", t_ns, gt_flat)
+            if cyc % self._tf_div == 0:
+                rec.frame_transforms(t_ns, self._transforms(ground_truth_from_vector(gt_flat)))
+            if t_us >= self._next_link_stats_us:
+                self._next_link_stats_us = t_us + 1_000_000
+                rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
         t3 = pc()
         if self.clock.lockstep:
             controls = hil_controls = self._await_actuators(t_us)
@@ -298,7 +363,7 @@ class Bench:
             self._sent_at.setdefault(t_us, t2)
             controls = hil_controls = self._latest_actuators(t_us, t2 + self.config.reply_window_s)
         if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
-            self.vehicle.on_frames(self.gcs.drain())
+            self._hear(self.gcs.drain())
         nodes = self.can_nodes
         if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
             tc = pc()
@@ -363,7 +428,7 @@ class Bench:
                         if msg.time_usec == t_us:
                             found = msg.controls
                     elif self.gcs is None:  # with a GCS link the pilot listens there only
-                        self.vehicle.on_frames([f])
+                        self._hear([f])
                 if found is not None:
                     self._last_controls = list(found)
                     return self._last_controls
@@ -394,7 +459,7 @@ class Bench:
                 self._last_controls = list(msg.controls)
                 self._last_reply_wall = now
             elif self.gcs is None:
-                self.vehicle.on_frames([f])
+                self._hear([f])
 
     def _latest_actuators(self, t_us: int, until: float) -> list[float]:
         """Real time: the latest reply in hand. Wait for this period's reply until `until` (wall),
@@ -423,6 +488,25 @@ class Bench:
         if reason:
             raise self._fc_error(t_us, reason)
         return self._last_controls
+
+    def _link_stats(self) -> dict:
+        out = {}
+        for name, ep in (("hil", self.endpoint), ("gcs", self.gcs)):
+            if ep is not None:
+                st = ep.stats
+                out[name] = {"frames_tx": st.frames_tx, "frames_rx": st.frames_rx, "bytes_tx": st.bytes_tx,
+                             "bytes_rx": st.bytes_rx, "bad_frames": st.bad_frames,
+                             "unsigned_rejected": st.unsigned_rejected, "badsig_rejected": st.badsig_rejected}
+        return out
+
+    def _transforms(self, gt: Any) -> list[tuple[str, str, tuple, tuple]]:
+        """world -> base_link (the chassis), base_link -> each pod and wheel (their hinge angles)."""
+        out = [("world", "base_link", tuple(gt.position_m), tuple(gt.quat_wxyz))]
+        for name, angle in ((n, a) for n, a in zip(("tilt_left", "tilt_right"), gt.tilt_rad)):
+            out.append(("base_link", name, self._child_frames[name], _about_y(angle)))
+        for name, angle in zip(("wheel_left", "wheel_right"), gt.wheel_angle_rad):
+            out.append(("base_link", name, self._child_frames[name], _about_y(angle)))
+        return out
 
     def _realtime_stats(self) -> dict:
         """Jitter since the last call: period error (start minus deadline), sensor-to-actuator

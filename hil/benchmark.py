@@ -41,8 +41,8 @@ def start_ground_recovery(b: Bench) -> None:
     b.release()
 
 
-def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str) -> Bench:
-    b = Bench(BenchConfig(out_dir=out_dir, fc=fc, vehicle_path=vehicle_path))
+def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str, record: bool = True) -> Bench:
+    b = Bench(BenchConfig(out_dir=out_dir, fc=fc, vehicle_path=vehicle_path, record=record))
     with b:
         start_ground_recovery(b)
         b.reset_timing()  # measure steady stepping only, not the start-up
@@ -57,6 +57,10 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         b = full_stack(vehicle_path, sim_s, out, fc)
         rtf_phys = physics_rtf(vehicle_path, sim_s)
         mcap_bytes = b.mcap_path.stat().st_size
+        # the same run with the recorder off: what recording costs per period, measured here
+        quiet = full_stack(vehicle_path, sim_s, out / "no_recording", fc, record=False)
+        from .view import convert
+        view = convert(b.mcap_path, out / "run.rrd")
     tm, ls = b.timing, b.endpoint.stats
     n = tm.cycles
     per = lambda s: s / n * 1e6
@@ -73,6 +77,9 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         "can_tx_us": per(tm.can_tx_s), "can_rx_us": per(tm.can_rx_s),
         "fc_can_us": b.fc_stats.get("can_s", 0.0) / max(1, b.fc_stats.get("cycles", 1)) * 1e6,
         "sim_rate_hz": 1.0 / b.physics.control_period_s,
+        "period_norec_us": quiet.timing.wall_s / max(1, quiet.timing.cycles) * 1e6,
+        "rtf_norec": quiet.real_time_factor,
+        "view_s": view["seconds"], "view_rows": sum(view["rows"].values()),
     }
 
 
@@ -97,7 +104,11 @@ def format_report(r: dict) -> str:
         f"    CAN: node statuses sent        {r['can_tx_us']:7.1f} us",
         f"  CAN share of the period: {r['can_tx_us'] + r['can_rx_us'] + r['fc_can_us']:.0f} us "
         f"(bench nodes {r['can_tx_us'] + r['can_rx_us']:.0f}, FC {r['fc_can_us']:.0f}) plus its hub hops",
-        f"  recording: {r['mcap_bytes'] / 1e6:.2f} MB",
+        f"  recording: {r['mcap_bytes'] / 1e6:.2f} MB; without it a period takes {r['period_norec_us']:.0f} us "
+        f"(rtf {r['rtf_norec']:.2f}): recording costs {100 * (r['period_us'] / r['period_norec_us'] - 1):+.1f} % a period",
+        f"  hil view of it: {r['view_rows']} rows in {r['view_s']:.2f} s "
+        f"({r['sim_s'] / r['view_s']:.0f} s of sim per second of conversion)",
+        f"recording_overhead_pct={100 * (r['period_us'] / r['period_norec_us'] - 1):.1f}",
         f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
     ]
     return "\n".join(lines)

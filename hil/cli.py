@@ -8,24 +8,27 @@ import sys
 from pathlib import Path
 
 PLAN_DIR = Path("test_plans")
+PROJECT_PLANS = Path(__file__).resolve().parent.parent / "test_plans"  # when run from elsewhere
 
 
 def resolve_plan(arg: str) -> str:
-    """A plan by path or by name: test_plans/ground_recovery, ground_recovery, or a file."""
-    p = Path(arg)
-    if p.exists():
-        return str(p)
-    base = p.parent if str(p.parent) != "." else PLAN_DIR
-    candidates = [p.with_suffix(".py"), base / f"test_{p.name}.py", base / f"{p.name}.py"]
-    for c in candidates:
-        if c.exists():
-            return str(c)
-    raise SystemExit(f"hil run: no plan {arg!r} (looked for {', '.join(str(c) for c in [p, *candidates])})")
+    """A plan by path or by name: test_plans/ground_recovery, ground_recovery, or a file;
+    looked up here, then in the project (so `hil run` works from any folder)."""
+    looked: list[str] = []
+    for root in (Path("."), PROJECT_PLANS.parent):
+        p = root / arg
+        base = p.parent if Path(arg).parent != Path(".") else root / PLAN_DIR
+        candidates = [p, p.with_suffix(".py"), base / f"test_{p.name}.py", base / f"{p.name}.py"]
+        for c in candidates:
+            if c.exists():
+                return str(c)
+        looked += [str(c) for c in candidates]
+    raise SystemExit(f"hil run: no plan {arg!r} (looked for {', '.join(looked)})")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     import pytest
-    plans = [resolve_plan(a) for a in args.plans] or [str(PLAN_DIR)]
+    plans = [resolve_plan(a) for a in args.plans] or [str(PLAN_DIR if PLAN_DIR.is_dir() else PROJECT_PLANS)]
     out = Path(args.out)
     pytest_args = [*plans, "--fc", args.fc, "--out", str(out), "--seed", str(args.seed),
                    "--junitxml", str(out / "junit.xml"), "-q", "-p", "no:cacheprovider"]
@@ -49,6 +52,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return 0
     r = run_benchmark(sim_s=args.seconds, fc=args.fc, **kw)
     print(format_report(r))
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from .view import convert
+    if not Path(args.mcap).is_file():
+        print(f"hil view: {args.mcap}: no such file", file=sys.stderr)
+        return 2
+    r = convert(Path(args.mcap), Path(args.o) if args.o else None, spawn=args.o is None)
+    rows = sum(r["rows"].values())
+    where = args.o or "the viewer"
+    note = f"; recording cut short ({r['truncated']}), every complete chunk shown" if r["truncated"] else ""
+    print(f"hil view: {len(r['rows'])} entities, {rows} rows to {where} in {r['seconds']:.2f} s{note}")
     return 0
 
 
@@ -120,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--signing-key", help="MAVLink 2 signing on the FC links, with this key file")
     s.set_defaults(func=cmd_serve)
     j.set_defaults(func=cmd_sitl_json)
+    v = sub.add_parser("view", help="a run in Rerun: the 3-D robot, time series, modes, measurements")
+    v.add_argument("mcap", help="a run.mcap")
+    v.add_argument("-o", metavar="RUN.rrd", help="write an .rrd (and its blueprint .rbl) instead of spawning the viewer")
+    v.set_defaults(func=cmd_view)
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")
     t.add_argument("--out", help="write here (default: stdout)")

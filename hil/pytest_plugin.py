@@ -7,6 +7,7 @@ is out of limits and feeds both OUT/report.json and the JUnit XML.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -18,7 +19,8 @@ from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from .bench import Bench, BenchConfig
 from .flight_controllers import FcTargetError, check_target_spec
-from .record import Measurement, PlanRecord, write_report
+from .html_report import write_html_report
+from .record import Measurement, PlanRecord, write_junit, write_report
 
 RECORDS = pytest.StashKey[list]()
 ITEM_RECORD = pytest.StashKey[PlanRecord]()
@@ -38,6 +40,36 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                      "else pymavlink)")
     g.addoption("--signing-key", default=None, help="MAVLink 2 signing key file for the HIL and GCS links "
                                                     "(64 hex digits or a passphrase)")
+
+
+PROGRESS = pytest.StashKey[object]()
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """A rich progress line over the plans, on a terminal only: CI logs stay plain."""
+    plans = [i for i in session.items if i.get_closest_marker("hil")]
+    if not plans or not sys.stderr.isatty() or session.config.getoption("collectonly"):
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+    progress = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} plans"),
+                        TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+    progress.add_task("HIL plans", total=len(plans))
+    progress.start()
+    session.config.stash[PROGRESS] = progress
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_runtest_teardown(item: pytest.Item) -> None:
+    progress = item.config.stash.get(PROGRESS, None)
+    if progress is not None and item.get_closest_marker("hil"):
+        progress.update(progress.task_ids[0], advance=1, description=f"HIL plans: {plan_name(item)} done")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    progress = config.stash.get(PROGRESS, None)
+    if progress is not None:
+        progress.stop()
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -70,13 +102,21 @@ def plan_record(request: pytest.FixtureRequest) -> PlanRecord:
 
 
 @pytest.fixture
-def measure(plan_record: PlanRecord, record_property: Callable) -> Callable[..., Measurement]:
-    """measure(name, value, unit, low=None, high=None): record a measurement with its limits."""
+def measure(request: pytest.FixtureRequest, plan_record: PlanRecord,
+            record_property: Callable) -> Callable[..., Measurement]:
+    """measure(name, value, unit, low=None, high=None): record a measurement with its limits.
+
+    It goes into the plan's record (report.json, JUnit) and, at the sim time it was taken,
+    into the run's recording as a `measurement` event (shown by hil view)."""
+    bench = request.getfixturevalue("bench") if "bench" in request.fixturenames else None
+
     def _measure(name: str, value: float, unit: str, low: float | None = None,
                  high: float | None = None) -> Measurement:
         m = Measurement(name, float(value), unit, low, high)
         plan_record.measurements.append(m)
         record_property(name, json.dumps(m.to_json()))
+        if bench is not None:
+            bench.event("measurement", **m.to_json())
         return m
     return _measure
 
@@ -89,7 +129,7 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
     client = opt("--gcs-client") or (marker.args[0] if marker else "pymavlink")
     key = opt("--signing-key")
     b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
-                          real_can_nodes=tuple(opt("--real-can-node")), gcs_client=client,
+                          real_can_nodes=tuple(opt("--real-can-node")), gcs_client=client, plan=plan_record.name,
                           signing_key=Path(key) if key else None))
     plan_record.artifacts["gcs_client"] = client
     wall0 = time.perf_counter()
@@ -134,6 +174,11 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
         opt = session.config.getoption
         out = Path(opt("--out"))
         write_report(out / "report.json", records, {"fc": opt("--fc"), "seed": opt("--seed"), "vehicle": opt("--vehicle")})
+        write_html_report(out / "report.json")  # and one per plan folder, beside its run.mcap
+        for rec in records:
+            mcap = rec.artifacts.get("mcap")
+            if mcap:
+                write_junit(Path(mcap).with_name("junit.xml"), [rec])
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:

@@ -70,3 +70,28 @@ def write_report(path: Path, records: list[PlanRecord], meta: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(path)
+
+
+def write_junit(path: Path, records: list[PlanRecord], suite: str = "hil") -> None:
+    """JUnit XML of plan records (one testcase each, measurements as properties), for CI
+    systems that read JUnit: pytest's own --junitxml covers a whole run, this one a plan."""
+    import xml.etree.ElementTree as ET
+    failures = sum(1 for r in records if r.outcome == "failed" or (r.outcome == "passed" and not r.passed))
+    errors = sum(1 for r in records if r.outcome == "error")
+    ts = ET.Element("testsuite", name=suite, tests=str(len(records)), failures=str(failures), errors=str(errors),
+                    time=f"{sum(r.wall_time_s for r in records):.3f}")
+    for r in records:
+        tc = ET.SubElement(ts, "testcase", classname=f"test_plans.{r.name.split('::')[0]}", name=r.name,
+                           time=f"{r.wall_time_s:.3f}")
+        props = ET.SubElement(tc, "properties")
+        for m in r.measurements:
+            ET.SubElement(props, "property", name=m.name, value=json.dumps(m.to_json()))
+        if r.outcome == "error":
+            ET.SubElement(tc, "error", message=r.error or "error")
+        elif not r.passed and r.outcome != "skipped":
+            bad = "; ".join(m.describe() for m in r.failed_measurements())
+            ET.SubElement(tc, "failure", message=r.error or bad or r.outcome)
+        elif r.outcome == "skipped":
+            ET.SubElement(tc, "skipped")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ET.ElementTree(ts).write(path, encoding="utf-8", xml_declaration=True)

@@ -20,27 +20,46 @@ bench loses at most the open chunk.
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from mcap.writer import CompressionType, Writer
 
 from sim_server.physics import ACTUATORS_LAYOUT, GROUND_TRUTH_LAYOUT
 
 CHUNK_SIZE = 256 * 1024
+FLUSH_EVERY_NS = 1_000_000_000  # at most this much sim time sits in the open chunk
 PROTO_PACKAGE = "doublebee"
 
 # message name -> [(field, number of doubles)]; the same layouts the bench packs
 PROTO_MESSAGES: dict[str, list[tuple[str, int]]] = {
     "GroundTruth": GROUND_TRUTH_LAYOUT,
     "ActuatorsApplied": ACTUATORS_LAYOUT,
+    # what the sim's sensor models produced this period, before encoding (body FRD, as sent)
+    "Sensors": [("time_s", 1), ("accel_frd_m_s2", 3), ("gyro_frd_rad_s", 3), ("mag_frd_gauss", 3),
+                ("abs_pressure_hpa", 1), ("pressure_alt_m", 1), ("temperature_c", 1), ("range_m", 1),
+                ("wheel_distance_m", 2)],
+    # the FC as it reports itself on its GCS link: HEARTBEAT, ATTITUDE (its estimate), TRANS_C
+    "FcState": [("time_s", 1), ("mode", 1), ("armed", 1), ("roll_rad", 1), ("pitch_rad", 1), ("yaw_rad", 1),
+                ("theta_rad", 1), ("trans_c", 1)],
+    # the FC's set-points from ATTITUDE_TARGET: roll (aviation), theta (paper pitch), yaw (world NWU)
+    "Setpoints": [("time_s", 1), ("roll_rad", 1), ("theta_rad", 1), ("yaw_rad", 1), ("thrust", 1)],
+    # the pilot's sticks as sent (MANUAL_CONTROL / 1000): roll, pitch, yaw -1..1, throttle 0..1
+    "Sticks": [("time_s", 1), ("roll", 1), ("pitch", 1), ("throttle", 1), ("yaw", 1)],
 }
+FOXGLOVE = {"foxglove.FrameTransforms": FrameTransforms, "foxglove.Log": Log}
 
 CAN_STATS_SCHEMA = {"type": "object", "description": "CAN bus statistics of the last second, from the bench's nodes",
                     "properties": {k: {"type": "number"} for k in (
                         "time_s", "frames_rx_per_s", "frames_tx_per_s", "bus_load_pct", "lost_transfers",
                         "bad_transfers", "error_frames")}}
+
+LINK_STATS_SCHEMA = {"type": "object", "description": "Link statistics of the last second, per link (hil, gcs)",
+                     "properties": {"time_s": {"type": "number"}, "hil": {"type": "object"}, "gcs": {"type": "object"}}}
 
 REALTIME_SCHEMA = {"type": "object", "description": "Real-time jitter of the last second of wall-clock running",
                    "properties": {k: {"type": "number"} for k in (
@@ -61,6 +80,13 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "can_rx": ("/can/frames/rx", "can.frame", None),
     "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
     "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
+    "sensors": ("/sim/sensors", "protobuf", f"{PROTO_PACKAGE}.Sensors"),
+    "fc_state": ("/fc/state", "protobuf", f"{PROTO_PACKAGE}.FcState"),
+    "setpoints": ("/fc/setpoints", "protobuf", f"{PROTO_PACKAGE}.Setpoints"),
+    "sticks": ("/pilot/sticks", "protobuf", f"{PROTO_PACKAGE}.Sticks"),
+    "tf": ("/tf", "protobuf", "foxglove.FrameTransforms"),
+    "log": ("/hil/log", "protobuf", "foxglove.Log"),
+    "link_stats": ("/hil/link_stats", "json", "doublebee.LinkStats"),
     "events": ("/hil/events", "json", "doublebee.Event"),
     "can_stats": ("/can/stats", "json", "doublebee.CanStats"),
     "realtime": ("/hil/realtime", "json", "doublebee.RealtimeStats"),
@@ -79,6 +105,69 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     return fdp
 
 
+def _foxglove_descriptor_set(cls: type) -> bytes:
+    """The FileDescriptorSet of a Foxglove message: its file and every file it imports."""
+    files: dict[str, descriptor_pb2.FileDescriptorProto] = {}
+
+    def add(fd) -> None:
+        if fd.name in files:
+            return
+        for dep in fd.dependencies:
+            add(dep)
+        fdp = descriptor_pb2.FileDescriptorProto()
+        fd.CopyToProto(fdp)
+        files[fd.name] = fdp
+
+    add(cls.DESCRIPTOR.file)
+    return descriptor_pb2.FileDescriptorSet(file=list(files.values())).SerializeToString()
+
+
+class FixedDoubles:
+    """Protobuf wire encoding of one of our all-double messages, every field present.
+
+    Written by hand because building a protobuf message object in Python costs ~20 us, and
+    the bench writes several per 2.5 ms period; one struct.pack of a fixed layout is a tenth
+    of that. The layout is fixed (every field always written; repeated fields packed, as proto3
+    does), so the bytes are valid protobuf that any decoder reads: tested against the
+    protobuf classes in tests/test_recorder_codec.py.
+    """
+
+    def __init__(self, layout: list[tuple[str, int]]) -> None:
+        self.layout = layout
+        self.width = sum(n for _, n in layout)
+        fmt, plan = "<", []
+        for number, (_, n) in enumerate(layout, start=1):
+            if n == 1:
+                fmt += "Bd"
+                plan.append(((number << 3) | 1,))              # wire type 1: 64-bit
+            else:
+                fmt += "BB" + "d" * n
+                plan.append(((number << 3) | 2, 8 * n))        # wire type 2: packed, length in bytes
+        assert len(layout) < 16 and all(8 * n < 128 for _, n in layout), "one-byte tags and lengths only"
+        self._struct = struct.Struct(fmt)
+        self._plan = [(prefix, n) for prefix, (_, n) in zip(plan, layout)]
+
+    def pack(self, values: list[float] | tuple[float, ...]) -> bytes:
+        """values: the flat doubles in layout order."""
+        args: list[float] = []
+        i = 0
+        for prefix, n in self._plan:
+            args += prefix
+            args += values[i:i + n]
+            i += n
+        return self._struct.pack(*args)
+
+    def pack_fields(self, fields: dict[str, Any]) -> bytes:
+        flat: list[float] = []
+        for name, n in self.layout:
+            v = fields[name]
+            if n == 1:
+                flat.append(v)
+            else:
+                flat += v
+        return self.pack(flat)
+
+
 def proto_classes() -> dict[str, type]:
     """Message classes built from the descriptor, in a private pool (no global registration)."""
     pool = descriptor_pool.DescriptorPool()
@@ -90,7 +179,9 @@ def proto_classes() -> dict[str, type]:
 class McapRecorder:
     """Writes one run.mcap; close() (or the context manager) finishes the summary."""
 
-    def __init__(self, path: Path, metadata: dict[str, str]) -> None:
+    def __init__(self, path: Path, metadata: dict[str, str],
+                 extra_metadata: dict[str, dict[str, str]] | None = None,
+                 attachments: dict[str, tuple[str, bytes]] | None = None) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self._file: BinaryIO = open(path, "wb")
@@ -99,6 +190,10 @@ class McapRecorder:
         fds = descriptor_pb2.FileDescriptorSet(file=[_file_descriptor()]).SerializeToString()
         schema_ids = {f"{PROTO_PACKAGE}.{name}": self._w.register_schema(f"{PROTO_PACKAGE}.{name}", "protobuf", fds)
                       for name in PROTO_MESSAGES}
+        for name, cls in FOXGLOVE.items():
+            schema_ids[name] = self._w.register_schema(name, "protobuf", _foxglove_descriptor_set(cls))
+        schema_ids["doublebee.LinkStats"] = self._w.register_schema("doublebee.LinkStats", "jsonschema",
+                                                                    json.dumps(LINK_STATS_SCHEMA).encode())
         schema_ids["doublebee.Event"] = self._w.register_schema("doublebee.Event", "jsonschema",
                                                                 json.dumps(EVENT_SCHEMA).encode())
         schema_ids["doublebee.CanStats"] = self._w.register_schema("doublebee.CanStats", "jsonschema",
@@ -108,9 +203,15 @@ class McapRecorder:
         self._ch = {key: self._w.register_channel(topic, enc, schema_ids[schema] if schema else 0)
                     for key, (topic, enc, schema) in TOPICS.items()}
         self._seq = {key: 0 for key in TOPICS}
-        self._proto = {key: proto_classes()[schema.rsplit(".", 1)[1]]
-                       for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf"}
+        self._proto = {key: FixedDoubles(PROTO_MESSAGES[schema.rsplit(".", 1)[1]])
+                       for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf" and schema in schema_ids
+                       and schema.startswith(PROTO_PACKAGE + ".")}
+        for name, data in (extra_metadata or {}).items():
+            self._w.add_metadata(name, data)
+        for name, (media_type, blob) in (attachments or {}).items():  # e.g. the vehicle file itself
+            self._w.add_attachment(0, 0, name, media_type, blob)
         self._w.add_metadata("run", metadata)
+        self._next_flush_ns = FLUSH_EVERY_NS
         self.closed = False
 
     def raw(self, key: str, t_ns: int, data: bytes) -> None:
@@ -119,10 +220,36 @@ class McapRecorder:
         self._w.add_message(self._ch[key], t_ns, data, t_ns, seq)
 
     def proto(self, key: str, t_ns: int, fields: dict[str, Any]) -> None:
-        self.raw(key, t_ns, self._proto[key](**fields).SerializeToString())
+        self.raw(key, t_ns, self._proto[key].pack_fields(fields))
+
+    def proto_flat(self, key: str, t_ns: int, values: list[float]) -> None:
+        """The same from the flat doubles in layout order (the cheapest path, per period)."""
+        self.raw(key, t_ns, self._proto[key].pack(values))
 
     def json(self, key: str, t_ns: int, obj: dict) -> None:
         self.raw(key, t_ns, json.dumps(obj, separators=(",", ":")).encode())
+
+    def frame_transforms(self, t_ns: int, transforms: list[tuple[str, str, tuple, tuple]]) -> None:
+        """foxglove.FrameTransforms: (parent, child, translation xyz m, rotation wxyz) each."""
+        msg = FrameTransforms()
+        for parent, child, t, q in transforms:
+            ft = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
+            ft.timestamp.FromNanoseconds(t_ns)
+            ft.translation.x, ft.translation.y, ft.translation.z = t
+            ft.rotation.w, ft.rotation.x, ft.rotation.y, ft.rotation.z = q
+        self.raw("tf", t_ns, msg.SerializeToString())
+
+    def log(self, t_ns: int, level: str, text: str, name: str) -> None:
+        """foxglove.Log: a line for the log panels of Foxglove and Rerun."""
+        msg = Log(level=Log.Level.Value(level), message=text, name=name)
+        msg.timestamp.FromNanoseconds(t_ns)
+        self.raw("log", t_ns, msg.SerializeToString())
+
+    def maybe_flush(self, t_ns: int) -> None:
+        """Close the open chunk once per sim second: a killed bench loses at most that second."""
+        if t_ns >= self._next_flush_ns:
+            self._next_flush_ns = t_ns + FLUSH_EVERY_NS
+            self._w.flush()
 
     def close(self) -> None:
         if not self.closed:

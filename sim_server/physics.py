@@ -171,5 +171,31 @@ class DoubleBeePhysics:
                 q[qw[0]], q[qw[1]], v[dw[0]], v[dw[1]], q[qt[0]], q[qt[1]],
                 act[at[0]], act[at[1]], force[aw[0]] * gear, force[aw[1]] * gear]
 
+    def child_frames(self) -> dict[str, tuple[float, float, float]]:
+        """Where the tilting pods and the wheels sit on the chassis (body FLU, m): the origins
+        of their hinges, which turn about body +y (docs/frames.md)."""
+        m = self.model
+        out = {}
+        for name in (*mjcf.TILTS, *mjcf.WHEELS):
+            i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            out[name] = tuple(float(x) for x in m.body_pos[i])
+        return out
+
+    def geoms(self) -> list[dict]:
+        """The robot's collision and visual shapes, per body, in that body's frame, for viewers:
+        MuJoCo's type name, size (its convention: half sizes, radius + half length), pos, quat."""
+        m = self.model
+        names = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n): n for n in (mjcf.CHASSIS, *mjcf.TILTS, *mjcf.WHEELS)}
+        out = []
+        for g in range(m.ngeom):
+            body = int(m.geom_bodyid[g])
+            if body not in names:
+                continue
+            out.append({"body": names[body], "name": mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}",
+                        "type": mujoco.mjtGeom(int(m.geom_type[g])).name.removeprefix("mjGEOM_").lower(),
+                        "size": [float(x) for x in m.geom_size[g]], "pos": [float(x) for x in m.geom_pos[g]],
+                        "quat_wxyz": [float(x) for x in m.geom_quat[g]], "rgba": [float(x) for x in m.geom_rgba[g]]})
+        return out
+
     def ground_truth(self) -> GroundTruth:
         return ground_truth_from_vector(self.ground_truth_vector())

@@ -1,6 +1,9 @@
 """The emulated FC is a separate OS process behind a real pty; losing it fails clearly."""
 import os
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from mcap.exceptions import McapError
@@ -64,6 +67,14 @@ def test_a_stalled_fc_times_out_instead_of_hanging(make_bench):
         os.kill(b.target.proc.pid, signal.SIGCONT)
 
 
+def _rerun_env(tmp_path):
+    """No analytics from the rerun CLI in tests: a config folder of the test's own."""
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "xdg"))
+    subprocess.run([str(Path(sys.executable).with_name("rerun")), "analytics", "disable"], env=env,
+                   capture_output=True, timeout=60)
+    return env
+
+
 def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
     """kill -9 of the bench process itself: complete chunks survive (brief: MCAP section)."""
     import subprocess
@@ -91,6 +102,19 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
         except (McapError, EOFError):
             pass  # the unfinished tail
     assert n > 1000  # ~3 s at 400 Hz, minus at most the open chunk
+    # at most one second of sim data is lost (the recorder closes a chunk every sim second),
+    # and hil view still opens the file
+    from hil.runfile import read_run
+    from hil.view import convert
+    run = read_run(tmp_path / "run.mcap")
+    assert run.truncated is not None
+    t_last = run.series("ground_truth", "time_s")[-1]
+    assert t_last >= 4.2 - 0.0025 - 1.0, f"only {t_last:.2f} s of the 4.2 s run survived"
+    result = convert(tmp_path / "run.mcap", tmp_path / "killed.rrd")
+    assert result["rows"]["/world/robot"] == len(run.series("ground_truth", "time_s"))
+    verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(tmp_path / "killed.rrd")],
+                            capture_output=True, text=True, timeout=120, env=_rerun_env(tmp_path))
+    assert verify.returncode == 0, verify.stderr
     # and nothing of the bench is left running: the FC sees its pty close, the CAN hub its parent go
     import time
     deadline = time.monotonic() + 5

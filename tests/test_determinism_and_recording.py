@@ -34,14 +34,19 @@ def _first_difference(a, b):
 
 
 def test_same_seed_same_recording_other_seed_other_recording(make_bench):
-    runs = {}
+    runs, paths = {}, {}
     for name, seed in (("a", 5), ("b", 5), ("c", 6)):
         b = make_bench(name, seed=seed)
         ground_scenario(b, 1.5)
         b.close()
         runs[name] = _messages(b.mcap_path)
+        paths[name] = b.mcap_path
     assert len(runs["a"]) > 1000
     assert _digest(runs["a"]) == _digest(runs["b"]), _first_difference(runs["a"], runs["b"])
+    # and the same metadata and attachments: nothing in them is wall-clock time
+    from hil.runfile import read_run
+    a, b = read_run(paths["a"]), read_run(paths["b"])
+    assert a.metadata == b.metadata and a.attachments == b.attachments and a.metadata["run"]["seed"] == "5"
     assert _digest(runs["a"]) != _digest(runs["c"])
 
 

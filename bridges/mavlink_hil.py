@@ -14,7 +14,7 @@ from typing import Callable, Iterable
 from pymavlink.dialects.v20 import common as mavlink
 
 from .link import Link
-from .signing import SigningConfig, rejected_counts
+from .signing import SigningConfig, rejected_counts, sim_signing_timestamp
 
 # HIL_ACTUATOR_CONTROLS.controls[] channel map (docs/wire.md)
 CH_THRUST = (0, 1)   # propeller throttle 0..1, left, right
@@ -113,6 +113,13 @@ class MavlinkEndpoint:
         st.bytes_tx += len(data)
         return data
 
+    def sync_signing_clock(self, time_us: int) -> None:
+        """Lockstep signing: timestamps follow HIL time, not the count of frames so far, so what
+        was sent before the clock started (wall-timed announcements) leaves no trace."""
+        if self.signing is not None and not self.signing.wall_clock:
+            s = self.mav.signing
+            s.timestamp = max(s.timestamp, sim_signing_timestamp(time_us))
+
     def send_raw(self, data: bytes, frames: int) -> None:
         """Write frames another codec packed (MAVSDK's, relayed by the bench), as they are."""
         st = self.stats
@@ -201,6 +208,22 @@ def distance_sensor(time_us: int, range_m: float | None, min_m: float, max_m: fl
 
 def wheel_distance(time_us: int, distances_m: tuple[float, float]) -> mavlink.MAVLink_wheel_distance_message:
     return mavlink.MAVLink_wheel_distance_message(time_us, 2, list(distances_m) + [0.0] * 14)
+
+
+def battery_status(cells: int, voltage_v: float, current_a: float, consumed_mah: float, energy_wh: float,
+                   soc: float, battery_id: int = 0) -> mavlink.MAVLink_battery_status_message:
+    """The pack as a power module reports it: per-cell voltages (mV; the pack's voltage shared
+    evenly), current in cA, consumed mAh and hJ, remaining %. UINT16_MAX marks cells not there."""
+    cell_mv = min(65534, round(voltage_v / cells * 1000))
+    volts = [cell_mv] * min(cells, 10) + [65535] * (10 - min(cells, 10))
+    return mavlink.MAVLink_battery_status_message(
+        battery_id, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, volts,
+        round(current_a * 100), round(consumed_mah), round(energy_wh * 36), max(0, min(100, round(soc * 100))))
+
+
+def battery_voltage_v(msg: mavlink.MAVLink_battery_status_message) -> float:
+    """The pack voltage of a BATTERY_STATUS: the sum of the cells it reports."""
+    return sum(v for v in msg.voltages if v != 65535) / 1000.0
 
 
 # --- message builders (FC side) ------------------------------------------------------------

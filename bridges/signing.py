@@ -27,8 +27,9 @@ class SigningConfig:
     key: bytes
     link_id: int = 0
     source: str = "<key>"
-    # False: timestamps start at 0 and count frames, so a lockstep run replays byte for byte
-    # (a fresh peer accepts any first timestamp of a new stream). True: the wall clock, as the
+    # False: lockstep; timestamps follow HIL time (MavlinkEndpoint.sync_signing_clock each
+    # period), so a run replays byte for byte (a fresh peer accepts any first timestamp of a
+    # new stream). True: the wall clock, as the
     # MAVLink spec asks of links to real hardware, whose last timestamp survives a reboot.
     wall_clock: bool = True
 
@@ -60,6 +61,15 @@ class SigningConfig:
         s.sign_outgoing = True
         s.allow_unsigned_callback = _reject_unsigned  # counted in reject_count (None would not count)
         s.timestamp = int((time.time() - _EPOCH_2015_S) * 1e5) if self.wall_clock else 0
+
+
+# lockstep: timestamp = this + HIL time in 10 us ticks; frames before the clock count from 0,
+# far below it, and a 2.5 ms period (250 ticks) has room for far more frames than it carries
+SIM_TIMESTAMP_BASE = 1 << 32
+
+
+def sim_signing_timestamp(time_us: int) -> int:
+    return SIM_TIMESTAMP_BASE + time_us // 10
 
 
 def _reject_unsigned(mav: mavlink.MAVLink, msg_id: int) -> bool:

@@ -45,6 +45,7 @@ DEFAULT_INTERVALS_US = {
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
     mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT: 50_000,   # TRANS_C, the transition scale
     mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 100_000,    # the active controller's set-points
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1_000_000,   # the power module's last reading
 }
 _HEALTHY = 0xFFFFFFFF
 # ATTITUDE_TARGET.type_mask: body rates not set (bits 0-2), attitude and thrust are
@@ -75,6 +76,8 @@ class FlightController:
         self.cycles = 0
         self.outputs = Outputs()
         self.setpoint = (0.0, 0.0, 0.0, 0.0)   # roll, theta (paper pitch), yaw NWU, thrust: rad, 0..1
+        self.battery: tuple[float, float, int, int] | None = None  # V, A, remaining %, consumed mAh
+        self.battery_cells = 0
         self.controls: list[float] = [0.0] * 16
         self._intervals = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, int] = {}
@@ -99,6 +102,7 @@ class FlightController:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "PING": self._on_ping,
+            "BATTERY_STATUS": self._on_battery_status,
         }
         self._sender = (0, 0)
 
@@ -246,6 +250,13 @@ class FlightController:
                 return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED, f"Message {int(msg.param1)} not available")
             return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED) + [out]
         return self._ack(cmd, mavlink.MAV_RESULT_UNSUPPORTED)
+
+    def _on_battery_status(self, msg: mavlink.MAVLink_message) -> list:
+        """The power module's reading (on a Cube: its ADC; in HIL: the bench's BATTERY_STATUS)."""
+        self.battery = (hil.battery_voltage_v(msg), msg.current_battery / 100.0, msg.battery_remaining,
+                        msg.current_consumed)
+        self.battery_cells = max(1, sum(1 for mv in msg.voltages if mv != 65535))
+        return []
 
     def _on_ping(self, msg: mavlink.MAVLink_message) -> list:
         """A ping request (target 0/0) is answered with the same time and sequence (MAVLink ping protocol)."""
@@ -435,8 +446,21 @@ class FlightController:
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             # health: 1 = no error, also for what is not present (a 0 there reads as a failed fence, say)
             health = _HEALTHY if self.ahrs.initialised else _HEALTHY & ~mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            # no battery monitor yet (issue 7): voltage and current unknown
-            return mavlink.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0)
+            if self.battery is None:  # no power module heard yet: voltage and current unknown
+                volt_mv, curr_ca, remaining = 65535, -1, -1
+            else:
+                volt_mv, curr_ca, remaining = round(self.battery[0] * 1000), round(self.battery[1] * 100), self.battery[2]
+            return mavlink.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 0, min(65534, volt_mv), curr_ca,
+                                                      remaining, 0, 0, 0, 0, 0, 0)
+        if msg_id == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS:
+            if self.battery is None:
+                return None
+            v, a, remaining, used = self.battery
+            cells = self.battery_cells
+            volts = [round(v / cells * 1000)] * cells + [65535] * (10 - cells)
+            return mavlink.MAVLink_battery_status_message(0, mavlink.MAV_BATTERY_FUNCTION_ALL,
+                                                          mavlink.MAV_BATTERY_TYPE_LIPO, 32767, volts,
+                                                          round(a * 100), used, -1, remaining)
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if msg_id == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
@@ -558,9 +582,12 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
         _gcs_send(g, hello, lockstep)
     try:
         while True:
-            ready, _, _ = select.select(fds, (), (), 1.0)
+            # lockstep, once the clock runs: GCS input is taken only with a HIL_SENSOR (below), so
+            # how datagrams and sensor frames happen to group into wake-ups leaves no trace
+            clocked = lockstep and fc.last_time_us is not None
+            ready, _, _ = select.select(fds[:1] if clocked else fds, (), (), 1.0)
             if not ready:
-                if fc.last_time_us is None:  # announce until the bench starts the clock
+                if fc.last_time_us is None and not ep.stats.frames_rx:  # announce until the bench is heard
                     ep.send([fc.heartbeat()])
                     for g in gcss:
                         _gcs_send(g, [fc.heartbeat()], lockstep)
@@ -576,6 +603,9 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
             if link.fileno() in ready:
                 for f in ep.receive(0.0):
                     is_sensor = f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+                    if is_sensor and lockstep and signing is not None:
+                        for e in (ep, *gcss):  # signing timestamps from HIL time (bridges/signing.py)
+                            e.sync_signing_clock(f.msg.time_usec)
                     if is_sensor:
                         # lockstep: GCS input sent before this HIL_SENSOR belongs to this cycle
                         for fd, g in by_fd.items():

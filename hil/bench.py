@@ -28,6 +28,7 @@ from bridges.can.bus import open_bus
 from sim_server.actuators import ActuatorMap
 from sim_server.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
+from sim_server.power import PowerModel, PowerSample
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
@@ -44,6 +45,7 @@ def _can_bytes(m: "can.Message") -> bytes:
     return (m.arbitration_id | (0x80000000 if m.is_extended_id else 0)).to_bytes(4, "little") + bytes(m.data)
 
 
+BATTERY_STATUS_HZ = 10.0   # the power module's report to the FC, as a battery monitor samples
 TF_RATE_HZ = 100.0   # /tf, foxglove.FrameTransforms: enough for a 3-D view, a quarter of the control rate
 _PROTO_KEYS = {"actuators", "fc_state", "setpoints", "sticks"}
 
@@ -51,6 +53,11 @@ _PROTO_KEYS = {"actuators", "fc_state", "setpoints", "sticks"}
 def _about_y(angle_rad: float) -> tuple[float, float, float, float]:
     """w, x, y, z of a rotation about +y (the hinges of pods and wheels)."""
     return (math.cos(angle_rad / 2), 0.0, math.sin(angle_rad / 2), 0.0)
+
+
+def _power_values(p: PowerSample) -> list[float]:
+    return [p.time_s, *p.propeller_w, *p.wheel_w, *p.servo_w, p.avionics_w, p.total_w, p.voltage_v, p.current_a,
+            p.soc, p.consumed_mah, p.energy_wh]
 
 
 def _sensor_values(s: Any) -> list[float]:
@@ -107,6 +114,7 @@ class Bench:
         self.physics = DoubleBeePhysics(self.params)
         self.sensors = SensorSuite(self.physics, config.seed)
         self.actuator_map = ActuatorMap(self.params)
+        self.power = PowerModel(self.params)
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
             signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
@@ -139,6 +147,7 @@ class Bench:
         c = self.params.physics.control_rate_hz
         self._range_div = round(c / self.params.sensors.rangefinder.rate_hz)
         self._enc_div = round(c / self.params.sensors.wheel_encoders.rate_hz)
+        self._batt_div = max(1, round(c / BATTERY_STATUS_HZ))
         self._next_heartbeat_us = 0
         self._last_controls: list[float] = [0.0] * 16
         self._started = False
@@ -270,8 +279,8 @@ class Bench:
         for key, t_ns, payload in pending:
             if key in _PROTO_KEYS:
                 rec.proto(key, t_ns, payload)
-            elif key == "sensors":
-                rec.proto_flat(key, t_ns, _sensor_values(payload))
+            elif key in ("sensors", "power"):
+                rec.proto_flat(key, t_ns, payload)
             elif key == "log":
                 rec.log(t_ns, *payload)
             elif key in ("can_stats", "realtime", "link_stats"):
@@ -312,6 +321,10 @@ class Bench:
             tc = pc()
             self.can_nodes.publish(t_us)
             tm.can_tx_s += pc() - tc
+        if self.signing is not None and self.clock.lockstep:
+            for ep in (self.endpoint, self.gcs):
+                if ep is not None:
+                    ep.sync_signing_clock(t_us)
         if self._gcs_queue:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
@@ -336,6 +349,9 @@ class Bench:
             msgs.append(hil.distance_sensor(t_us, s.range_m, rp.min_m, rp.max_m))
         if cyc % self._enc_div == 0:
             msgs.append(hil.wheel_distance(t_us, s.wheel_distance_m))
+        if cyc % self._batt_div == 0:  # the power module: what the FC's battery monitor reads
+            ps, cells = self.power.sample, self.params.battery.cells
+            msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
         msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
                                    s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c))
         try:
@@ -347,7 +363,7 @@ class Bench:
         # last period's applied actuators) and the ground truth the sensors saw.
         rec = self.recorder
         if rec is not None:
-            self._pending.append(("sensors", t_ns, s))
+            self._pending.append(("sensors", t_ns, _sensor_values(s)))
             self._flush_pending()
             gt_flat = ph.ground_truth_vector()
             rec.proto_flat("ground_truth", t_ns, gt_flat)
@@ -388,7 +404,7 @@ class Bench:
                 self._next_can_stats_us = t_us + 1_000_000
                 self._pending.append(("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate)))
         t4 = pc()
-        cmd = self.actuator_map.command(controls)
+        cmd = self.actuator_map.command(controls, self.power.voltage_v)  # a sagging pack gives less thrust
         ph.apply(cmd)
         if rec is not None:
             self._pending.append(("actuators", t_ns, {
@@ -396,6 +412,9 @@ class Bench:
                 "wheel_voltage_v": cmd.wheel_voltage_v, "controls": hil_controls[:6]}))
         t5 = pc()
         ph.step()
+        ps = self.power.step(t_us * 1e-6, *ph.power_inputs(), ph.control_period_s)
+        if rec is not None:
+            self._pending.append(("power", t_ns, _power_values(ps)))
         t6 = pc()
         self._cycle = cyc + 1
         for fn, out in self._traces:

@@ -30,6 +30,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from mcap.writer import CompressionType, Writer
 
 from sim_server.physics import ACTUATORS_LAYOUT, GROUND_TRUTH_LAYOUT
+from sim_server.power import POWER_LAYOUT
 
 CHUNK_SIZE = 256 * 1024
 FLUSH_EVERY_NS = 1_000_000_000  # at most this much sim time sits in the open chunk
@@ -48,6 +49,8 @@ PROTO_MESSAGES: dict[str, list[tuple[str, int]]] = {
                 ("theta_rad", 1), ("trans_c", 1)],
     # the FC's set-points from ATTITUDE_TARGET: roll (aviation), theta (paper pitch), yaw (world NWU)
     "Setpoints": [("time_s", 1), ("roll_rad", 1), ("theta_rad", 1), ("yaw_rad", 1), ("thrust", 1)],
+    # electrical power per branch (W), the pack's voltage, current, SOC and charge used (sim_server/power.py)
+    "Power": POWER_LAYOUT,
     # the pilot's sticks as sent (MANUAL_CONTROL / 1000): roll, pitch, yaw -1..1, throttle 0..1
     "Sticks": [("time_s", 1), ("roll", 1), ("pitch", 1), ("throttle", 1), ("yaw", 1)],
 }
@@ -81,6 +84,7 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "ground_truth": ("/sim/ground_truth", "protobuf", f"{PROTO_PACKAGE}.GroundTruth"),
     "actuators": ("/sim/actuators_applied", "protobuf", f"{PROTO_PACKAGE}.ActuatorsApplied"),
     "sensors": ("/sim/sensors", "protobuf", f"{PROTO_PACKAGE}.Sensors"),
+    "power": ("/sim/power", "protobuf", f"{PROTO_PACKAGE}.Power"),
     "fc_state": ("/fc/state", "protobuf", f"{PROTO_PACKAGE}.FcState"),
     "setpoints": ("/fc/setpoints", "protobuf", f"{PROTO_PACKAGE}.Setpoints"),
     "sticks": ("/pilot/sticks", "protobuf", f"{PROTO_PACKAGE}.Sticks"),

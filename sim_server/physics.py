@@ -86,6 +86,7 @@ class DoubleBeePhysics:
         self._qadr_wheel = [int(m.jnt_qposadr[jnt(n)]) for n in mjcf.WHEELS]
         self._dadr_wheel = [int(m.jnt_dofadr[jnt(n)]) for n in mjcf.WHEELS]
         self._qadr_tilt = [int(m.jnt_qposadr[jnt(n)]) for n in mjcf.TILTS]
+        self._dadr_tilt = [int(m.jnt_dofadr[jnt(n)]) for n in mjcf.TILTS]
         self.chassis_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, mjcf.CHASSIS)
         self._hand_mocap = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, mjcf.HAND)]
         self._weld = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, mjcf.HAND)
@@ -170,6 +171,20 @@ class DoubleBeePhysics:
         return [float(d.time), *q[0:7], *v[0:6], math.atan2(-r[6], r[8]),
                 q[qw[0]], q[qw[1]], v[dw[0]], v[dw[1]], q[qt[0]], q[qt[1]],
                 act[at[0]], act[at[1]], force[aw[0]] * gear, force[aw[1]] * gear]
+
+    def power_inputs(self) -> tuple[tuple[float, float], ...]:
+        """What the power model needs of this instant: thrust (N, actual), wheel joint torque
+        (N m) and speed (rad/s, relative to the chassis), servo torque (N m) and speed (rad/s)."""
+        d = self.data
+        act, force, v = d.act, d.actuator_force, d.qvel
+        gear = self.params.wheel_motor.gear_ratio
+        at, aw, ats = self._actadr_thrust, self._act_wheel, self._act_tilt
+        dw, dt = self._dadr_wheel, self._dadr_tilt
+        return ((float(act[at[0]]), float(act[at[1]])),
+                (float(force[aw[0]]) * gear, float(force[aw[1]]) * gear),
+                (float(v[dw[0]]), float(v[dw[1]])),
+                (float(force[ats[0]]), float(force[ats[1]])),
+                (float(v[dt[0]]), float(v[dt[1]])))
 
     def child_frames(self) -> dict[str, tuple[float, float, float]]:
         """Where the tilting pods and the wheels sit on the chassis (body FLU, m): the origins

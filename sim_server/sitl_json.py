@@ -5,7 +5,7 @@ frame_rate (Hz), frame_count, pwm[16] (magic 29569 with pwm[32]). For each new f
 server steps the physics by 1/frame_rate and answers the sender with one JSON object per
 line: timestamp (s), imu.gyro (rad/s, body FRD), imu.accel_body (m/s^2, FRD specific force),
 position and velocity (NED, m and m/s), quaternion (FRD -> NED, w x y z), rng_1 (m) and
-battery. A repeated frame_count is a duplicate: answered again, not stepped. A gap counts
+battery (voltage V and current A, from the power model). A repeated frame_count is a duplicate: answered again, not stepped. A gap counts
 lost frames. A frame_count that goes backwards means the SITL restarted: the physics resets,
 and the timestamp going back to 0 tells ArduPilot so.
 Hand-written framing: the packet is a fixed struct and the reply plain JSON, as the spec says.
@@ -23,6 +23,7 @@ from pathlib import Path
 from bridges import mavlink_hil as hil
 
 from .actuators import ActuatorMap
+from .power import PowerModel
 from .physics import DoubleBeePhysics
 from .sensors import SensorSuite
 from .vehicle import ConfigError
@@ -89,6 +90,7 @@ class SitlJsonServer:
                  host: str = "127.0.0.1", port: int = 9002, initial_pitch_rad: float = 0.0) -> None:
         self.physics, self.sensors, self.servo_map = physics, sensors, servo_map
         self.actuator_map = ActuatorMap(physics.params)
+        self.power = PowerModel(physics.params)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.port = self.sock.getsockname()[1]
@@ -124,13 +126,16 @@ class SitlJsonServer:
                 st.resets += 1
                 self.physics.reset()
                 self.physics.place_on_wheels(self.initial_pitch_rad)
+                self.power.reset()  # a restarted SITL starts on a fresh pack
                 self._step_remainder = 0.0
             elif frame_count > self._last_frame + 1:
                 st.lost += frame_count - self._last_frame - 1
         self._last_frame = frame_count
         st.frames += 1
-        self.physics.apply(self.actuator_map.command(self.servo_map.controls(tuple(pwm))))
-        self._advance(1.0 / max(1, frame_rate))
+        self.physics.apply(self.actuator_map.command(self.servo_map.controls(tuple(pwm)), self.power.voltage_v))
+        dt = 1.0 / max(1, frame_rate)
+        self._advance(dt)
+        self.power.step(self.physics.time_s, *self.physics.power_inputs(), dt)
         self._last_reply = self._state_json()
         return self._last_reply
 
@@ -158,7 +163,7 @@ class SitlJsonServer:
             "velocity": [vx, -vy, -vz],
             "quaternion": [w, x, -y, -z],
             "rng_1": s.range_m if s.range_m is not None else rp.max_m + 1.0,
-            "battery": {"voltage": 22.2, "current": 0.0},  # no power model yet (issue 7)
+            "battery": {"voltage": self.power.voltage_v, "current": self.power.battery.current_a},  # V, A
         }
         return (json.dumps(state, separators=(",", ":")) + "\n").encode()
 

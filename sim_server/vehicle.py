@@ -144,6 +144,31 @@ class CanParams:
 
 
 @dataclass(frozen=True)
+class PowerParams:
+    thrust_coefficient: float
+    power_coefficient: float
+    air_density_kg_m3: float
+    motor_efficiency: float
+    esc_efficiency: float
+    thrust_reference_voltage_v: float
+    wheel_gearbox_efficiency: float
+    servo_idle_w: float
+    servo_efficiency: float
+    avionics_w: float
+
+
+@dataclass(frozen=True)
+class BatteryParams:
+    cells: int
+    capacity_mah: float
+    internal_resistance_ohm: float
+    soc_initial: float
+    ocv_soc: tuple[float, ...]
+    ocv_cell_v: tuple[float, ...]
+    voltage_critical_v: float
+
+
+@dataclass(frozen=True)
 class PhysicsParams:
     timestep_s: float
     control_rate_hz: float
@@ -165,6 +190,8 @@ class VehicleParams:
     propeller: PropellerParams
     sensors: SensorParams
     can: CanParams
+    power: PowerParams
+    battery: BatteryParams
     physics: PhysicsParams
     source: str = field(default="<memory>", compare=False)
 
@@ -180,6 +207,10 @@ def _convert(path: Path, name: str, tp: typing.Any, value: typing.Any) -> typing
             raise ConfigError(path, name, f"expected a table, got {type(value).__name__}")
         return _build(path, name, tp, value)
     origin = typing.get_origin(tp)
+    if origin is tuple and typing.get_args(tp)[1:] == (Ellipsis,):  # a table of any length
+        if not isinstance(value, list) or len(value) < 2:
+            raise ConfigError(path, name, f"expected a list of at least 2 numbers, got {value!r}")
+        return tuple(_convert(path, f"{name}[{i}]", typing.get_args(tp)[0], v) for i, v in enumerate(value))
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list) or len(value) != len(args):
@@ -234,6 +265,17 @@ def _check(path: Path, p: VehicleParams) -> None:
         raise ConfigError(path, "physics.control_rate_hz",
                           f"control period {1 / p.physics.control_rate_hz} s is not a whole multiple "
                           f"of the physics step {p.physics.timestep_s} s (ratio {ratio:.6g})")
+    b = p.battery
+    if len(b.ocv_soc) != len(b.ocv_cell_v):
+        raise ConfigError(path, "battery.ocv_cell_v", f"{len(b.ocv_cell_v)} voltages for {len(b.ocv_soc)} SOC points")
+    if list(b.ocv_soc) != sorted(b.ocv_soc) or b.ocv_soc[0] != 0.0 or b.ocv_soc[-1] != 1.0:
+        raise ConfigError(path, "battery.ocv_soc", "must rise from 0.0 to 1.0")
+    if not 0.0 <= b.soc_initial <= 1.0:
+        raise ConfigError(path, "battery.soc_initial", f"{b.soc_initial} outside 0..1")
+    for name in ("motor_efficiency", "esc_efficiency", "wheel_gearbox_efficiency", "servo_efficiency"):
+        eff = getattr(p.power, name)
+        if not 0.0 < eff <= 1.0:
+            raise ConfigError(path, f"power.{name}", f"{eff} outside (0, 1]")
     for sname in ("rangefinder", "wheel_encoders"):
         rate = getattr(p.sensors, sname).rate_hz
         div = p.physics.control_rate_hz / rate if rate > 0 else 0.5

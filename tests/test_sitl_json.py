@@ -70,7 +70,8 @@ def test_replies_field_by_field_with_units_and_frames(server):
     assert d == pytest.approx(-0.06, abs=0.02)  # NED: the CG 6 cm above the floor is d = -0.06 m
     assert all(abs(v) < 0.05 for v in state["velocity"])
     assert state["rng_1"] > 12.0  # lying flat: the laser misses the floor (out of range)
-    assert state["battery"]["voltage"] > 0
+    # the power model's pack: full, at rest (avionics and idle servos only: ~7 W)
+    assert 25.0 < state["battery"]["voltage"] <= 25.2 and 0.2 < state["battery"]["current"] < 0.5
 
 
 def test_32_channel_packets_and_the_servo_map(server):

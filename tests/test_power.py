@@ -1,0 +1,91 @@
+"""The power and battery model (sim_server/power.py) against hand-computed figures, and what
+the FC and a ground station see of it."""
+import math
+
+import pytest
+
+from sim_server.actuators import ActuatorMap
+from sim_server.power import Battery, PowerModel
+from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+
+P = load_vehicle(DEFAULT_VEHICLE)
+
+
+def test_hover_power_in_the_momentum_theory_band():
+    m = PowerModel(P)
+    thrust = P.vehicle.mass_total_kg * 9.80665 / 2
+    # ideal (momentum theory) power of one rotor, and the figure of merit the coefficients imply
+    ideal = thrust ** 1.5 / math.sqrt(2 * P.power.air_density_kg_m3 * math.pi * (P.propeller.diameter_m / 2) ** 2)
+    shaft = m.propeller_w(thrust) * P.power.motor_efficiency * P.power.esc_efficiency
+    assert 0.55 < ideal / shaft < 0.8  # figure of merit of a small propeller
+    assert 520 <= m.hover_estimate_w() <= 700
+
+
+def test_battery_ocv_sag_and_coulombs():
+    b = Battery(6, 5.3, 0.025, [0.0, 0.5, 1.0], [3.3, 3.8, 4.2])
+    assert b.voltage_v == pytest.approx(25.2)
+    b.draw(500.0, 1.0)
+    i = (25.2 - math.sqrt(25.2 ** 2 - 4 * 0.025 * 500.0)) / (2 * 0.025)
+    assert b.current_a == pytest.approx(i) and b.voltage_v == pytest.approx(25.2 - 0.025 * i)
+    assert b.voltage_v * b.current_a == pytest.approx(500.0)
+    assert b.consumed_ah == pytest.approx(i / 3600) and b.soc == pytest.approx(1 - i / 3600 / 5.3)
+    for _ in range(420):  # 7 min more at 500 W: about half of a ~115 Wh pack
+        b.draw(500.0, 1.0)
+    assert 0.35 < b.soc < 0.65 and b.voltage_v < 24.0
+    assert b.energy_wh == pytest.approx(421 * 500 / 3600, rel=1e-6)
+    huge = Battery(6, 5.3, 0.025, [0.0, 1.0], [3.3, 4.2])
+    huge.draw(1e6, 0.01)  # beyond OCV^2/4R: the pack gives its maximum, half its OCV
+    assert huge.voltage_v == pytest.approx(12.6)
+
+
+def test_wheel_motor_branch():
+    m = PowerModel(P)
+    wm, eta = P.wheel_motor, P.power.wheel_gearbox_efficiency
+    tau = 0.5
+    i = tau / wm.gear_ratio / eta / wm.kt_nm_per_a
+    assert m.wheel_w(tau, 0.0) == pytest.approx(i * i * wm.resistance_ohm)  # stalled: all I^2 R
+    w = 40.0  # near the motor's no-load speed at 12 V
+    assert m.wheel_w(tau, w) == pytest.approx(i * i * wm.resistance_ohm + wm.ke_v_s_per_rad * w * wm.gear_ratio * i)
+    i_brake = -tau / wm.gear_ratio * eta / wm.kt_nm_per_a
+    assert m.wheel_w(-tau, w) == pytest.approx(i_brake ** 2 * wm.resistance_ohm
+                                               + wm.ke_v_s_per_rad * w * wm.gear_ratio * i_brake)
+    assert m.wheel_w(-tau, w) < 0  # braking at speed gives power back
+
+
+def test_a_low_pack_gives_less_thrust_headroom():
+    amap = ActuatorMap(P)
+    full = amap.command([1.0, 1.0] + [0.0] * 14, 24.6).thrust_n[0]
+    low = amap.command([1.0, 1.0] + [0.0] * 14, 20.0).thrust_n[0]
+    assert full == pytest.approx(P.propeller.thrust_max_n)
+    assert low == pytest.approx(full * (20.0 / 24.6) ** 2)
+    hover = P.vehicle.mass_total_kg * 9.80665 / 2
+    assert full / hover > 1.8 and low / hover < full / hover  # less margin above hover
+
+
+def test_the_fc_reports_the_pack_it_is_fed(make_bench):
+    from hil.benchmark import start_ground_recovery
+    from hil.runfile import read_run
+    from pymavlink.dialects.v20 import common as mavlink
+    from mcap.reader import make_reader
+    b = make_bench()
+    start_ground_recovery(b)
+    b.run_for(2.0)
+    b.close()
+    run = read_run(b.mcap_path)
+    pw = run.columns["power"]
+    assert len(pw["time_s"]) == run.counts["/sim/ground_truth"]
+    assert pw["total_w"].mean() > P.power.avionics_w + 2 * P.power.servo_idle_w and pw["soc"][-1] < 1.0
+    assert pw["voltage_v"][-1] < 25.2 and pw["consumed_mah"][-1] > 0
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    with open(b.mcap_path, "rb") as f:
+        msgs = [(m.log_time * 1e-9, x) for _, _, m in make_reader(f).iter_messages(topics=["/gcs/mavlink/rx"])
+                for x in mav.parse_buffer(m.data) or []]
+    sys_status = [(t, x) for t, x in msgs if x.get_type() == "SYS_STATUS" and x.voltage_battery != 65535]
+    assert sys_status
+    t, last = sys_status[-1]
+    k = max(i for i, ti in enumerate(pw["time_s"]) if ti <= t)
+    # the FC's reading is the bench's power-module report of up to 0.1 s before, to the mV per cell
+    assert last.voltage_battery / 1000 == pytest.approx(pw["voltage_v"][k], abs=0.02)
+    assert last.battery_remaining == round(pw["soc"][k] * 100) or abs(last.battery_remaining - pw["soc"][k] * 100) <= 1
+    assert any(x.get_type() == "BATTERY_STATUS" for _, x in msgs)

@@ -68,6 +68,20 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import replay_recording, replay_scenario
+    say = lambda line: print(line, flush=True)
+    out = Path(args.out)
+    src = Path(args.source)
+    if src.suffix == ".mcap":
+        r = replay_recording(src, fc=args.fc, out=out, vehicle=Path(args.vehicle) if args.vehicle else None,
+                             params=args.param, say=say)
+    else:
+        r = replay_scenario(src, fc=args.fc, out=out, seed=args.seed,
+                            vehicle=Path(args.vehicle) if args.vehicle else None, params=args.param, say=say)
+    return 1 if r.failures else 0
+
+
 def cmd_paper_table(args: argparse.Namespace) -> int:
     from .paper_table import main_paper_table
     return main_paper_table(Path(args.report), Path(args.out) if args.out else None)
@@ -140,6 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("mcap", help="a run.mcap")
     v.add_argument("-o", metavar="RUN.rrd", help="write an .rrd (and its blueprint .rbl) instead of spawning the viewer")
     v.set_defaults(func=cmd_view)
+    rp = sub.add_parser("replay", help="a power scenario (.yaml) or a recorded run (.mcap) through the bench, "
+                                       "with the power of every phase")
+    rp.add_argument("source", help="fixtures/scenarios/NAME.yaml, or a run.mcap to re-drive")
+    rp.add_argument("--fc", default="loopback")
+    rp.add_argument("--out", default="runs/replay")
+    rp.add_argument("--seed", type=int, default=1)
+    rp.add_argument("--vehicle", help="vehicle parameter file (another battery, say)")
+    rp.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="an FC parameter changed")
+    rp.set_defaults(func=cmd_replay)
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")
     t.add_argument("--out", help="write here (default: stdout)")

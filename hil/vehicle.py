@@ -117,6 +117,30 @@ def register_client(name: str) -> Callable:
 _LAZY_CLIENTS = {"mavsdk": "hil.mavsdk_vehicle", "router": "hil.serve"}
 
 
+@register_client("replayer")
+class RecordedGroundStation(GcsPeer):
+    """Sends a recording's ground-station frames again, byte for byte, in the periods they were
+    sent in (hil replay RUN.mcap); it listens only to know the mode."""
+
+    def __init__(self, bench: "Bench") -> None:
+        self._bench = bench
+        self.schedule: dict[int, list[bytes]] = {}
+        self.mode: Mode | None = None
+
+    def on_period(self, t_us: int) -> None:
+        for data in self.schedule.pop(t_us, ()):
+            self._bench.queue_raw(data, 1)
+
+    def on_frames(self, frames: list) -> None:
+        for f in frames:
+            m = f.msg
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == hil.FC_COMPONENT_ID:
+                try:
+                    self.mode = Mode(m.custom_mode)
+                except ValueError:
+                    pass
+
+
 def make_client(name: str, bench: "Bench") -> GcsPeer:
     if name not in _CLIENTS and name in _LAZY_CLIENTS:
         importlib.import_module(_LAZY_CLIENTS[name])  # registers itself

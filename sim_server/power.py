@@ -6,7 +6,8 @@ Branches (docs/power.md has the derivations and every parameter's source):
   efficiency * ESC efficiency). From the actual (lagged) thrust of each motor.
 - wheels: the DC motor, I = tau_motor / k_t with tau_motor the joint torque through the
   gearbox (divided by its efficiency when driving, multiplied when braking); P = I^2 R +
-  k_e w_motor I, negative when the motor brakes (regenerates).
+  k_e w_motor I (negative when the motor brakes hard: it regenerates), plus the no-load
+  friction k_e |w_motor| I_0 and the driver's quiescent draw.
 - servos: idle power plus |tau w| / efficiency.
 - avionics: a constant.
 Battery: OCV(SOC) per cell, interpolated in the table of the vehicle file, times the cells;
@@ -118,7 +119,10 @@ class PowerModel:
         driving = joint_torque_nm * joint_speed_rad_s >= 0.0
         tau_motor = joint_torque_nm / self._gear / (self._eta_gear if driving else 1.0 / self._eta_gear)
         i = tau_motor / self._kt
-        return i * i * self._r + self._ke * w_motor * i
+        p = self.params.power
+        # the no-load current is friction the motor always overcomes: k_e |w| I_0, plus the driver's own draw
+        return i * i * self._r + self._ke * w_motor * i + self._ke * abs(w_motor) * p.wheel_no_load_current_a \
+            + p.wheel_driver_idle_w
 
     def servo_w(self, torque_nm: float, speed_rad_s: float) -> float:
         p = self.params.power
@@ -140,8 +144,16 @@ class PowerModel:
                                   b.consumed_ah * 1000.0, b.energy_wh)
         return self.sample
 
+    def usable_energy_wh(self) -> float:
+        """A full pack's energy down to the critical voltage, at rest (the OCV table integrated)."""
+        b = self.params.battery
+        soc = np.linspace(0.0, 1.0, 1001)
+        ocv = b.cells * np.interp(soc, b.ocv_soc, b.ocv_cell_v)
+        usable = ocv >= b.voltage_critical_v
+        return float(np.trapezoid(np.where(usable, ocv, 0.0), soc) * b.capacity_mah / 1000.0)
+
     def hover_estimate_w(self) -> float:
         """Electrical power to hover the vehicle's mass (both propellers, the rest idle)."""
         t = self.params.vehicle.mass_total_kg * 9.80665 / 2.0
         p = self.params.power
-        return 2 * self.propeller_w(t) + 2 * p.servo_idle_w + p.avionics_w
+        return 2 * self.propeller_w(t) + 2 * p.servo_idle_w + 2 * p.wheel_driver_idle_w + p.avionics_w

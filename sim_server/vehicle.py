@@ -152,6 +152,8 @@ class PowerParams:
     esc_efficiency: float
     thrust_reference_voltage_v: float
     wheel_gearbox_efficiency: float
+    wheel_no_load_current_a: float
+    wheel_driver_idle_w: float
     servo_idle_w: float
     servo_efficiency: float
     avionics_w: float

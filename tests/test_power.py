@@ -43,12 +43,13 @@ def test_wheel_motor_branch():
     wm, eta = P.wheel_motor, P.power.wheel_gearbox_efficiency
     tau = 0.5
     i = tau / wm.gear_ratio / eta / wm.kt_nm_per_a
-    assert m.wheel_w(tau, 0.0) == pytest.approx(i * i * wm.resistance_ohm)  # stalled: all I^2 R
+    idle, i0 = P.power.wheel_driver_idle_w, P.power.wheel_no_load_current_a
+    assert m.wheel_w(tau, 0.0) == pytest.approx(i * i * wm.resistance_ohm + idle)  # stalled: I^2 R (and the driver)
     w = 40.0  # near the motor's no-load speed at 12 V
-    assert m.wheel_w(tau, w) == pytest.approx(i * i * wm.resistance_ohm + wm.ke_v_s_per_rad * w * wm.gear_ratio * i)
+    emf = wm.ke_v_s_per_rad * w * wm.gear_ratio
+    assert m.wheel_w(tau, w) == pytest.approx(i * i * wm.resistance_ohm + emf * i + emf * i0 + idle)
     i_brake = -tau / wm.gear_ratio * eta / wm.kt_nm_per_a
-    assert m.wheel_w(-tau, w) == pytest.approx(i_brake ** 2 * wm.resistance_ohm
-                                               + wm.ke_v_s_per_rad * w * wm.gear_ratio * i_brake)
+    assert m.wheel_w(-tau, w) == pytest.approx(i_brake ** 2 * wm.resistance_ohm + emf * i_brake + emf * i0 + idle)
     assert m.wheel_w(-tau, w) < 0  # braking at speed gives power back
 
 

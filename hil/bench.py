@@ -37,6 +37,7 @@ from .flight_controllers import FcTarget, TargetOptions, make_target
 from .provenance import git_revision, package_versions, vehicle_metadata
 from .recorder import McapRecorder
 from .telemetry import TelemetryDecoder
+from .tlog import TlogWriter
 from .vehicle import GcsPeer, make_client
 
 
@@ -126,6 +127,7 @@ class Bench:
         self.vehicle: GcsPeer = make_client(config.gcs_client, self)
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
+        self.tlog: TlogWriter | None = None    # OUT/gcs.tlog: the GCS link, for tools that read tlogs
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self._next_can_stats_us = 1_000_000
@@ -168,6 +170,7 @@ class Bench:
                 "control_rate_hz": repr(self.params.physics.control_rate_hz)},
                 extra_metadata={"vehicle": vehicle_metadata(self.params.source), "versions": package_versions()},
                 attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())})
+            self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
@@ -198,6 +201,8 @@ class Bench:
             if self.recorder is not None:
                 self._flush_pending()
                 self.recorder.close()
+            if self.tlog is not None:
+                self.tlog.close()
 
     def __enter__(self) -> "Bench":
         return self.start()
@@ -270,6 +275,8 @@ class Bench:
         if self.recorder is not None:
             key = direction if direction.startswith("gcs_") else "mavlink_" + direction
             self._pending.append((key, round(self.physics.time_s * 1e9), data))
+            if self.tlog is not None and key.startswith("gcs_"):  # the GCS link, as a ground station logs it
+                self.tlog.write(key[4:], round(self.physics.time_s * 1e6), data)
 
     def _flush_pending(self) -> None:
         rec = self.recorder

@@ -73,6 +73,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     say = lambda line: print(line, flush=True)
     out = Path(args.out)
     src = Path(args.source)
+    if src.suffix == ".tlog":  # a scenario of the log's pilot inputs, then that scenario
+        import yaml
+        from .tlog import scenario_from_tlog
+        out.mkdir(parents=True, exist_ok=True)
+        sc_path = out / f"{src.stem}.scenario.yaml"
+        sc_path.write_text(yaml.safe_dump(scenario_from_tlog(src, start_pitch_deg=args.start_pitch_deg,
+                                                             start_held=args.start_held), sort_keys=False))
+        say(f"scenario of {src}: {sc_path}")
+        src = sc_path
     if src.suffix == ".mcap":
         r = replay_recording(src, fc=args.fc, out=out, vehicle=Path(args.vehicle) if args.vehicle else None,
                              params=args.param, say=say)
@@ -156,12 +165,16 @@ def main(argv: list[str] | None = None) -> int:
     v.set_defaults(func=cmd_view)
     rp = sub.add_parser("replay", help="a power scenario (.yaml) or a recorded run (.mcap) through the bench, "
                                        "with the power of every phase")
-    rp.add_argument("source", help="fixtures/scenarios/NAME.yaml, or a run.mcap to re-drive")
+    rp.add_argument("source", help="fixtures/scenarios/NAME.yaml, a run.mcap to re-drive, or a .tlog whose pilot "
+                                   "inputs become a scenario")
     rp.add_argument("--fc", default="loopback")
     rp.add_argument("--out", default="runs/replay")
     rp.add_argument("--seed", type=int, default=1)
     rp.add_argument("--vehicle", help="vehicle parameter file (another battery, say)")
     rp.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="an FC parameter changed")
+    rp.add_argument("--start-pitch-deg", type=float, default=0.0,
+                    help="a .tlog does not say how the robot stood at the start: this does (default 0, upright)")
+    rp.add_argument("--start-held", action="store_true", help="a .tlog: held by a hand until armed")
     rp.set_defaults(func=cmd_replay)
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")
@@ -178,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     from .flight_controllers import FcTargetError
     try:
         return args.func(args)
-    except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError) as exc:
+    except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError, ValueError) as exc:
         print(f"hil: {exc}", file=sys.stderr)  # one line, no traceback: the message names what and where
         return 2
     except KeyboardInterrupt:

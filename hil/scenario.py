@@ -62,7 +62,7 @@ class Scenario:
     phases: list[Phase]
     start_pitch_deg: float = 0.0
     start_hold_s: float = 1.2
-    start_held: bool = False           # held by a hand until the first phase (upright starts)
+    start_held: bool = False           # held by a hand until the first arming (upright starts)
     expect_mean_w: dict[str, tuple[float, float]] = field(default_factory=dict)
     expect_order: list[str] = field(default_factory=list)
     description: str = ""
@@ -213,8 +213,8 @@ class ScenarioRunner:
                                   angle_max_rad=v.get_param("PILOT_ANGLE_MAX"))
         for ph in sc.phases:
             self.results.append(self._phase(ph, pilot))
-            if sc.start_held and b.physics.held:
-                b.release()
+        if b.physics.held:  # never armed: let go at the end, so the run ends as it would on a floor
+            b.release()
         return self.results
 
     def _phase(self, ph: Phase, pilot: AltitudePilot | None) -> PhaseResult:

@@ -9,9 +9,9 @@ ground truth: the chassis in the world, the pods and wheels on their hinges. Tim
 - /attitude/{theta,roll,yaw}_deg/{truth,fc,setpoint}
 - /actuators/{thrust_n,tilt_deg}/{left,right}, /wheels/{torque_nm,speed_rad_s}/{left,right}
 - /position/altitude_m, /pilot/sticks/{roll,pitch,throttle,yaw}
+- /power/{total_w,propellers_w,wheels_w}, /battery/{voltage_v,soc_pct}
 - /fc/mode (scalar) and /log/modes (one line per mode change), /log/all (every log line),
   /log/measurements (the plan's measurements with their limits)
-Power and battery come with the power model (issue 7).
 """
 from __future__ import annotations
 
@@ -114,6 +114,8 @@ def blueprint() -> Any:
                 rrb.TimeSeriesView(origin="/actuators", name="Thrust (N) and tilt (deg)"),
                 rrb.TimeSeriesView(origin="/wheels", name="Wheel torque (N m) and speed (rad/s)"),
                 rrb.TimeSeriesView(origin="/position", name="Altitude (m)"),
+                rrb.TimeSeriesView(origin="/power", name="Electrical power (W)"),
+                rrb.TimeSeriesView(origin="/battery", name="Battery: voltage (V), state of charge (%)"),
                 rrb.TimeSeriesView(origin="/fc/mode", name="Mode (0 IDLE, 1 GROUND, 2 DECOUPLED, 3 TRANSITION, 4 AERIAL)"),
                 rrb.TimeSeriesView(origin="/pilot", name="Sticks")),
             column_shares=[2, 3]),
@@ -180,6 +182,13 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
         ts = sp["time_s"]
         rows["/attitude/theta_deg/setpoint"] = _scalars(rr, rec, "attitude/theta_deg/setpoint", ts, np.degrees(sp["theta_rad"]))
         rows["/attitude/roll_deg/setpoint"] = _scalars(rr, rec, "attitude/roll_deg/setpoint", ts, np.degrees(sp["roll_rad"]))
+    pw = run.columns.get("power", {})
+    if len(pw.get("time_s", ())):
+        tp = pw["time_s"]
+        for path, v in (("power/total_w", pw["total_w"]), ("power/propellers_w", pw["propeller_w"].sum(axis=1)),
+                        ("power/wheels_w", pw["wheel_w"].sum(axis=1)), ("battery/voltage_v", pw["voltage_v"]),
+                        ("battery/soc_pct", 100 * pw["soc"])):
+            rows["/" + path] = _scalars(rr, rec, path, tp, v)
     st = run.columns.get("sticks", {})
     if len(st.get("time_s", ())):
         for k in ("roll", "pitch", "throttle", "yaw"):

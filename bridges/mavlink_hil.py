@@ -7,6 +7,7 @@ of HIL_ACTUATOR_CONTROLS and the lockstep contract are in docs/wire.md.
 from __future__ import annotations
 
 import enum
+import struct
 from dataclasses import dataclass
 from time import perf_counter
 from typing import Callable, Iterable
@@ -57,7 +58,8 @@ class LinkStats:
     frames_tx: int = 0
     bytes_rx: int = 0
     bytes_tx: int = 0
-    bad_frames: int = 0          # everything pymavlink could not accept, rejected signatures included
+    bad_frames: int = 0          # pieces of bad data (a run of bytes no good frame took), rejected signatures included
+    bad_bytes: int = 0           # their bytes
     unsigned_rejected: int = 0   # with signing on: unsigned frames rejected
     badsig_rejected: int = 0     # with signing on: frames with a wrong signature (key or timestamp)
     last_rx: str = "nothing yet"
@@ -91,6 +93,7 @@ class MavlinkEndpoint:
         self.signing = signing
         if signing is not None:
             signing.apply(self.mav)
+        self._framer = StreamFramer(self.mav)
         self.stats = LinkStats()
         self.bad: list[bytes] = []  # the first 100 bad frames, for error messages
 
@@ -142,7 +145,7 @@ class MavlinkEndpoint:
             return []
         st.bytes_rx += len(data)
         out: list[RxFrame] = []
-        parsed = self.mav.parse_buffer(data) or ()
+        parsed = self._framer.feed(data)
         st.parse_s += perf_counter() - t1
         tap = self.tap
         if self.signing is not None:
@@ -150,8 +153,9 @@ class MavlinkEndpoint:
         for msg in parsed:
             if tap is not None:  # per frame: how a stream splits into reads is timing, not data
                 tap("rx", bytes(msg.get_msgbuf()))
-            if msg.get_type() == "BAD_DATA":
+            if _is_bad(msg):
                 self.stats.bad_frames += 1
+                self.stats.bad_bytes += len(msg.get_msgbuf())
                 if len(self.bad) < 100:
                     self.bad.append(bytes(msg.get_msgbuf()))
                 continue
@@ -172,6 +176,78 @@ class MavlinkEndpoint:
             if self.stats.bytes_rx == before:
                 return out
             out.extend(frames)
+
+
+class StreamFramer:
+    """MAVLink framing that resynchronises byte by byte; decoding stays pymavlink's.
+
+    pymavlink's robust parser drops a frame that fails its CRC whole, at the length its
+    (perhaps corrupted) header claims, and with it the good frames in that span; with 1 %
+    of bytes corrupted that loses about 2 % of the intact frames. A receiver should move on
+    by one byte and look again, so the framing is done here: find a start byte, take the
+    length from the header, let `MAVLink.decode` check CRC and signature, and on failure
+    count one byte as bad and look again from the next. Written by hand because pymavlink
+    has no such mode."""
+
+    def __init__(self, mav: mavlink.MAVLink) -> None:
+        self.mav = mav
+        self.buf = bytearray()
+
+    def feed(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        buf = self.buf
+        buf += data
+        out: list[mavlink.MAVLink_message] = []
+        i, bad_from, n = 0, -1, len(buf)
+        decode = self.mav.decode
+        while i < n:
+            c = buf[i]
+            if c == 0xFD:
+                if n - i < 10:
+                    break
+                size = 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)
+            elif c == 0xFE:
+                if n - i < 6:
+                    break
+                size = 8 + buf[i + 1]
+            else:
+                if bad_from < 0:
+                    bad_from = i
+                i += 1
+                continue
+            if n - i < size:
+                break  # the rest of this frame has not come yet
+            try:
+                msg = decode(buf[i:i + size])
+            except (mavlink.MAVError, struct.error, ValueError, IndexError, TypeError):
+                msg = None
+            if msg is None or isinstance(msg, mavlink.MAVLink_unknown):
+                # no CRC to trust (an unknown id has no CRC extra): a start byte inside data
+                if bad_from < 0:
+                    bad_from = i
+                i += 1
+                continue
+            if bad_from >= 0:
+                out.append(_bad_data(bytes(buf[bad_from:i])))
+                bad_from = -1
+            out.append(msg)
+            i += size
+        if bad_from >= 0:
+            out.append(_bad_data(bytes(buf[bad_from:i])))
+        del buf[:i]
+        if len(buf) > 4096:  # a start byte whose frame never completes: give it up
+            out.append(_bad_data(bytes(buf[:1])))
+            del buf[:1]
+        return out
+
+
+def _is_bad(msg: mavlink.MAVLink_message) -> bool:
+    # an unknown message id cannot be CRC-checked (no CRC extra): on these links it is a
+    # corrupted id far more often than a real message, so it counts as bad data
+    return msg.get_type() == "BAD_DATA" or isinstance(msg, mavlink.MAVLink_unknown)
+
+
+def _bad_data(raw: bytes) -> mavlink.MAVLink_message:
+    return mavlink.MAVLink_bad_data(bytearray(raw), "resynchronised past a bad frame")
 
 
 def _brief(msg: mavlink.MAVLink_message) -> str:

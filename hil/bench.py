@@ -22,6 +22,7 @@ import can
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
+from bridges.faults import FaultyLink, LinkFaults
 from bridges.link import LinkClosedError
 from bridges.signing import SigningConfig
 from bridges.can.bus import open_bus
@@ -86,6 +87,7 @@ class BenchConfig:
     plan: str = ""                  # the plan's name, for the recording's metadata
     signing_key: Path | None = None  # MAVLink 2 signing on the HIL and GCS links (bridges/signing.py)
     realtime: bool = False           # ask the target for wall-clock running even if it could lockstep
+    hil_link_faults: LinkFaults | None = None  # faults between the HIL link and the bench (bridges/faults.py)
     gcs_urls: tuple[str, ...] = ()   # the FC's GCS links go to these ports, not to the bench (hil serve)
 
 
@@ -128,6 +130,7 @@ class Bench:
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
         self.tlog: TlogWriter | None = None    # OUT/gcs.tlog: the GCS link, for tools that read tlogs
+        self.faulty_link: FaultyLink | None = None
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self._next_can_stats_us = 1_000_000
@@ -172,6 +175,9 @@ class Bench:
                 attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())})
             self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
+        if self.config.hil_link_faults is not None:
+            links.hil = self.faulty_link = FaultyLink(links.hil, self.config.hil_link_faults, seed=self.config.seed)
+            self.event("fault", link="hil", **{k: v for k, v in vars(self.config.hil_link_faults).items()})
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
         self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
@@ -319,6 +325,8 @@ class Bench:
         t0 = pc()
         ph = self.physics
         self.clock.wait_until(ph.time_s, None if self.clock.lockstep else self._idle_realtime)
+        if self.faulty_link is not None:
+            self.faulty_link.now_s = ph.time_s
         s = self.sensors.sample()
         t_us = s.time_us
         t_ns = t_us * 1000

@@ -6,6 +6,7 @@ typo or a wrong type fails with one line naming the file, the field and the reas
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -221,6 +222,8 @@ def _convert(path: Path, name: str, tp: typing.Any, value: typing.Any) -> typing
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(path, name, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(path, name, f"expected a finite number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -252,6 +255,23 @@ def _build(path: Path, prefix: str, cls: type, table: dict) -> typing.Any:
 
 def _check(path: Path, p: VehicleParams) -> None:
     """Physical sanity checks that a type check cannot catch."""
+    positive = {
+        "physics.timestep_s": p.physics.timestep_s, "physics.control_rate_hz": p.physics.control_rate_hz,
+        "sensors.rangefinder.rate_hz": p.sensors.rangefinder.rate_hz,
+        "sensors.wheel_encoders.rate_hz": p.sensors.wheel_encoders.rate_hz,
+        "propeller.diameter_m": p.propeller.diameter_m, "propeller.thrust_max_n": p.propeller.thrust_max_n,
+        "wheel_motor.gear_ratio": p.wheel_motor.gear_ratio, "wheel_motor.kt_nm_per_a": p.wheel_motor.kt_nm_per_a,
+        "wheel_motor.resistance_ohm": p.wheel_motor.resistance_ohm, "wheels.radius_m": p.wheels.radius_m,
+        "power.thrust_coefficient": p.power.thrust_coefficient, "power.power_coefficient": p.power.power_coefficient,
+        "power.air_density_kg_m3": p.power.air_density_kg_m3,
+        "power.thrust_reference_voltage_v": p.power.thrust_reference_voltage_v,
+        "battery.cells": p.battery.cells, "battery.capacity_mah": p.battery.capacity_mah,
+        "battery.internal_resistance_ohm": p.battery.internal_resistance_ohm,
+        "vehicle.mass_total_kg": p.vehicle.mass_total_kg,
+    }
+    for name, value in positive.items():
+        if not value > 0:
+            raise ConfigError(path, name, f"must be > 0, got {value!r}")
     ids = [p.can.tilt_left_node, p.can.tilt_right_node, p.can.wheel_left_node, p.can.wheel_right_node]
     for name, nid in zip(("tilt_left_node", "tilt_right_node", "wheel_left_node", "wheel_right_node"), ids):
         if not 1 <= nid <= 125:

@@ -29,13 +29,21 @@ def served(tmp_path: Path):
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--fc", "loopback", "--out", str(out),
                              "--gcs", f"udpout:127.0.0.1:{gcs}", "--api", f"udpout:127.0.0.1:{api}"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    banner = [proc.stdout.readline() for _ in range(4)]
-    assert "real time" in banner[0], banner
-    assert f"udpin:127.0.0.1:{gcs}" in banner[1] and f"udpin://127.0.0.1:{api}" in banner[2], banner
-    yield proc, gcs, api, out
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
+    try:
+        banner = []
+        while not any("recording:" in line for line in banner) and len(banner) < 30:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            banner.append(line)
+        text = "".join(banner)
+        assert "real time" in text and "recording:" in text, text
+        assert f"udpin:127.0.0.1:{gcs}" in text and f"udpin://127.0.0.1:{api}" in text, text
+        yield proc, gcs, api, out
+    finally:  # also when the banner is wrong: no server left running
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 def _stop(proc) -> str:

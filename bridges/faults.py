@@ -1,0 +1,100 @@
+"""Link faults, injected between a link and its endpoint (never in the FC): the bench wraps the
+FC link it owns in a `FaultyLink`, so the real and the emulated FC meet the same faults.
+
+Faults act on what the bench receives (`rx`) or sends (`tx`), seeded, so a faulty lockstep
+run still replays: drop every byte for a while (a blackout, until a sim time), drop a read
+or write with a probability, corrupt each byte with a probability (a random non-zero XOR),
+duplicate a write. `now_s` is the sim time, set by the bench each period.
+"""
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass, field
+
+from .link import Link
+
+
+@dataclass
+class LinkFaults:
+    blackout_until_s: float = -1.0   # nothing crosses before this sim time
+    drop: float = 0.0                # probability a read or write is lost whole
+    corrupt: float = 0.0             # probability each byte is corrupted
+    duplicate: float = 0.0           # probability a write goes out twice
+    directions: tuple[str, ...] = ("rx", "tx")
+
+
+@dataclass
+class FaultStats:
+    bytes_corrupted: int = 0
+    chunks_dropped: int = 0
+    chunks_duplicated: int = 0
+    bytes_blacked_out: int = 0
+    corrupted_offsets: list[int] = field(default_factory=list)  # rx stream offsets, for tests (first 100k)
+
+
+def corrupt_bytes(data: bytes, p: float, rng: random.Random, stats: FaultStats | None = None,
+                  offset: int = 0) -> bytes:
+    """Each byte replaced with probability p by itself XOR a random non-zero byte."""
+    if p <= 0.0 or not data:
+        return data
+    out = bytearray(data)
+    for i in range(len(out)):
+        if rng.random() < p:
+            out[i] ^= rng.randrange(1, 256)
+            if stats is not None:
+                stats.bytes_corrupted += 1
+                if len(stats.corrupted_offsets) < 100_000:
+                    stats.corrupted_offsets.append(offset + i)
+    return bytes(out)
+
+
+class FaultyLink(Link):
+    """Another link, with faults on the way in and out."""
+
+    def __init__(self, inner: Link, faults: LinkFaults | None = None, seed: int = 0) -> None:
+        self.inner = inner
+        self.url = inner.url
+        self.faults = faults or LinkFaults()
+        self.stats = FaultStats()
+        self.now_s = 0.0
+        self._rng = random.Random(seed)
+        self._rx_offset = 0
+
+    def fileno(self) -> int:
+        return self.inner.fileno()
+
+    def _blacked_out(self) -> bool:
+        return self.now_s < self.faults.blackout_until_s
+
+    def _read_ready(self) -> bytes:
+        data = self.inner._read_ready()
+        f = self.faults
+        if "rx" not in f.directions or not data:
+            return data
+        if self._blacked_out():
+            self.stats.bytes_blacked_out += len(data)
+            return b""
+        if f.drop and self._rng.random() < f.drop:
+            self.stats.chunks_dropped += 1
+            return b""
+        out = corrupt_bytes(data, f.corrupt, self._rng, self.stats, self._rx_offset)
+        self._rx_offset += len(data)
+        return out
+
+    def write(self, data: bytes) -> None:
+        f = self.faults
+        if "tx" in f.directions:
+            if self._blacked_out():
+                self.stats.bytes_blacked_out += len(data)
+                return
+            if f.drop and self._rng.random() < f.drop:
+                self.stats.chunks_dropped += 1
+                return
+            data = corrupt_bytes(data, f.corrupt, self._rng)
+            if f.duplicate and self._rng.random() < f.duplicate:
+                self.stats.chunks_duplicated += 1
+                self.inner.write(data)
+        self.inner.write(data)
+
+    def close(self) -> None:
+        self.inner.close()

@@ -2,7 +2,7 @@
 FC link it owns in a `FaultyLink`, so the real and the emulated FC meet the same faults.
 
 Faults act on what the bench receives (`rx`) or sends (`tx`), seeded, so a faulty lockstep
-run still replays: drop every byte for a while (a blackout, until a sim time), drop a read
+run still replays: drop every byte for a while (a blackout, between two sim times), drop a read
 or write with a probability, corrupt each byte with a probability (a random non-zero XOR),
 duplicate a write. `now_s` is the sim time, set by the bench each period.
 """
@@ -16,7 +16,8 @@ from .link import Link
 
 @dataclass
 class LinkFaults:
-    blackout_until_s: float = -1.0   # nothing crosses before this sim time
+    blackout_until_s: float = -1.0   # nothing crosses between blackout_from_s and this sim time
+    blackout_from_s: float = float("-inf")
     drop: float = 0.0                # probability a read or write is lost whole
     corrupt: float = 0.0             # probability each byte is corrupted
     duplicate: float = 0.0           # probability a write goes out twice
@@ -64,7 +65,7 @@ class FaultyLink(Link):
         return self.inner.fileno()
 
     def _blacked_out(self) -> bool:
-        return self.now_s < self.faults.blackout_until_s
+        return self.faults.blackout_from_s <= self.now_s < self.faults.blackout_until_s
 
     def _read_ready(self) -> bytes:
         data = self.inner._read_ready()

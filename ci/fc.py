@@ -78,6 +78,12 @@ class FlightController:
         self.setpoint = (0.0, 0.0, 0.0, 0.0)   # roll, theta (paper pitch), yaw NWU, thrust: rad, 0..1
         self.battery: tuple[float, float, int, int] | None = None  # V, A, remaining %, consumed mAh
         self.battery_cells = 0
+        # failsafes (docs/firmware-contract.md): None, "gcs" or "battery"; when it began (HIL us)
+        self.failsafe: str | None = None
+        self._failsafe_since_us = 0
+        self._failsafe_throttle = 0.0
+        self._gcs_heard_us: int | None = None
+        self._batt_low_since_us: int | None = None
         self.controls: list[float] = [0.0] * 16
         self._intervals = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, int] = {}
@@ -150,8 +156,12 @@ class FlightController:
         """Replies to the sender of msg. See take_broadcast/take_telemetry for the rest."""
         handler = self._handlers.get(msg.get_type())
         if handler is None:
+            if msg.get_srcSystem() != hil.SIM_SYSTEM_ID:
+                self._gcs_heard_us = self.last_time_us or 0  # a GCS HEARTBEAT, say: the link is alive
             return []
         self._sender = (msg.get_srcSystem(), msg.get_srcComponent())  # acks go back to whoever asked
+        if msg.get_srcSystem() != hil.SIM_SYSTEM_ID:  # a ground station (the bench's HIL side is system 1)
+            self._gcs_heard_us = self.last_time_us or 0
         return handler(msg)
 
     def _on_wheel_distance(self, msg: mavlink.MAVLink_message) -> list:
@@ -275,6 +285,8 @@ class FlightController:
                 return self._ack(cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Arm: gyro calibration running, keep still")
             if not self.armed:
                 self._reset_controllers()
+        else:
+            self.failsafe = None  # disarmed: nothing left to protect
         self.armed = arm
         self._broadcast.append(self.heartbeat())
         return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
@@ -355,6 +367,7 @@ class FlightController:
             self.ahrs.calibrated = True  # the offsets are frozen once armed
         self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)
         state = self._vehicle_state(t_us, gyro, dt)
+        self._check_failsafes(t_us)
         out = self._control(state, dt)
         self._automatic_mode_changes()
         self.outputs = out
@@ -382,7 +395,52 @@ class FlightController:
             state.rot, state.rates_rad_s = self.ahrs.rotation_flu_nwu(), (g[0], -g[1], -g[2])
         return state
 
+    def _check_failsafes(self, t_us: int) -> None:
+        """GCS lost: level and land in the air, stop the wheels and balance on the ground.
+        Battery critical: the same, latched. A returning GCS ends the GCS failsafe."""
+        p = self.params
+        gcs_lost = (p["FS_GCS_ENABLE"] > 0.5 and self._gcs_heard_us is not None
+                    and t_us - self._gcs_heard_us > p["FS_GCS_TIMEOUT"] * 1e6)
+        if self.battery is not None and self.battery[0] < p["BATT_CRT_VOLT"]:
+            self._batt_low_since_us = t_us if self._batt_low_since_us is None else self._batt_low_since_us
+        else:
+            self._batt_low_since_us = None
+        batt = self._batt_low_since_us is not None and t_us - self._batt_low_since_us >= p["BATT_CRT_TIME"] * 1e6
+        if self.failsafe is None and self.armed and (gcs_lost or batt):
+            self.failsafe = "battery" if batt else "gcs"
+            self._failsafe_since_us = t_us
+            self._failsafe_throttle = min(self.sticks["throttle"], p["TRANS_T_HOVER"])
+            what = "battery critical" if batt else "GCS lost"
+            self._broadcast.append(_statustext(f"Failsafe: {what}", mavlink.MAV_SEVERITY_CRITICAL))
+        elif self.failsafe == "gcs" and not gcs_lost:
+            self.failsafe = None
+            self._broadcast.append(_statustext("Failsafe cleared: GCS regained", mavlink.MAV_SEVERITY_INFO))
+
     def _pilot(self) -> PilotInput:
+        if self.failsafe is not None:
+            return self._failsafe_pilot()
+        return self._stick_pilot()
+
+    def hil_lost(self) -> None:
+        """Real time: the sensor stream stopped. Without sensors there is nothing to fly on."""
+        if self.armed:
+            self.armed = False
+            self.failsafe = None
+            self._broadcast.append(_statustext("Failsafe: HIL sensors lost, disarming", mavlink.MAV_SEVERITY_CRITICAL))
+            self._broadcast.append(self.heartbeat())
+
+    def _failsafe_pilot(self) -> PilotInput:
+        """What the FC flies instead of the sticks in a failsafe."""
+        p, m = self.params, self.mode
+        if m in (Mode.AERIAL, Mode.TRANSITION):
+            elapsed = ((self.last_time_us or 0) - self._failsafe_since_us) * 1e-6
+            return PilotInput(throttle=max(0.0, self._failsafe_throttle - p["FS_LAND_RATE"] * elapsed))
+        pilot = PilotInput()
+        if m == Mode.DECOUPLED:  # keep the pitch it holds; no driving
+            pilot.pitch_setpoint_rad = (2.0 * self.sticks["throttle"] - 1.0) * (math.pi / 2)
+        return pilot
+
+    def _stick_pilot(self) -> PilotInput:
         p, s, m = self.params, self.sticks, self.mode
         if m in (Mode.AERIAL, Mode.TRANSITION):
             a = p["PILOT_ANGLE_MAX"]
@@ -575,6 +633,8 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
     by_fd = {g.link.fileno(): g for g in gcss}
     fc = FlightController(params, lockstep=lockstep)
     busy_s, reply_s, can_s, cycles = 0.0, 0.0, 0.0, 0
+    last_sensor_wall = 0.0
+    announced = time.monotonic()  # the hello below
     fds = [link.fileno()] + list(by_fd)
     hello = [fc.heartbeat()]
     ep.send(hello)
@@ -585,9 +645,19 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
             # lockstep, once the clock runs: GCS input is taken only with a HIL_SENSOR (below), so
             # how datagrams and sensor frames happen to group into wake-ups leaves no trace
             clocked = lockstep and fc.last_time_us is not None
-            ready, _, _ = select.select(fds[:1] if clocked else fds, (), (), 1.0)
+            ready, _, _ = select.select(fds[:1] if clocked else fds, (), (), 0.05 if not lockstep else 1.0)
+            if not lockstep and fc.armed and last_sensor_wall and \
+                    time.monotonic() - last_sensor_wall > params["FS_HIL_TIMEOUT"]:
+                fc.hil_lost()  # real hardware would see its sensor feed stop: it disarms
+                out = fc.take_broadcast()
+                for g in gcss:
+                    _gcs_send(g, out, lockstep)
+                ep.send(out)
+
             if not ready:
-                if fc.last_time_us is None and not ep.stats.frames_rx:  # announce until the bench is heard
+                now = time.monotonic()
+                if fc.last_time_us is None and not ep.stats.frames_rx and now - announced >= 1.0:
+                    announced = now  # announce once a second until the bench is heard
                     ep.send([fc.heartbeat()])
                     for g in gcss:
                         _gcs_send(g, [fc.heartbeat()], lockstep)
@@ -603,6 +673,8 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
             if link.fileno() in ready:
                 for f in ep.receive(0.0):
                     is_sensor = f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
+                    if is_sensor:
+                        last_sensor_wall = time.monotonic()
                     if is_sensor and lockstep and signing is not None:
                         for e in (ep, *gcss):  # signing timestamps from HIL time (bridges/signing.py)
                             e.sync_signing_clock(f.msg.time_usec)

@@ -58,6 +58,12 @@ PARAM_DEFS: dict[str, tuple[float, str, str]] = {
     "WHEEL_RADIUS": (0.06, "m", "wheel radius, for odometry"),
     "WHEEL_STALL_TQ": (1.37, "N m", "wheel torque at full duty from standstill; torque -> duty scaling"),
     "SERVO_RANGE": (1.92, "rad", "tilt servo travel at +-1 output"),
+    "FS_GCS_ENABLE": (1.0, "bool", "failsafe on losing the GCS link (no message from a ground station for FS_GCS_TIMEOUT)"),
+    "FS_GCS_TIMEOUT": (3.0, "s", "GCS silence (HIL time) that starts the GCS failsafe"),
+    "FS_LAND_RATE": (0.03, "1/s", "failsafe in the air: level, and lower the throttle at this rate until on the wheels"),
+    "FS_HIL_TIMEOUT": (0.5, "s", "real time: no HIL_SENSOR this long (wall time) and the FC disarms"),
+    "BATT_CRT_VOLT": (19.8, "V", "battery critical below this pack voltage (3.3 V a cell on 6S) for BATT_CRT_TIME"),
+    "BATT_CRT_TIME": (2.0, "s", "how long the pack must stay below BATT_CRT_VOLT"),
 }
 
 

@@ -80,6 +80,7 @@ class BenchConfig:
     vehicle_path: Path = DEFAULT_VEHICLE
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
     reply_window_s: float = 0.0005  # real time: how long a period waits for its own reply before going on
+    stall_timeout_s: float = 0.1    # real time: no reply for this long (wall = sim) and the FC is stalled
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
@@ -131,6 +132,7 @@ class Bench:
         self.recorder: McapRecorder | None = None
         self.tlog: TlogWriter | None = None    # OUT/gcs.tlog: the GCS link, for tools that read tlogs
         self.faulty_link: FaultyLink | None = None
+        self._faulty_gcs: FaultyLink | None = None
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self._next_can_stats_us = 1_000_000
@@ -249,6 +251,22 @@ class Bench:
         self.physics.hold(False)
         self.event("release")
 
+    def inject_link_fault(self, link: str, faults: LinkFaults) -> FaultyLink:
+        """From now on, faults between the bench and the FC on `hil` or `gcs` (bridges/faults.py);
+        recorded as a `fault` event. Times in `faults` are sim times."""
+        ep = {"hil": self.endpoint, "gcs": self.gcs}.get(link)
+        if ep is None:
+            raise ValueError(f"no {link!r} link to inject a fault into ({self.target.describe()})")
+        faulty = ep.link if isinstance(ep.link, FaultyLink) else FaultyLink(ep.link, seed=self.config.seed)
+        faulty.faults = faults
+        ep.link = faulty
+        if link == "hil":
+            self.faulty_link = faulty
+        else:
+            self._faulty_gcs = faulty
+        self.event("fault", link=link, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(faults).items()})
+        return faulty
+
     def event(self, kind: str, /, **fields: Any) -> None:
         """A plan or bench event: on /hil/events as JSON, and as a line on /hil/log."""
         if self.recorder is not None and not self.recorder.closed:
@@ -325,8 +343,9 @@ class Bench:
         t0 = pc()
         ph = self.physics
         self.clock.wait_until(ph.time_s, None if self.clock.lockstep else self._idle_realtime)
-        if self.faulty_link is not None:
-            self.faulty_link.now_s = ph.time_s
+        for faulty in (self.faulty_link, self._faulty_gcs):
+            if faulty is not None:
+                faulty.now_s = ph.time_s
         s = self.sensors.sample()
         t_us = s.time_us
         t_ns = t_us * 1000
@@ -514,8 +533,9 @@ class Bench:
         if len(self._sent_at) > 1000:  # replies that never came: keep the map bounded
             for k in sorted(self._sent_at)[:-1000]:
                 del self._sent_at[k]
-        if self._last_reply_wall and now - self._last_reply_wall > self.config.fc_timeout_s:
-            raise self._fc_error(t_us, f"no reply within {self.config.fc_timeout_s} s (wall, real time)")
+        if self._last_reply_wall and now - self._last_reply_wall > self.config.stall_timeout_s:
+            raise self._fc_error(t_us, f"stalled: no reply for {now - self._last_reply_wall:.3f} s "
+                                       f"(limit {self.config.stall_timeout_s} s, real time)")
         if not self._last_reply_wall:
             self._last_reply_wall = now
         reason = self.target.health()

@@ -91,7 +91,7 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
     # for the others (a serial FC) the bench routes the shared port's GCS frames
     own = getattr(check_target_spec(cfg.fc), "own_gcs_links", False)
     bench = Bench(BenchConfig(out_dir=cfg.out_dir, fc=cfg.fc, seed=cfg.seed, signing_key=cfg.signing_key,
-                              realtime=True, gcs_client="pymavlink" if own else "router",
+                              realtime=True, gcs_client="pymavlink" if own else "router", stall_timeout_s=1.0,
                               gcs_urls=(cfg.gcs_url, cfg.api_url) if own else (), **kw))
     if isinstance(bench.vehicle, GcsRouter):
         bench.vehicle.open([cfg.gcs_url, cfg.api_url])

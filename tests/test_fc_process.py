@@ -124,3 +124,21 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
             break
         time.sleep(0.1)
     assert not left, f"processes left behind: {left}"
+
+
+def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_bench):
+    """SIGSTOP the emulated FC mid-run on the wall clock: the bench fails within its stall
+    limit, naming the link and the last frame, and the recording closes."""
+    b = make_bench("stall", fc="loopback:realtime")
+    ground_scenario(b, 0.5)
+    t_stop = b.physics.time_s
+    os.kill(b.target.proc.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(FcLinkError, match=r"stalled: no reply .*last frame received: HIL_ACTUATOR_CONTROLS") as e:
+            b.run_for(2.0)
+    finally:
+        os.kill(b.target.proc.pid, signal.SIGCONT)
+    detected_s = b.physics.time_s - t_stop
+    print(f"\nstall detected {detected_s * 1e3:.1f} ms of sim time after the FC stopped")
+    assert detected_s <= 0.1 + 0.01, str(e.value)
+    assert b.endpoint.link.url in str(e.value)

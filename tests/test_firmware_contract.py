@@ -58,6 +58,11 @@ def test_static_parts_match_the_code(contract):
     assert c["fc_node_id"] == PARAM_DEFS["CAN_NODE"][0]
     assert c["array_command_hz"] == PARAM_DEFS["CAN_SRV_RT"][0] and c["raw_command_hz"] == PARAM_DEFS["CAN_ESC_RT"][0]
     assert c["node_timeout_s"] == PARAM_DEFS["CAN_NODE_TIMEOUT"][0]
+    fs = contract["failsafes"]
+    assert fs["gcs_lost_after_s"] == PARAM_DEFS["FS_GCS_TIMEOUT"][0]
+    assert fs["battery_critical_v"] == PARAM_DEFS["BATT_CRT_VOLT"][0]
+    assert fs["battery_critical_after_s"] == PARAM_DEFS["BATT_CRT_TIME"][0]
+    assert fs["hil_lost_after_s"] == PARAM_DEFS["FS_HIL_TIMEOUT"][0]
 
 
 def test_one_reply_per_hil_sensor_with_its_time_and_the_lockstep_flag(contract, run):

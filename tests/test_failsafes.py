@@ -1,0 +1,84 @@
+"""The emulated FC's failsafes, on its own (no bench): a silent GCS and a critical battery."""
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges import mavlink_hil as hil
+from bridges.mavlink_hil import Mode
+from ci.fc import FlightController
+from ci.params import PARAM_DEFS, ParamStore
+
+
+def _armed_fc() -> FlightController:
+    fc = FlightController(ParamStore.defaults())
+    fc.ahrs.calibrated = True
+    fc._enter(Mode.GROUND)
+    fc.armed = True
+    fc.take_broadcast()
+    return fc
+
+
+def _frame(msg, sysid):
+    """A message as it arrives: packed by its sender, decoded by the FC's codec."""
+    return mavlink.MAVLink(None).decode(bytearray(msg.pack(mavlink.MAVLink(None, sysid, 1))))
+
+
+def _sensor(t_us):
+    return _frame(hil.hil_sensor(t_us, (0.0, 0.0, -9.81), (0.0, 0.0, 0.0), (0.2, 0.0, 0.4), 1013.0, 0.0, 25.0),
+                  hil.SIM_SYSTEM_ID)
+
+
+def _texts(fc):
+    return [m.text for m in fc.take_broadcast() if m.get_type() == "STATUSTEXT"]
+
+
+def test_gcs_silence_starts_and_a_message_ends_the_failsafe():
+    fc = _armed_fc()
+    timeout = fc.params["FS_GCS_TIMEOUT"]
+    fc.handle(_sensor(0))
+    fc.handle(_frame(mavlink.MAVLink_manual_control_message(1, 0, 0, 0, 500, 0), hil.GCS_SYSTEM_ID))  # sticks: speed
+    texts = []
+    t = 0
+    while t <= int((timeout + 0.1) * 1e6):
+        t += 2500
+        fc.handle(_sensor(t))
+        texts += _texts(fc)
+        if fc.failsafe:
+            break
+    assert fc.failsafe == "gcs" and any("GCS lost" in str(x) for x in texts)
+    assert abs(t * 1e-6 - timeout) <= 0.0026  # within one period of the timeout
+    assert fc._pilot().speed_m_s == 0.0 and fc._pilot().steer_rate_rad_s == 0.0  # stop the wheels
+    fc.handle(_frame(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3), 245))  # a ground station again
+    fc.handle(_sensor(t + 2500))
+    assert fc.failsafe is None and any("regained" in str(x) for x in _texts(fc))
+
+
+def test_a_critical_battery_for_its_time_starts_the_failsafe():
+    fc = _armed_fc()
+    crt, hold = fc.params["BATT_CRT_VOLT"], fc.params["BATT_CRT_TIME"]
+    low = hil.battery_status(6, crt - 0.3, 20.0, 4000, 90.0, 0.1)
+    t = 0
+    fc.handle(_frame(low, hil.SIM_SYSTEM_ID))
+    while fc.failsafe is None and t < 5_000_000:
+        t += 2500
+        fc.handle(_sensor(t))
+        if t % 100_000 == 0:
+            fc.handle(_frame(low, hil.SIM_SYSTEM_ID))
+    assert fc.failsafe == "battery" and abs(t * 1e-6 - hold) <= 0.0026
+    fc._arm(False)
+    assert fc.failsafe is None
+
+
+def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
+    """Real time: the bench's HIL_SENSOR stream blacked out (a link fault on the bench's side);
+    the FC disarms after FS_HIL_TIMEOUT of wall time and says why on its GCS link."""
+    from bridges.faults import LinkFaults
+    from conftest import ground_scenario
+    b = make_bench("hil_lost", fc="loopback:realtime", stall_timeout_s=5.0)
+    ground_scenario(b, 0.5)
+    assert b.vehicle.armed
+    t0 = b.physics.time_s
+    b.inject_link_fault("hil", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + 1.5, directions=("tx",)))
+    n = len(b.vehicle.status_texts)
+    took = b.run_until(lambda: not b.vehicle.armed, 1.5, "the FC disarming")
+    assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])
+    timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time; in real time sim time follows it
+    assert timeout <= took <= timeout + 0.2, took

@@ -53,6 +53,10 @@ ATTITUDE_TARGET_IGNORE_RATES = 0b111
 # AUTOPILOT_VERSION: what a ground station (MAVSDK, QGC) asks on connect. Only what the FC does.
 CAPABILITIES = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255   # 0.1.0, FIRMWARE_VERSION_TYPE_OFFICIAL
+# the sensors the FC watches: name -> SYS_STATUS bits (docs/firmware-contract.md, failsafes)
+SENSOR_BITS = {"imu": mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+               "mag": mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG, "baro": mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
+               "range": mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION}
 _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
             | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION)
@@ -84,6 +88,11 @@ class FlightController:
         self._failsafe_throttle = 0.0
         self._gcs_heard_us: int | None = None
         self._batt_low_since_us: int | None = None
+        # sensor health: when each was last updated (HIL us), how often it repeated itself exactly
+        self._sensor_seen_us: dict[str, int] = {}
+        self._sensor_prev: dict[str, tuple] = {}
+        self._sensor_repeats: dict[str, int] = {}
+        self.unhealthy: set[str] = set()
         self.controls: list[float] = [0.0] * 16
         self._intervals = dict(DEFAULT_INTERVALS_US)
         self._next_due: dict[int, int] = {}
@@ -109,6 +118,7 @@ class FlightController:
             "PARAM_SET": self._on_param_set,
             "PING": self._on_ping,
             "BATTERY_STATUS": self._on_battery_status,
+            "DISTANCE_SENSOR": self._on_distance_sensor,
         }
         self._sender = (0, 0)
 
@@ -268,6 +278,38 @@ class FlightController:
         self.battery_cells = max(1, sum(1 for mv in msg.voltages if mv != 65535))
         return []
 
+    def _on_distance_sensor(self, msg: mavlink.MAVLink_message) -> list:
+        self._sensor_seen_us["range"] = self.last_time_us or 0  # (whole cm: equal readings are normal)
+        return []
+
+    def _sensor_update(self, name: str, t_us: int, value: tuple) -> None:
+        self._sensor_seen_us[name] = t_us
+        same = self._sensor_prev.get(name) == value
+        self._sensor_repeats[name] = self._sensor_repeats.get(name, 0) + 1 if same else 0
+        self._sensor_prev[name] = value
+
+    def _check_sensors(self, t_us: int) -> None:
+        """Unhealthy: not updated for FS_SENS_TIMEOUT, or stuck on one exact value. Reported
+        in SYS_STATUS and a STATUSTEXT; a lost IMU disarms (nothing to balance or fly on)."""
+        p = self.params
+        for name, seen in self._sensor_seen_us.items():
+            stale = t_us - seen > p["FS_SENS_TIMEOUT"] * 1e6
+            stuck = self._sensor_repeats.get(name, 0) >= p["FS_STUCK_SAMPLES"]
+            bad = stale or stuck
+            if bad and name not in self.unhealthy:
+                self.unhealthy.add(name)
+                why = "stuck" if stuck else "not updated"
+                self._broadcast.append(_statustext(f"Sensor lost: {name} ({why})", mavlink.MAV_SEVERITY_CRITICAL
+                                                   if name == "imu" else mavlink.MAV_SEVERITY_WARNING))
+                if name == "imu" and self.armed:
+                    self.armed = False
+                    self.failsafe = None
+                    self._broadcast.append(_statustext("Failsafe: IMU lost, disarming", mavlink.MAV_SEVERITY_CRITICAL))
+                    self._broadcast.append(self.heartbeat())
+            elif not bad and name in self.unhealthy:
+                self.unhealthy.discard(name)
+                self._broadcast.append(_statustext(f"Sensor back: {name}", mavlink.MAV_SEVERITY_INFO))
+
     def _on_ping(self, msg: mavlink.MAVLink_message) -> list:
         """A ping request (target 0/0) is answered with the same time and sequence (MAVLink ping protocol)."""
         if msg.target_system or msg.target_component:
@@ -365,7 +407,16 @@ class FlightController:
         self.ahrs.ki = 0.0 if in_air else self.params["AHRS_KI"]
         if self.armed:
             self.ahrs.calibrated = True  # the offsets are frozen once armed
-        self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)
+        fields = msg.fields_updated
+        imu_fresh = fields & 0x3F == 0x3F
+        if imu_fresh:
+            self._sensor_update("imu", t_us, gyro + (msg.xacc, msg.yacc, msg.zacc))
+            self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)  # no fresh IMU: the attitude coasts
+        if fields & hil.FIELDS_MAG == hil.FIELDS_MAG:
+            self._sensor_update("mag", t_us, (msg.xmag, msg.ymag, msg.zmag))
+        if fields & hil.FIELD_ABS_PRESSURE:
+            self._sensor_update("baro", t_us, (msg.abs_pressure,))
+        self._check_sensors(t_us)
         state = self._vehicle_state(t_us, gyro, dt)
         self._check_failsafes(t_us)
         out = self._control(state, dt)
@@ -504,6 +555,8 @@ class FlightController:
         if msg_id == mavlink.MAVLINK_MSG_ID_SYS_STATUS:
             # health: 1 = no error, also for what is not present (a 0 there reads as a failed fence, say)
             health = _HEALTHY if self.ahrs.initialised else _HEALTHY & ~mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            for name in self.unhealthy:
+                health &= ~SENSOR_BITS[name]
             if self.battery is None:  # no power module heard yet: voltage and current unknown
                 volt_mv, curr_ca, remaining = 65535, -1, -1
             else:

@@ -62,6 +62,8 @@ PARAM_DEFS: dict[str, tuple[float, str, str]] = {
     "FS_GCS_TIMEOUT": (3.0, "s", "GCS silence (HIL time) that starts the GCS failsafe"),
     "FS_LAND_RATE": (0.03, "1/s", "failsafe in the air: level, and lower the throttle at this rate until on the wheels"),
     "FS_HIL_TIMEOUT": (0.5, "s", "real time: no HIL_SENSOR this long (wall time) and the FC disarms"),
+    "FS_SENS_TIMEOUT": (0.5, "s", "a sensor not updated this long (HIL time) is reported unhealthy; the IMU disarms"),
+    "FS_STUCK_SAMPLES": (40.0, "count", "a sensor repeating its exact value this many updates is stuck (noise never does)"),
     "BATT_CRT_VOLT": (19.8, "V", "battery critical below this pack voltage (3.3 V a cell on 6S) for BATT_CRT_TIME"),
     "BATT_CRT_TIME": (2.0, "s", "how long the pack must stay below BATT_CRT_VOLT"),
 }

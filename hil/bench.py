@@ -29,6 +29,7 @@ from bridges.can.bus import open_bus
 from sim_server.actuators import ActuatorMap
 from sim_server.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
+from sim_server.faults import ActuatorFaults, SensorFaults
 from sim_server.power import PowerModel, PowerSample
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
@@ -119,6 +120,8 @@ class Bench:
         self.sensors = SensorSuite(self.physics, config.seed)
         self.actuator_map = ActuatorMap(self.params)
         self.power = PowerModel(self.params)
+        self.sensor_faults = SensorFaults(config.seed)   # sim_server/faults.py: none until injected
+        self.actuator_faults = ActuatorFaults()
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
             signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
@@ -179,7 +182,8 @@ class Bench:
         links = self.target.open()
         if self.config.hil_link_faults is not None:
             links.hil = self.faulty_link = FaultyLink(links.hil, self.config.hil_link_faults, seed=self.config.seed)
-            self.event("fault", link="hil", **{k: v for k, v in vars(self.config.hil_link_faults).items()})
+            self._fault_record("link", link="hil", **{k: (list(v) if isinstance(v, tuple) else v)
+                                                      for k, v in vars(self.config.hil_link_faults).items()})
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
         self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
@@ -251,6 +255,26 @@ class Bench:
         self.physics.hold(False)
         self.event("release")
 
+    def inject_sensor_fault(self, sensor: str, kind: str | None, value: float = 0.0) -> None:
+        """From the next period: `imu`, `mag`, `baro` or `range` `off`, `stuck`, with extra
+        `noise` or a `bias` of `value`; kind None ends it (sim_server/faults.py)."""
+        self.sensor_faults.set(sensor, kind, value)
+        self._fault_record("sensor", sensor=sensor, kind=kind or "cleared", value=value)
+
+    def inject_actuator_fault(self, thrust_scale: tuple[float, float] = (1.0, 1.0),
+                              servo_stuck: tuple[bool, bool] = (False, False)) -> None:
+        """A propeller motor's thrust times a factor; a tilt servo stuck where it is."""
+        self.actuator_faults.thrust_scale = tuple(thrust_scale)  # type: ignore[assignment]
+        self.actuator_faults.servo_stuck = tuple(servo_stuck)  # type: ignore[assignment]
+        self._fault_record("actuator", thrust_scale=list(thrust_scale), servo_stuck=list(servo_stuck))
+
+    def _fault_record(self, target: str, **fields: Any) -> None:
+        """Every injected fault: on /hil/faults, and as a `fault` event (the log, the report, hil view)."""
+        if self.recorder is not None and not self.recorder.closed:
+            t = self.physics.time_s
+            self.recorder.json("faults", round(t * 1e9), {"time_s": t, "target": target, **fields})
+        self.event("fault", target=target, **fields)
+
     def inject_link_fault(self, link: str, faults: LinkFaults) -> FaultyLink:
         """From now on, faults between the bench and the FC on `hil` or `gcs` (bridges/faults.py);
         recorded as a `fault` event. Times in `faults` are sim times."""
@@ -264,7 +288,8 @@ class Bench:
             self.faulty_link = faulty
         else:
             self._faulty_gcs = faulty
-        self.event("fault", link=link, **{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(faults).items()})
+        self._fault_record("link", link=link, **{k: (list(v) if isinstance(v, tuple) else v)
+                                                for k, v in vars(faults).items()})
         return faulty
 
     def event(self, kind: str, /, **fields: Any) -> None:
@@ -346,7 +371,7 @@ class Bench:
         for faulty in (self.faulty_link, self._faulty_gcs):
             if faulty is not None:
                 faulty.now_s = ph.time_s
-        s = self.sensors.sample()
+        s, fields_updated, send_range = self.sensor_faults.apply(self.sensors.sample())
         t_us = s.time_us
         t_ns = t_us * 1000
         t1 = pc()
@@ -378,7 +403,7 @@ class Bench:
             self._next_heartbeat_us = t_us + 1_000_000
             msgs.append(hil.heartbeat(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                       mavlink.MAV_STATE_ACTIVE))
-        if cyc % self._range_div == 0:
+        if cyc % self._range_div == 0 and send_range:
             rp = self.params.sensors.rangefinder
             msgs.append(hil.distance_sensor(t_us, s.range_m, rp.min_m, rp.max_m))
         if cyc % self._enc_div == 0:
@@ -387,7 +412,7 @@ class Bench:
             ps, cells = self.power.sample, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
         msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
-                                   s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c))
+                                   s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c, fields_updated))
         try:
             self.endpoint.send(msgs)
         except LinkClosedError as exc:
@@ -439,6 +464,7 @@ class Bench:
                 self._pending.append(("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate)))
         t4 = pc()
         cmd = self.actuator_map.command(controls, self.power.voltage_v)  # a sagging pack gives less thrust
+        cmd = self.actuator_faults.apply(cmd, ph.tilt_setpoint_rad)
         ph.apply(cmd)
         if rec is not None:
             self._pending.append(("actuators", t_ns, {

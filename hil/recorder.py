@@ -61,6 +61,9 @@ CAN_STATS_SCHEMA = {"type": "object", "description": "CAN bus statistics of the 
                         "time_s", "frames_rx_per_s", "frames_tx_per_s", "bus_load_pct", "lost_transfers",
                         "bad_transfers", "error_frames")}}
 
+FAULT_SCHEMA = {"type": "object", "description": "A fault injected by the bench (docs/faults.md)",
+                "properties": {"time_s": {"type": "number"}, "target": {"type": "string"}}}
+
 LINK_STATS_SCHEMA = {"type": "object", "description": "Link statistics of the last second, per link (hil, gcs)",
                      "properties": {"time_s": {"type": "number"}, "hil": {"type": "object"}, "gcs": {"type": "object"}}}
 
@@ -94,8 +97,9 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "events": ("/hil/events", "json", "doublebee.Event"),
     "can_stats": ("/can/stats", "json", "doublebee.CanStats"),
     "realtime": ("/hil/realtime", "json", "doublebee.RealtimeStats"),
+    "faults": ("/hil/faults", "json", "doublebee.Fault"),
 }
-REALTIME_ONLY = {"realtime"}  # channels that only wall-clock runs fill
+REALTIME_ONLY = {"realtime", "faults"}  # channels that only some runs fill (wall clock; injected faults)
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     fdp = descriptor_pb2.FileDescriptorProto(name=f"{PROTO_PACKAGE}/hil.proto", package=PROTO_PACKAGE,
@@ -196,6 +200,8 @@ class McapRecorder:
                       for name in PROTO_MESSAGES}
         for name, cls in FOXGLOVE.items():
             schema_ids[name] = self._w.register_schema(name, "protobuf", _foxglove_descriptor_set(cls))
+        schema_ids["doublebee.Fault"] = self._w.register_schema("doublebee.Fault", "jsonschema",
+                                                                json.dumps(FAULT_SCHEMA).encode())
         schema_ids["doublebee.LinkStats"] = self._w.register_schema("doublebee.LinkStats", "jsonschema",
                                                                     json.dumps(LINK_STATS_SCHEMA).encode())
         schema_ids["doublebee.Event"] = self._w.register_schema("doublebee.Event", "jsonschema",

@@ -172,6 +172,11 @@ class DoubleBeePhysics:
                 q[qw[0]], q[qw[1]], v[dw[0]], v[dw[1]], q[qt[0]], q[qt[1]],
                 act[at[0]], act[at[1]], force[aw[0]] * gear, force[aw[1]] * gear]
 
+    @property
+    def tilt_setpoint_rad(self) -> tuple[float, float]:
+        """The servos' rate-limited set-points as applied last period."""
+        return (self._tilt_setpoint[0], self._tilt_setpoint[1])
+
     def power_inputs(self) -> tuple[tuple[float, float], ...]:
         """What the power model needs of this instant: thrust (N, actual), wheel joint torque
         (N m) and speed (rad/s, relative to the chassis), servo torque (N m) and speed (rad/s)."""

@@ -22,7 +22,9 @@ def _frame(msg, sysid):
 
 
 def _sensor(t_us):
-    return _frame(hil.hil_sensor(t_us, (0.0, 0.0, -9.81), (0.0, 0.0, 0.0), (0.2, 0.0, 0.4), 1013.0, 0.0, 25.0),
+    """A still robot's IMU, with the small noise every real sensor has (an exact repeat is a stuck one)."""
+    n = 1e-4 * ((t_us // 2500) % 7 - 3)
+    return _frame(hil.hil_sensor(t_us, (n, -n, -9.81 + n), (n, n, -n), (0.2 + n, 0.0, 0.4), 1013.0 + n, 0.0, 25.0),
                   hil.SIM_SYSTEM_ID)
 
 
@@ -82,3 +84,32 @@ def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
     assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])
     timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time; in real time sim time follows it
     assert timeout <= took <= timeout + 0.2, took
+
+
+def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():
+    fc = _armed_fc()
+    t = 0
+    for _ in range(100):
+        t += 2500
+        fc.handle(_sensor(t))
+    assert fc.armed and not fc.unhealthy
+    stuck = _sensor(t + 2500)
+    texts, n = [], 0
+    while fc.armed and n < 200:  # the same IMU sample, again and again
+        t += 2500
+        n += 1
+        stuck.time_usec = t
+        fc.handle(stuck)
+        texts += _texts(fc)
+    assert not fc.armed and "imu" in fc.unhealthy and n <= fc.params["FS_STUCK_SAMPLES"] + 1
+    assert any("IMU lost" in str(x) for x in texts)
+    fc2 = _armed_fc()
+    t = 0
+    fc2.handle(_frame(hil.distance_sensor(0, 0.13, 0.1, 12.0), hil.SIM_SYSTEM_ID))
+    while t < 1_000_000:  # a rangefinder that stops: reported, the FC stays armed
+        t += 2500
+        fc2.handle(_sensor(t))
+    assert "range" in fc2.unhealthy and fc2.armed
+    status = fc2._message(mavlink.MAVLINK_MSG_ID_SYS_STATUS)
+    assert not status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION
+    assert status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO

@@ -1,0 +1,57 @@
+"""Sensor faults while balancing in ground mode (injected in the sim, docs/faults.md): the FC
+must report a silent or stuck sensor within its documented time, disarm when its IMU is
+lost, and keep balancing through the faults it can live with. Detection times come from
+the FC's own STATUSTEXT; the robot's state from sim ground truth."""
+import math
+
+import pytest
+
+from bridges.mavlink_hil import Mode
+
+pytestmark = pytest.mark.hil
+
+PERIOD_S = 0.0025
+
+
+def _detect(bench, vehicle, text, timeout_s):
+    n = len(vehicle.status_texts)
+    return bench.run_until(lambda: any(text in t for t in vehicle.status_texts[n:]), timeout_s, f"STATUSTEXT {text!r}")
+
+
+def test_faults_sensors(bench, vehicle, measure):
+    bench.hold_at_pitch(0.0)
+    bench.run_for(1.2)
+    vehicle.set_mode(Mode.GROUND)
+    vehicle.arm()
+    bench.release()
+    bench.run_for(2.0)
+    timeout_s = vehicle.get_param("FS_SENS_TIMEOUT")
+    stuck_n = vehicle.get_param("FS_STUCK_SAMPLES")
+    pitch = lambda b: abs(math.degrees(b.physics.pitch_rad()))
+
+    bench.inject_sensor_fault("range", "off")
+    t = _detect(bench, vehicle, "Sensor lost: range", timeout_s + 0.5)
+    measure("range_off_detected_s", t, "s", low=timeout_s - 0.02, high=timeout_s + 0.02 + 2 * PERIOD_S)
+    bench.inject_sensor_fault("range", None)
+    measure("range_back_detected_s", _detect(bench, vehicle, "Sensor back: range", 0.5), "s", high=0.05)
+
+    bench.inject_sensor_fault("baro", "stuck")
+    measure("baro_stuck_detected_s", _detect(bench, vehicle, "Sensor lost: baro", 1.0), "s",
+            high=(stuck_n + 1) * PERIOD_S)
+    bench.inject_sensor_fault("baro", None)
+    _detect(bench, vehicle, "Sensor back: baro", 0.5)
+
+    bench.inject_sensor_fault("mag", "bias", 0.3)          # gauss: a magnet near the Cube
+    bench.inject_sensor_fault("imu", "noise", 0.02)        # rad/s and m/s^2 of extra noise
+    tr = bench.run_for(4.0, probe=pitch)
+    measure("max_pitch_with_mag_bias_and_imu_noise_deg", max(p for _, p in tr), "deg", high=5.0)
+    bench.inject_sensor_fault("mag", None)
+    bench.inject_sensor_fault("imu", None)
+    bench.run_for(1.0)
+    assert vehicle.armed
+
+    bench.inject_sensor_fault("imu", "stuck")
+    t = _detect(bench, vehicle, "IMU lost, disarming", 1.0)
+    measure("imu_stuck_disarm_s", t, "s", high=(stuck_n + 1) * PERIOD_S)
+    bench.run_for(0.1)
+    measure("armed_after_imu_lost", float(vehicle.armed), "1", high=0.0)

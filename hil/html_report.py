@@ -61,6 +61,18 @@ def plot_run(run: RunData, title: str) -> bytes:
     if len(sp.get("time_s", ())):
         ax_att.step(sp["time_s"], np.degrees(sp["theta_rad"]), where="post", label="pitch θ, FC set-point",
                     color="k", lw=0.8, ls=":")
+    faults = [e for e in run.events if e.get("event") == "fault"]
+    span = (t[-1] - t[0]) if len(t) > 1 else 1.0
+    last_label = -math.inf
+    for e in faults:  # injected faults: a red dashed line on every axis, named on the top one where it fits
+        for ax in axes:
+            ax.axvline(e["time_s"], color="red", ls="--", lw=0.8)
+        if e["time_s"] - last_label < 0.03 * span:
+            continue
+        last_label = e["time_s"]
+        label = e.get("sensor") or e.get("link") or e.get("target", "fault")
+        ax_att.annotate(f"fault: {label} {e.get('kind', '')}".strip(), (e["time_s"], 0.02),
+                        xycoords=("data", "axes fraction"), fontsize=6, color="red", rotation=90, va="bottom")
     measured = [e for e in run.events if e.get("event") == "measurement"]
     for k, e in enumerate(measured, start=1):  # numbered as in the table
         if e.get("unit") not in _UNIT_AXIS:
@@ -170,7 +182,7 @@ td,th{{border:1px solid #ccc;padding:2px 8px;text-align:left}} tr.fail td{{backg
 <h1>DoubleBee HIL report</h1>
 <p>{passed} of {len(report['plans'])} plans passed. {html.escape(', '.join(f'{k}: {v}' for k, v in meta.items()))}</p>
 <p>Background: the FC's mode ({', '.join(f'<span style="background:{c}">{MODE_NAMES[m]}</span>' for m, c in MODE_COLORS.items())}).
-A numbered diamond is that row of the table, drawn where and when it was taken on the axis of its unit
+A red dashed line is a fault the plan injected (docs/faults.md). A numbered diamond is that row of the table, drawn where and when it was taken on the axis of its unit
 (degrees on the top axis, metres on the bottom one); its bar is the allowed range (green: pass, red: fail).</p>
 {''.join(sections)}</body></html>"""
     return page

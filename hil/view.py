@@ -11,7 +11,7 @@ ground truth: the chassis in the world, the pods and wheels on their hinges. Tim
 - /position/altitude_m, /pilot/sticks/{roll,pitch,throttle,yaw}
 - /power/{total_w,propellers_w,wheels_w}, /battery/{voltage_v,soc_pct}
 - /fc/mode (scalar) and /log/modes (one line per mode change), /log/all (every log line),
-  /log/measurements (the plan's measurements with their limits)
+  /log/measurements (the plan's measurements with their limits), /log/faults (injected faults)
 """
 from __future__ import annotations
 
@@ -108,7 +108,8 @@ def blueprint() -> Any:
                                   line_grid=rrb.LineGrid3D(visible=True, spacing=1.0)),
                 rrb.TextLogView(origin="/log/all", name="Log"),
                 rrb.TextLogView(origin="/log/measurements", name="Measurements"),
-                row_shares=[3, 2, 1]),
+                rrb.TextLogView(origin="/log/faults", name="Injected faults"),
+                row_shares=[3, 2, 1, 1]),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/attitude", name="Attitude: truth, FC estimate, set-point (deg)"),
                 rrb.TimeSeriesView(origin="/actuators", name="Thrust (N) and tilt (deg)"),
@@ -199,6 +200,9 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
              f"{'PASS' if e.get('passed') else 'FAIL'}")
             for e in run.events if e.get("event") == "measurement"]
     rows["/log/measurements"] = _text(rr, rec, "log/measurements", meas)
+    faults = [(e["time_s"], "WARN", "fault " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("time_s", "event")))
+              for e in run.events if e.get("event") == "fault"]
+    rows["/log/faults"] = _text(rr, rec, "log/faults", faults)
     rec.flush()
     if out is not None:
         rec.disconnect()

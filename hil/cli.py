@@ -26,9 +26,22 @@ def resolve_plan(arg: str) -> str:
     raise SystemExit(f"hil run: no plan {arg!r} (looked for {', '.join(looked)})")
 
 
+def resolve_plans(arg: str) -> list[str]:
+    """A plan, or a pattern of plan names: test_plans/faults_* is every test_faults_*.py."""
+    if not any(c in arg for c in "*?["):
+        return [resolve_plan(arg)]
+    p = Path(arg)
+    for root in (Path("."), PROJECT_PLANS.parent):
+        base = root / (p.parent if str(p.parent) != "." else PLAN_DIR)
+        found = sorted(str(c) for c in base.glob(f"test_{p.name}.py")) + sorted(str(c) for c in base.glob(p.name))
+        if found:
+            return sorted(set(found))
+    raise SystemExit(f"hil run: no plan matches {arg!r}")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import pytest
-    plans = [resolve_plan(a) for a in args.plans] or [str(PLAN_DIR if PLAN_DIR.is_dir() else PROJECT_PLANS)]
+    plans = [p for a in args.plans for p in resolve_plans(a)] or [str(PLAN_DIR if PLAN_DIR.is_dir() else PROJECT_PLANS)]
     out = Path(args.out)
     pytest_args = [*plans, "--fc", args.fc, "--out", str(out), "--seed", str(args.seed),
                    "--junitxml", str(out / "junit.xml"), "-q", "-p", "no:cacheprovider"]

@@ -1,4 +1,5 @@
 """The emulated FC's failsafes, on its own (no bench): a silent GCS and a critical battery."""
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
@@ -113,3 +114,41 @@ def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():
     status = fc2._message(mavlink.MAVLINK_MSG_ID_SYS_STATUS)
     assert not status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION
     assert status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+
+
+def test_actuator_faults_scale_thrust_and_hold_a_stuck_servo():
+    from sim_server.faults import ActuatorFaults
+    from sim_server.physics import ActuatorCommand
+    f = ActuatorFaults(thrust_scale=(0.5, 1.0), servo_stuck=(True, False))
+    cmd = f.apply(ActuatorCommand(thrust_n=(10.0, 10.0), tilt_rad=(0.3, 0.3)), last_tilt_rad=(0.1, 0.2))
+    assert cmd.thrust_n == (5.0, 10.0) and cmd.tilt_rad == (0.1, 0.3)
+    cmd = f.apply(ActuatorCommand(thrust_n=(10.0, 10.0), tilt_rad=(-0.4, -0.4)), last_tilt_rad=(0.1, -0.4))
+    assert cmd.tilt_rad == (0.1, -0.4)  # still where it stuck
+    f.servo_stuck = (False, False)
+    assert f.apply(ActuatorCommand(tilt_rad=(-0.4, -0.4)), (0.1, -0.4)).tilt_rad == (-0.4, -0.4)
+
+
+def test_sensor_faults_off_stuck_noise_bias():
+    from dataclasses import replace
+    from bridges import mavlink_hil as hil
+    from sim_server.faults import SensorFaults
+    from sim_server.sensors import SensorSample
+    s0 = SensorSample(0, (0.0, 0.0, -9.8), (0.01, 0.02, 0.03), (0.2, 0.0, 0.4), 1013.0, 0.0, 25.0, 0.13, (0.0, 0.0))
+    f = SensorFaults(1)
+    assert f.apply(s0) == (s0, hil.FIELDS_ALL_SIM, True)
+    f.set("range", "off")
+    f.set("baro", "stuck")
+    s1 = replace(s0, abs_pressure_hpa=1012.0, gyro_frd_rad_s=(0.5, 0.5, 0.5))
+    out, fields, send_range = f.apply(s1)
+    assert not send_range and out.abs_pressure_hpa == 1013.0 and out.gyro_frd_rad_s == (0.5, 0.5, 0.5)
+    f.set("imu", "off")
+    out, fields, _ = f.apply(s1)
+    assert fields & 0x3F == 0 and out.gyro_frd_rad_s == (0.0, 0.0, 0.0)
+    f.set("imu", "bias", 0.1)
+    out, fields, _ = f.apply(s1)
+    assert out.gyro_frd_rad_s == pytest.approx((0.6, 0.6, 0.6)) and fields & 0x3F == 0x3F
+    f.set("mag", "noise", 0.01)
+    out, _, _ = f.apply(s1)
+    assert out.mag_frd_gauss != s1.mag_frd_gauss
+    f.set("mag", None)
+    assert f.apply(s1)[0].mag_frd_gauss == s1.mag_frd_gauss

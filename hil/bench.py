@@ -37,7 +37,7 @@ from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 from .clock import Clock, LockstepClock, RealtimeClock
 from .flight_controllers import FcTarget, TargetOptions, make_target
 from .provenance import git_revision, package_versions, vehicle_metadata
-from .recorder import McapRecorder
+from .recorder import McapRecorder, RecordingError
 from .telemetry import TelemetryDecoder
 from .tlog import TlogWriter
 from .vehicle import GcsPeer, make_client
@@ -82,6 +82,7 @@ class BenchConfig:
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
     reply_window_s: float = 0.0005  # real time: how long a period waits for its own reply before going on
     stall_timeout_s: float = 0.1    # real time: no reply for this long (wall = sim) and the FC is stalled
+    recording_stream: Any = None     # tests: a file object for run.mcap instead of opening it (a full disk, say)
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
@@ -177,7 +178,8 @@ class Bench:
                 "timestep_s": repr(self.params.physics.timestep_s),
                 "control_rate_hz": repr(self.params.physics.control_rate_hz)},
                 extra_metadata={"vehicle": vehicle_metadata(self.params.source), "versions": package_versions()},
-                attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())})
+                attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())},
+                stream=self.config.recording_stream)
             self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
         if self.config.hil_link_faults is not None:
@@ -211,7 +213,10 @@ class Bench:
             self.fc_stats = self.target.close()
         finally:
             if self.recorder is not None:
-                self._flush_pending()
+                try:
+                    self._flush_pending()
+                except RecordingError:
+                    pass  # already reported by the step that met it
                 self.recorder.close()
             if self.tlog is not None:
                 self.tlog.close()

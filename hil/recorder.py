@@ -184,15 +184,26 @@ def proto_classes() -> dict[str, type]:
             for name in PROTO_MESSAGES}
 
 
+class RecordingError(OSError):
+    """Writing the recording failed (a full disk, say); the message says where and what is kept."""
+
+
 class McapRecorder:
-    """Writes one run.mcap; close() (or the context manager) finishes the summary."""
+    """Writes one run.mcap; close() (or the context manager) finishes the summary.
+
+    If a write fails (ENOSPC, EIO) the recorder stops at once and raises RecordingError once,
+    naming the file and how far it got: every chunk written before is complete and readable
+    (hil.runfile.read_run), so at most the last second is lost."""
 
     def __init__(self, path: Path, metadata: dict[str, str],
                  extra_metadata: dict[str, dict[str, str]] | None = None,
-                 attachments: dict[str, tuple[str, bytes]] | None = None) -> None:
+                 attachments: dict[str, tuple[str, bytes]] | None = None,
+                 stream: BinaryIO | None = None) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = open(path, "wb")
+        self.failed: str | None = None
+        self._flushed_ns = 0
+        self._file: BinaryIO = stream if stream is not None else open(path, "wb")
         self._w = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="doublebee-hil")
         fds = descriptor_pb2.FileDescriptorSet(file=[_file_descriptor()]).SerializeToString()
@@ -225,9 +236,20 @@ class McapRecorder:
         self.closed = False
 
     def raw(self, key: str, t_ns: int, data: bytes) -> None:
+        if self.failed is not None:
+            return
         seq = self._seq[key]
         self._seq[key] = seq + 1
-        self._w.add_message(self._ch[key], t_ns, data, t_ns, seq)
+        try:
+            self._w.add_message(self._ch[key], t_ns, data, t_ns, seq)
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        self.failed = f"{exc.strerror or exc}"
+        raise RecordingError(exc.errno, f"recording {self.path}: writing failed ({self.failed}); the file is "
+                                        f"readable up to its last complete chunk, sim time "
+                                        f"{self._flushed_ns * 1e-9:.1f} s or later") from exc
 
     def proto(self, key: str, t_ns: int, fields: dict[str, Any]) -> None:
         self.raw(key, t_ns, self._proto[key].pack_fields(fields))
@@ -257,15 +279,27 @@ class McapRecorder:
 
     def maybe_flush(self, t_ns: int) -> None:
         """Close the open chunk once per sim second: a killed bench loses at most that second."""
-        if t_ns >= self._next_flush_ns:
+        if t_ns >= self._next_flush_ns and self.failed is None:
             self._next_flush_ns = t_ns + FLUSH_EVERY_NS
-            self._w.flush()
+            try:
+                self._w.flush()
+            except OSError as exc:
+                self._fail(exc)
+            self._flushed_ns = t_ns
 
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            self._w.finish()
-            self._file.close()
+            try:
+                if self.failed is None:
+                    self._w.finish()
+            except OSError as exc:  # the summary did not fit: the chunks before it stand
+                self.failed = f"{exc.strerror or exc}"
+            finally:
+                try:
+                    self._file.close()
+                except OSError:
+                    pass
 
     def __enter__(self) -> "McapRecorder":
         return self

@@ -142,3 +142,47 @@ def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_be
     print(f"\nstall detected {detected_s * 1e3:.1f} ms of sim time after the FC stopped")
     assert detected_s <= 0.1 + 0.01, str(e.value)
     assert b.endpoint.link.url in str(e.value)
+
+
+class _DiskFillsUp:
+    """A real file on disk whose device 'fills up' after `limit` bytes: a test double for ENOSPC
+    beside the real file path (mounting a small filesystem needs privileges CI may not have)."""
+
+    def __init__(self, path, limit):
+        self._f = open(path, "wb")
+        self._left = limit
+
+    def write(self, data):
+        if len(data) > self._left:
+            raise OSError(28, "No space left on device")
+        self._left -= len(data)
+        return self._f.write(data)
+
+    def flush(self):
+        self._f.flush()
+
+    def close(self):
+        self._f.close()
+
+    def tell(self):
+        return self._f.tell()
+
+
+def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed(tmp_path):
+    from hil.bench import Bench, BenchConfig
+    from hil.recorder import RecordingError
+    from hil.runfile import read_run
+    out = tmp_path / "full"
+    out.mkdir()
+    b = Bench(BenchConfig(out_dir=out, recording_stream=_DiskFillsUp(out / "run.mcap", 600_000)))
+    b.start()
+    try:
+        with pytest.raises(RecordingError, match=r"run.mcap: writing failed \(No space left on device\)") as e:
+            ground_scenario(b, 10.0)
+        t_fail = b.physics.time_s
+    finally:
+        b.close()
+    run = read_run(out / "run.mcap")
+    t_last = run.series("ground_truth", "time_s")[-1]
+    assert t_last >= t_fail - 1.0 - 0.01, f"kept {t_last:.2f} s of {t_fail:.2f} s"
+    assert "readable up to its last complete chunk" in str(e.value)

@@ -24,6 +24,7 @@ class CanActuatorOutput:
         self._next_esc_us = 0
         self._next_status_us = 0
         self.last_seen_us: dict[int, int] = {}
+        self.uptime: dict[int, int] = {}          # NodeStatus.uptime_sec last heard: a drop is a reboot
         self.lost: set[int] = set()
         self.names: dict[int, str] = {}           # from GetNodeInfo
         # built once and updated in place: building dronecan objects costs ~150 us an ArrayCommand
@@ -59,10 +60,16 @@ class CanActuatorOutput:
                 return f"CAN node {r.source_node_id}: {name}"
             return None
         if r.data_type_id == dc.DTID_NODE_STATUS:
-            if r.source_node_id not in self.last_seen_us:
-                self._info_requests.append(r.source_node_id)
-            self.last_seen_us[r.source_node_id] = t_us
-            self.lost.discard(r.source_node_id)
+            node, uptime = r.source_node_id, int(r.payload.uptime_sec)
+            if node not in self.last_seen_us:
+                self._info_requests.append(node)
+            self.last_seen_us[node] = t_us
+            self.lost.discard(node)
+            before = self.uptime.get(node)
+            self.uptime[node] = uptime
+            if before is not None and uptime < before:  # it rebooted: ask again who it is
+                self._info_requests.append(node)
+                return f"CAN node {node} restarted (uptime {before} s -> {uptime} s)"
         return None
 
     def take_info_requests(self) -> list[int]:

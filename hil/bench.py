@@ -266,6 +266,20 @@ class Bench:
         self.sensor_faults.set(sensor, kind, value)
         self._fault_record("sensor", sensor=sensor, kind=kind or "cleared", value=value)
 
+    def inject_can_fault(self, node: str, kind: str, down_s: float = 0.2) -> None:
+        """An emulated CAN node (tilt_left, tilt_right, wheel_left, wheel_right) `reset`s (silent
+        and inert for down_s, then back with its uptime from zero) or goes `silent` for good."""
+        if self.can_nodes is None:
+            raise ValueError(f"no CAN bus on {self.target.describe()}")
+        t_us = round(self.physics.time_s * 1e6)
+        if kind == "reset":
+            self.can_nodes.reset(node, t_us, down_s)
+        elif kind == "silent":
+            self.can_nodes.silence(node)
+        else:
+            raise ValueError(f"CAN fault: unknown kind {kind!r} (reset, silent)")
+        self._fault_record("can", node=node, kind=kind, down_s=down_s)
+
     def inject_actuator_fault(self, thrust_scale: tuple[float, float] = (1.0, 1.0),
                               servo_stuck: tuple[bool, bool] = (False, False)) -> None:
         """A propeller motor's thrust times a factor; a tilt servo stuck where it is."""

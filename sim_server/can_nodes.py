@@ -48,12 +48,15 @@ class _Node:
     silent: bool = False
     next_status_us: int = 0
     next_node_status_us: int = 0
+    boot_us: int = 0              # when it last started: NodeStatus uptime counts from here
+    down_until_us: int = -1       # restarting: neither talking nor acting until then
 
 
 class ActuatorNodes:
     """The emulated nodes; a node named in `real` is not emulated: the bench listens to the real
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
 
+    _now_us = 0
     echo = True  # the bus echoes our frames (the loopback hub's `+echo` channel); see publish()
     lockstep = True  # in real time nobody waits: no echo wait, commands taken as they come
 
@@ -110,8 +113,22 @@ class ActuatorNodes:
                 return
         raise KeyError(f"no CAN node {name!r}; nodes: {[n.spec.name for n in self.nodes]}")
 
+    def reset(self, name: str, t_us: int, down_s: float) -> None:
+        """The node reboots: silent and inert for down_s, then back with its uptime from zero."""
+        for n in self.nodes:
+            if n.spec.name == name:
+                n.down_until_us = t_us + round(down_s * 1e6)
+                n.boot_us = n.down_until_us
+                n.next_node_status_us = n.next_status_us = n.down_until_us
+                self._now_us = t_us
+                return
+        raise KeyError(f"no CAN node {name!r}; nodes: {[n.spec.name for n in self.nodes]}")
+
+    def _up(self, n: "_Node") -> bool:
+        return not n.silent and self._now_us >= n.down_until_us
+
     def _live(self, kind: str, index: int) -> bool:
-        return any(n.spec.kind == kind and n.spec.index == index and not n.silent for n in self.nodes)
+        return any(n.spec.kind == kind and n.spec.index == index and self._up(n) for n in self.nodes)
 
     # --- node -> bus ---------------------------------------------------------------------------
     def publish(self, t_us: int) -> None:
@@ -125,13 +142,14 @@ class ActuatorNodes:
         for frame in sent:
             self.bus.send(frame)
         gt = None
+        self._now_us = t_us
         for n in self.nodes:
-            if n.silent:
+            if not self._up(n):
                 continue
             payloads = []
             if t_us >= n.next_node_status_us:
                 n.next_node_status_us = t_us + 1_000_000
-                payloads.append(dc.node_status(t_us // 1_000_000))
+                payloads.append(dc.node_status((t_us - n.boot_us) // 1_000_000))
             if t_us >= n.next_status_us:
                 n.next_status_us = t_us + self.status_period_us
                 gt = gt or self.physics.ground_truth()
@@ -179,7 +197,7 @@ class ActuatorNodes:
 
     def _answer_node_info(self, r: dc.Received, t_us: int) -> None:
         for n in self.nodes:
-            if n.spec.node_id == r.dest_node_id and not n.silent:
+            if n.spec.node_id == r.dest_node_id and self._up(n):
                 resp = dc.uavcan.protocol.GetNodeInfo.Response()
                 resp.name = f"doublebee.{n.spec.name}"
                 resp.status.uptime_sec = t_us // 1_000_000

@@ -19,8 +19,7 @@ def test_faults_can_node_lost(bench, vehicle, measure):
     bench.release()
     bench.run_for(1.0)
     timeout_s = vehicle.get_param("CAN_NODE_TIMEOUT")
-    bench.can_nodes.silence("wheel_left")
-    bench.event("fault", what="CAN node wheel_left silent")
+    bench.inject_can_fault("wheel_left", "silent")
     t0 = bench.physics.time_s
     node = bench.params.can.wheel_left_node
     bench.run_until(lambda: any(f"CAN node {node} lost" in t for t in vehicle.status_texts), timeout_s + 2.0,

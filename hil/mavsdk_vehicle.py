@@ -36,6 +36,7 @@ if TYPE_CHECKING:
     from .bench import Bench
 
 WALL_TIMEOUT_S = 2.0   # MAVSDK's threads answer in well under a millisecond; this is for a stuck core
+MAVSDK_SYSID, MAVSDK_COMPID = 245, 190  # MAVSDK's own ground-station ids (MAV_COMP_ID_MISSIONPLANNER)
 SETTLE_S = 0.05        # wall time for MAVSDK to finish frames handed over before counting starts
 MAVSDK_TIMEOUT_S = 2.0  # MAVSDK's own request timeout, wall time (its default is 0.5 s)
 
@@ -48,7 +49,7 @@ class MavsdkError(RuntimeError):
 class MavsdkVehicle(GroundStation):
     def __init__(self, bench: "Bench") -> None:
         # imported here: loading MAVSDK's native library is a side effect kept out of import time
-        from mavsdk import ComponentType, Configuration, Mavsdk
+        from mavsdk import Configuration, Mavsdk
         from mavsdk.logging import log_subscribe
 
         self._bench = bench
@@ -76,7 +77,10 @@ class MavsdkVehicle(GroundStation):
         self._sticks = (0.0, 0.0, 0.0, 0.0)
         self._sticks_due_us = 0
         self._log_handle = log_subscribe(self._on_log)
-        self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        # A ground station's ids (245/190, MAVSDK's defaults), but no HEARTBEAT before a vehicle
+        # is heard: the raw connection has to exist before its byte subscription can, and a
+        # HEARTBEAT sent in between fails (MAVSDK logs it as an error).
+        self._mavsdk = Mavsdk(Configuration.create_manual(MAVSDK_SYSID, MAVSDK_COMPID, False))
         # MAVSDK retransmits a request after 0.5 s of wall time. The FC answers on its next period,
         # which the bench steps at once; a retransmit would only mean a loaded machine, and a
         # second copy of a command. The C API has the setting; the Python binding does not wrap it.

@@ -4,11 +4,14 @@ FC link it owns in a `FaultyLink`, so the real and the emulated FC meet the same
 Faults act on what the bench receives (`rx`) or sends (`tx`), seeded, so a faulty lockstep
 run still replays: drop every byte for a while (a blackout, between two sim times), drop a read
 or write with a probability, corrupt each byte with a probability (a random non-zero XOR),
-duplicate a write. `now_s` is the sim time, set by the bench each period.
+duplicate a write, reorder two writes. Latency and jitter delay what is received by wall time,
+so they belong to real-time runs (in lockstep no sim time passes while the bench waits).
+`now_s` is the sim time, set by the bench each period.
 """
 from __future__ import annotations
 
 import random
+import time
 from dataclasses import dataclass, field
 
 from .link import Link
@@ -21,6 +24,9 @@ class LinkFaults:
     drop: float = 0.0                # probability a read or write is lost whole
     corrupt: float = 0.0             # probability each byte is corrupted
     duplicate: float = 0.0           # probability a write goes out twice
+    reorder: float = 0.0             # probability a write is held back and goes out after the next one
+    latency_s: float = 0.0           # rx: every read delivered this much later (wall time: real-time runs)
+    jitter_s: float = 0.0            # rx: plus a uniform 0..jitter_s more, in order
     directions: tuple[str, ...] = ("rx", "tx")
 
 
@@ -29,6 +35,8 @@ class FaultStats:
     bytes_corrupted: int = 0
     chunks_dropped: int = 0
     chunks_duplicated: int = 0
+    chunks_reordered: int = 0
+    chunks_delayed: int = 0
     bytes_blacked_out: int = 0
     corrupted_offsets: list[int] = field(default_factory=list)  # rx stream offsets, for tests (first 100k)
 
@@ -60,9 +68,32 @@ class FaultyLink(Link):
         self.now_s = 0.0
         self._rng = random.Random(seed)
         self._rx_offset = 0
+        self._held_tx: bytes | None = None
+        self._delayed: list[tuple[float, bytes]] = []   # (due wall time, data), in order
 
     def fileno(self) -> int:
         return self.inner.fileno()
+
+    def read(self, timeout_s: float | None) -> bytes:
+        """As Link.read, with delayed data released when due (latency and jitter)."""
+        if not self._delayed and not (self.faults.latency_s or self.faults.jitter_s):
+            return super().read(timeout_s)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            now = time.monotonic()
+            if self._delayed and self._delayed[0][0] <= now:
+                out = b"".join(d for t, d in self._delayed if t <= now)
+                self._delayed = [(t, d) for t, d in self._delayed if t > now]
+                return out
+            wait = None if deadline is None else max(0.0, deadline - now)
+            if self._delayed:
+                wait = self._delayed[0][0] - now if wait is None else min(wait, self._delayed[0][0] - now)
+            data = super().read(wait)  # comes back through _read_ready, which queues it
+            if data:
+                return data
+            if deadline is not None and time.monotonic() >= deadline and not (
+                    self._delayed and self._delayed[0][0] <= time.monotonic()):
+                return b""
 
     def _blacked_out(self) -> bool:
         return self.faults.blackout_from_s <= self.now_s < self.faults.blackout_until_s
@@ -80,6 +111,13 @@ class FaultyLink(Link):
             return b""
         out = corrupt_bytes(data, f.corrupt, self._rng, self.stats, self._rx_offset)
         self._rx_offset += len(data)
+        if f.latency_s or f.jitter_s:
+            due = time.monotonic() + f.latency_s + self._rng.uniform(0.0, f.jitter_s)
+            if self._delayed:
+                due = max(due, self._delayed[-1][0])  # jitter delays, it does not reorder
+            self._delayed.append((due, out))
+            self.stats.chunks_delayed += 1
+            return b""
         return out
 
     def write(self, data: bytes) -> None:
@@ -95,6 +133,15 @@ class FaultyLink(Link):
             if f.duplicate and self._rng.random() < f.duplicate:
                 self.stats.chunks_duplicated += 1
                 self.inner.write(data)
+            if self._held_tx is not None:  # the held-back write goes out after this one
+                held, self._held_tx = self._held_tx, None
+                self.inner.write(data)
+                self.inner.write(held)
+                return
+            if f.reorder and self._rng.random() < f.reorder:
+                self.stats.chunks_reordered += 1
+                self._held_tx = data
+                return
         self.inner.write(data)
 
     def close(self) -> None:

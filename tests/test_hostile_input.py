@@ -183,3 +183,47 @@ def test_a_corrupted_hil_link_in_real_time_is_survived_and_counted(make_bench):
     assert fst.bytes_corrupted > 100 and st.bad_frames > 0 and st.bad_bytes > 0
     assert st.frames_rx > 0.3 * b.timing.cycles  # about 40 % of the 60-byte replies arrive whole
     assert abs(math.degrees(b.physics.pitch_rad())) < 10  # still balancing on the intact ones
+
+
+def test_link_faults_reorder_duplicate_and_delay_on_real_sockets():
+    import time as _time
+    from bridges.faults import FaultyLink, LinkFaults
+    from bridges.link import open_link
+    rx = open_link("udpin:127.0.0.1:0")
+    tx = FaultyLink(open_link(f"udpout:127.0.0.1:{rx.port}"), LinkFaults(reorder=1.0, directions=("tx",)), seed=3)
+    try:
+        tx.write(b"one")    # held back
+        tx.write(b"two")    # goes, then the held one
+        got = [rx.read(1.0), rx.read(1.0)]
+        assert got == [b"two", b"one"] and tx.stats.chunks_reordered == 1
+        tx.faults = LinkFaults(duplicate=1.0, directions=("tx",))
+        tx.write(b"x")
+        assert [rx.read(1.0), rx.read(1.0)] == [b"x", b"x"]
+        # latency on what a link receives: the bytes come, but 50 ms later, and in order
+        slow = FaultyLink(rx, LinkFaults(latency_s=0.05, jitter_s=0.02, directions=("rx",)), seed=4)
+        tx.faults = LinkFaults()
+        t0 = _time.monotonic()
+        tx.write(b"a")
+        tx.write(b"b")
+        first = slow.read(1.0)
+        waited = _time.monotonic() - t0
+        rest = first + (slow.read(1.0) if first == b"a" else b"")
+        assert rest == b"ab" and 0.05 <= waited < 0.5
+    finally:
+        tx.close()
+        rx.close()
+
+
+def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
+    """2 ms (+0-1 ms jitter) on every reply in real time: the round trip grows by about that,
+    commands are older, and the balance loop copes."""
+    from bridges.faults import LinkFaults
+    from hil.benchmark import start_ground_recovery
+    b = make_bench("latency", fc="loopback:realtime",
+                   hil_link_faults=LinkFaults(latency_s=0.002, jitter_s=0.001, directions=("rx",)))
+    start_ground_recovery(b)
+    b.run_for(2.0)
+    rtt = sorted(b.rtt_s)
+    assert b.faulty_link.stats.chunks_delayed > 100
+    assert rtt[len(rtt) // 2] >= 0.002  # the delay is in the round trip
+    assert abs(math.degrees(b.physics.pitch_rad())) < 10

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import threading
 
-from bridges.link import PtyLink
+from bridges.link import LinkClosedError, PtyLink
 from bridges.mavlink_hil import Mode
 from hil.bench import Bench, BenchConfig
 
@@ -20,9 +20,9 @@ def _relay(a: PtyLink, b: PtyLink, stop: threading.Event) -> None:
         for fd in ready:
             try:
                 data = os.read(fd, 65536)
-            except OSError:
+                fds[fd].write(data)
+            except (OSError, LinkClosedError):  # the test is over and closed the ptys
                 return
-            fds[fd].write(data)
 
 
 def test_serial_target_runs_real_time_against_a_device_path(tmp_path):

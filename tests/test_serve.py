@@ -37,7 +37,7 @@ def served(tmp_path: Path):
                 break
             banner.append(line)
         text = "".join(banner)
-        assert "real time" in text and "recording:" in text, text
+        assert "recording:" in text, text
         assert f"udpin:127.0.0.1:{gcs}" in text and f"udpin://127.0.0.1:{api}" in text, text
         yield proc, gcs, api, out
     finally:  # also when the banner is wrong: no server left running

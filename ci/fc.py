@@ -164,14 +164,12 @@ class FlightController:
     # --- message handling ----------------------------------------------------------------
     def handle(self, msg: mavlink.MAVLink_message) -> list[mavlink.MAVLink_message]:
         """Replies to the sender of msg. See take_broadcast/take_telemetry for the rest."""
+        if msg.get_srcSystem() != hil.SIM_SYSTEM_ID:  # any ground-station message: the GCS link is alive
+            self._gcs_heard_us = self.last_time_us or 0
         handler = self._handlers.get(msg.get_type())
         if handler is None:
-            if msg.get_srcSystem() != hil.SIM_SYSTEM_ID:
-                self._gcs_heard_us = self.last_time_us or 0  # a GCS HEARTBEAT, say: the link is alive
             return []
         self._sender = (msg.get_srcSystem(), msg.get_srcComponent())  # acks go back to whoever asked
-        if msg.get_srcSystem() != hil.SIM_SYSTEM_ID:  # a ground station (the bench's HIL side is system 1)
-            self._gcs_heard_us = self.last_time_us or 0
         return handler(msg)
 
     def _on_wheel_distance(self, msg: mavlink.MAVLink_message) -> list:

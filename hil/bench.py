@@ -182,14 +182,12 @@ class Bench:
                 stream=self.config.recording_stream)
             self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
-        if self.config.hil_link_faults is not None:
-            links.hil = self.faulty_link = FaultyLink(links.hil, self.config.hil_link_faults, seed=self.config.seed)
-            self._fault_record("link", link="hil", **{k: (list(v) if isinstance(v, tuple) else v)
-                                                      for k, v in vars(self.config.hil_link_faults).items()})
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
         self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
                                             signing=signing)
+        if self.config.hil_link_faults is not None:
+            self.inject_link_fault("hil", self.config.hil_link_faults)
         if links.gcs is not None:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
                                            tap=lambda d, data: self._tap("gcs_" + d, data), signing=signing)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .runfile import RunData, read_run
+from .runfile import RunData, read_run, roll_yaw_deg
 
 MODE_COLORS = {0: "#eeeeee", 1: "#d8ecd8", 2: "#d8e4f4", 3: "#f6e6c8", 4: "#f4d8d8"}
 MODE_NAMES = {0: "IDLE", 1: "GROUND", 2: "DECOUPLED", 3: "TRANSITION", 4: "AERIAL"}
@@ -39,9 +39,7 @@ def plot_run(run: RunData, title: str) -> bytes:
     ax_att, ax_act, ax_whl, ax_alt = axes
     if len(t):
         ax_att.plot(t, np.degrees(gt["pitch_rad"]), label="pitch θ, truth", color="C0")
-        w, x, y, z = (gt["quat_wxyz"][:, k] for k in range(4))
-        ax_att.plot(t, np.degrees(np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))), label="roll, truth",
-                    color="C1", lw=0.8)
+        ax_att.plot(t, roll_yaw_deg(gt["quat_wxyz"])[0], label="roll, truth", color="C1", lw=0.8)
         for i, side in enumerate(("left", "right")):
             ax_act.plot(t, gt["thrust_n"][:, i], label=f"thrust {side} (N)", color=f"C{i}")
         ax_tilt = ax_act.twinx()

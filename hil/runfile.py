@@ -59,24 +59,34 @@ def read_run(path: Path | str) -> RunData:
                     run.events.append(json.loads(msg.data))
         except (McapError, EOFError, ValueError) as exc:
             run.truncated = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    with open(path, "rb") as f:
-        try:
-            for rec in NonSeekingReader(f).iter_metadata():
-                run.metadata[rec.name] = dict(rec.metadata)
-        except (McapError, EOFError, ValueError):
-            pass
-    with open(path, "rb") as f:
-        try:
-            for att in NonSeekingReader(f).iter_attachments():
-                run.attachments[att.name] = bytes(att.data)
-        except (McapError, EOFError, ValueError):
-            pass
+    for rec in _records(path, "iter_metadata"):
+        run.metadata[rec.name] = dict(rec.metadata)
+    for att in _records(path, "iter_attachments"):
+        run.attachments[att.name] = bytes(att.data)
     for key, msgs in rows.items():
         msgs.sort(key=lambda m: m.time_s)
         layout = PROTO_MESSAGES[TOPICS[key][2].split(".", 1)[1]]
         run.columns[key] = {name: np.array([list(getattr(m, name)) if n > 1 else getattr(m, name) for m in msgs])
                             for name, n in layout}
     return run
+
+
+def _records(path: Path, which: str) -> list:
+    """Metadata or attachment records, as many as a (perhaps cut-off) file has."""
+    out: list = []
+    with open(path, "rb") as f:
+        try:
+            out.extend(getattr(NonSeekingReader(f), which)())
+        except (McapError, EOFError, ValueError):
+            pass
+    return out
+
+
+def roll_yaw_deg(quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll about body x and yaw about world up (ZYX) of body FLU -> world NWU quaternions (rows w x y z)."""
+    w, x, y, z = (quat_wxyz[:, k] for k in range(4))
+    return (np.degrees(np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))),
+            np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))))
 
 
 _PROTO_KEYS = {key for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf" and schema

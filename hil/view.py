@@ -26,7 +26,7 @@ import numpy as np
 
 from bridges.mavlink_hil import Mode
 
-from .runfile import RunData, read_run
+from .runfile import RunData, read_run, roll_yaw_deg
 
 APP_ID = "doublebee_hil"
 TIMELINE = "sim_time"
@@ -152,9 +152,7 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
                 rec.send_columns(f"world/robot/{body}", indexes=[rr.TimeColumn(TIMELINE, duration=t)],
                                  columns=rr.Transform3D.columns(translation=origin, quaternion=_about_y_xyzw(angle)))
                 rows[f"/world/robot/{body}"] = len(t)
-        w, x, y, z = (gt["quat_wxyz"][:, k] for k in range(4))
-        roll = np.degrees(np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
-        yaw = np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+        roll, yaw = roll_yaw_deg(gt["quat_wxyz"])
         series = {"attitude/theta_deg/truth": np.degrees(gt["pitch_rad"]), "attitude/roll_deg/truth": roll,
                   "attitude/yaw_deg/truth": yaw, "position/altitude_m": gt["position_m"][:, 2]}
         for i, side in enumerate(("left", "right")):

@@ -4,8 +4,9 @@ As ArduPilot does with CAN_D1_UC_SRV_BM / CAN_D1_UC_ESC_BM: the tilt servos get
 uavcan.equipment.actuator.ArrayCommand (actuator ids 0 left, 1 right, unitless -1..1 of the
 servo range) at CAN_SRV_RT, and the wheel drivers get uavcan.equipment.esc.RawCommand
 (indices 0 left, 1 right, int14 -8191..8191 of full duty, signed: the drivers are
-reversible) at CAN_ESC_RT. NodeStatus once a second. A node whose NodeStatus stops for
-CAN_NODE_TIMEOUT is reported lost (docs/can.md).
+reversible) at CAN_ESC_RT. NodeStatus once a second. A node fails when its NodeStatus stops
+for CAN_NODE_TIMEOUT (lost), when it reports health ERROR or worse, or when its esc.Status
+error_count rises; error frames on the bus are counted and reported (docs/can.md).
 """
 from __future__ import annotations
 
@@ -26,6 +27,12 @@ class CanActuatorOutput:
         self.last_seen_us: dict[int, int] = {}
         self.uptime: dict[int, int] = {}          # NodeStatus.uptime_sec last heard: a drop is a reboot
         self.lost: set[int] = set()
+        self.failed: set[int] = set()             # lost, or reported its own fault: its outputs are not applied
+        self.kind: dict[int, str] = {}            # "esc" or "servo", from the status it publishes
+        self._error_counts: dict[int, int] = {}
+        self._new_failures: list[tuple[int, str]] = []
+        self._error_frames_reported = 0
+        self._next_error_report_us = 0
         self.names: dict[int, str] = {}           # from GetNodeInfo
         # built once and updated in place: building dronecan objects costs ~150 us an ArrayCommand
         self._array = dc.array_command({0: 0.0, 1: 0.0})
@@ -59,25 +66,59 @@ class CanActuatorOutput:
                 self.names[r.source_node_id] = name
                 return f"CAN node {r.source_node_id}: {name}"
             return None
+        node = r.source_node_id
+        if r.data_type_id == dc.DTID_ESC_STATUS:
+            self.kind[node] = "esc"
+            count, before = int(r.payload.error_count), self._error_counts.get(node, 0)
+            self._error_counts[node] = count
+            if count > before:
+                self._fail(node, f"reports {count} errors")
+        elif r.data_type_id == dc.DTID_ACTUATOR_STATUS:
+            self.kind[node] = "servo"
         if r.data_type_id == dc.DTID_NODE_STATUS:
-            node, uptime = r.source_node_id, int(r.payload.uptime_sec)
+            uptime = int(r.payload.uptime_sec)
+            if r.payload.health >= r.payload.HEALTH_ERROR:
+                self._fail(node, "health " + ("CRITICAL" if r.payload.health >= r.payload.HEALTH_CRITICAL else "ERROR"))
             if node not in self.last_seen_us:
                 self._info_requests.append(node)
             self.last_seen_us[node] = t_us
-            self.lost.discard(node)
+            if node in self.lost:
+                self.lost.discard(node)
+                self.failed.discard(node)
             before = self.uptime.get(node)
             self.uptime[node] = uptime
             if before is not None and uptime < before:  # it rebooted: ask again who it is
                 self._info_requests.append(node)
+                self._error_counts.pop(node, None)
                 return f"CAN node {node} restarted (uptime {before} s -> {uptime} s)"
         return None
+
+    def _fail(self, node: int, why: str) -> None:
+        if node not in self.failed:
+            self.failed.add(node)
+            self._new_failures.append((node, why))
+
+    def error_frame_report(self, total: int, t_us: int) -> str | None:
+        """A line for error frames seen since the last report, at most once a second."""
+        new = total - self._error_frames_reported
+        if new <= 0 or t_us < self._next_error_report_us:
+            return None
+        self._error_frames_reported = total
+        self._next_error_report_us = t_us + 1_000_000
+        return f"CAN1: {new} error frames (total {total})"
 
     def take_info_requests(self) -> list[int]:
         out, self._info_requests = self._info_requests, []
         return out
 
-    def newly_lost(self, t_us: int) -> list[int]:
+    def newly_failed(self, t_us: int) -> list[tuple[int, str]]:
+        """Nodes that failed since the last call, and why: lost (no NodeStatus for
+        CAN_NODE_TIMEOUT) or their own report. A lost node that comes back is taken back."""
         timeout_us = round(self.p["CAN_NODE_TIMEOUT"] * 1e6)
-        gone = [n for n, seen in self.last_seen_us.items() if n not in self.lost and t_us - seen > timeout_us]
-        self.lost.update(gone)
-        return gone
+        for n, seen in self.last_seen_us.items():
+            if n not in self.lost and t_us - seen > timeout_us:
+                self.lost.add(n)
+                self.failed.discard(n)
+                self._fail(n, "lost")
+        out, self._new_failures = self._new_failures, []
+        return out

@@ -75,6 +75,7 @@ class FlightController:
         self.mode = Mode.IDLE
         self.armed = False
         self.airborne = False        # has been in AERIAL since leaving the ground
+        self.wheels_failed = False   # a wheel driver failed (CAN): ground modes are refused
         self.sticks = {"roll": 0.0, "pitch": 0.0, "throttle": 0.0, "yaw": 0.0}
         self.last_time_us: int | None = None
         self.cycles = 0
@@ -143,19 +144,35 @@ class FlightController:
         out, self._broadcast = self._broadcast, []
         return out
 
-    def can_cycle(self, received: list, t_us: int) -> list:
-        """CAN for this cycle: take in what the nodes sent, return the payloads to send."""
+    def can_cycle(self, received: list, t_us: int, error_frames: int = 0) -> list:
+        """CAN for this cycle: take in what the nodes sent (and the bus's error-frame count so
+        far), return the payloads to send."""
         for r in received:
             line = self.can.on_transfer(r, t_us)
             if line:
                 self._broadcast.append(_statustext(line, mavlink.MAV_SEVERITY_INFO))
-        for node in self.can.newly_lost(t_us):
-            # failsafe: an actuator node is gone, so the outputs it carries are not applied
-            self._broadcast.append(_statustext(f"CAN node {node} lost: disarming", mavlink.MAV_SEVERITY_CRITICAL))
-            if self.armed:
-                self.armed = False
-                self._broadcast.append(self.heartbeat())
+        line = self.can.error_frame_report(error_frames, t_us)
+        if line:
+            self._broadcast.append(_statustext(line, mavlink.MAV_SEVERITY_WARNING))
+        for node, why in self.can.newly_failed(t_us):
+            self._actuator_node_failed(node, why)
         return self.can.outputs(t_us, self.controls)
+
+    def _actuator_node_failed(self, node: int, why: str) -> None:
+        """Failsafe: an actuator node is gone or faulty, so the outputs it carries are not applied.
+        Flying, the wheels are not needed: a wheel driver's failure refuses the ground modes
+        instead. Anything else disarms (docs/firmware-contract.md)."""
+        if self.can.kind.get(node) == "esc" and self.mode == Mode.AERIAL:
+            self.wheels_failed = True
+            self._broadcast.append(_statustext(f"CAN node {node} {why}: no ground modes",
+                                               mavlink.MAV_SEVERITY_CRITICAL))
+            return
+        if self.can.kind.get(node) == "esc":
+            self.wheels_failed = True
+        self._broadcast.append(_statustext(f"CAN node {node} {why}: disarming", mavlink.MAV_SEVERITY_CRITICAL))
+        if self.armed:
+            self.armed = False
+            self._broadcast.append(self.heartbeat())
 
     def take_telemetry(self) -> list[mavlink.MAVLink_message]:
         out, self._telemetry = self._telemetry, []
@@ -321,6 +338,8 @@ class FlightController:
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: select a mode other than IDLE first")
             if self.mode in (Mode.TRANSITION, Mode.AERIAL):
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: only in GROUND or DECOUPLED")
+            if self.wheels_failed:
+                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: a wheel driver has failed")
             if not self.ahrs.calibrated:
                 return self._ack(cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Arm: gyro calibration running, keep still")
             if not self.armed:
@@ -336,6 +355,8 @@ class FlightController:
         cur = self.mode
         if mode == cur or mode == Mode.IDLE:
             return None
+        if self.wheels_failed and mode in (Mode.GROUND, Mode.DECOUPLED, Mode.TRANSITION):
+            return f"{mode.name}: a wheel driver has failed"
         if mode == Mode.GROUND:
             if cur in (Mode.TRANSITION, Mode.AERIAL) and self.transition_scale > 0.0:
                 return "GROUND: lower the throttle to idle first"
@@ -737,7 +758,8 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     hil_out.extend(fc.handle(f.msg))
                     if is_sensor and can_bus is not None:
                         tc = time.perf_counter()
-                        can_out.extend(fc.can_cycle(_can_drain(can_bus, can_codec), f.msg.time_usec))
+                        can_out.extend(fc.can_cycle(_can_drain(can_bus, can_codec), f.msg.time_usec,
+                                                    can_codec.stats.error_frames))
                         can_s += time.perf_counter() - tc
             common = fc.take_broadcast()
             telemetry = fc.take_telemetry()

@@ -26,6 +26,7 @@ from bridges.faults import FaultyLink, LinkFaults
 from bridges.link import LinkClosedError
 from bridges.signing import SigningConfig
 from bridges.can.bus import open_bus
+from bridges.can.hub import HubControl
 from sim_server.actuators import ActuatorMap
 from sim_server.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
@@ -150,6 +151,8 @@ class Bench:
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
+        self._can_hub: tuple[str, int] | None = None          # the loopback hub, for bus faults
+        self._hub_control: HubControl | None = None
         self._gcs_queue: list[mavlink.MAVLink_message] = []
         self._gcs_raw: list[tuple[bytes, int]] = []  # frames packed by another codec (MAVSDK), relayed
         self.fc_stats: dict = {}
@@ -196,6 +199,7 @@ class Bench:
                                            real=self.config.real_can_nodes)
             self.can_nodes.bus_kwargs = {**links.can, "channel": links.can["channel"].removesuffix("+echo")}
             self.can_nodes.lockstep = self.clock.lockstep
+        self._can_hub = links.can_hub
         self._await_heartbeat()
         self.target.link_up()
         self.vehicle.connect()
@@ -208,6 +212,8 @@ class Bench:
             self.vehicle.close()
             if self.can_nodes is not None:
                 self.can_nodes.bus.shutdown()
+            if self._hub_control is not None:
+                self._hub_control.close()
             self.fc_stats = self.target.close()
         finally:
             if self.recorder is not None:
@@ -266,17 +272,38 @@ class Bench:
 
     def inject_can_fault(self, node: str, kind: str, down_s: float = 0.2) -> None:
         """An emulated CAN node (tilt_left, tilt_right, wheel_left, wheel_right) `reset`s (silent
-        and inert for down_s, then back with its uptime from zero) or goes `silent` for good."""
+        and inert for down_s, then back with its uptime from zero), goes `silent` for good, or
+        reports an `error` (health ERROR, error_count rising) and drives nothing."""
         if self.can_nodes is None:
             raise ValueError(f"no CAN bus on {self.target.describe()}")
         t_us = round(self.physics.time_s * 1e6)
-        if kind == "reset":
-            self.can_nodes.reset(node, t_us, down_s)
-        elif kind == "silent":
-            self.can_nodes.silence(node)
-        else:
-            raise ValueError(f"CAN fault: unknown kind {kind!r} (reset, silent)")
+        actions = {"reset": lambda: self.can_nodes.reset(node, t_us, down_s),
+                   "silent": lambda: self.can_nodes.silence(node), "error": lambda: self.can_nodes.fail(node)}
+        if kind not in actions:
+            raise ValueError(f"CAN fault: unknown kind {kind!r} ({', '.join(actions)})")
+        actions[kind]()
         self._fault_record("can", node=node, kind=kind, down_s=down_s)
+
+    BUS_OFF_ERRORS = 32   # a transmitter's error counter climbs by 8 per error: past 255 after 32
+
+    def inject_can_bus_fault(self, kind: str, count: int = 1, down_s: float = 0.1) -> None:
+        """The CAN bus itself: `error_frames` puts `count` error frames on it (everyone sees
+        them); `bus_off` is what a run of errors does to the actuator nodes' side: 32 error
+        frames, then down_s with those nodes off the bus (sim_server/can_nodes.py)."""
+        if self.can_nodes is None:
+            raise ValueError(f"no CAN bus on {self.target.describe()}")
+        if kind not in ("error_frames", "bus_off"):
+            raise ValueError(f"CAN bus fault: unknown kind {kind!r} (error_frames, bus_off)")
+        if self._hub_control is None:
+            if self._can_hub is None:
+                raise ValueError(f"CAN bus faults need the loopback CAN hub; {self.target.describe()} has a real "
+                                 f"bus (error frames on a real bus need a hardware disruptor)")
+            self._hub_control = HubControl(*self._can_hub)
+        errors = self.BUS_OFF_ERRORS if kind == "bus_off" else count
+        self._hub_control.error_frames(errors)
+        if kind == "bus_off":
+            self.can_nodes.bus_off(round(self.physics.time_s * 1e6), down_s)
+        self._fault_record("can_bus", kind=kind, error_frames=errors, down_s=down_s if kind == "bus_off" else 0.0)
 
     def inject_actuator_fault(self, thrust_scale: tuple[float, float] = (1.0, 1.0),
                               servo_stuck: tuple[bool, bool] = (False, False)) -> None:

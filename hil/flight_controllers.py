@@ -29,6 +29,7 @@ class FcLinks:
     hil: Link
     gcs: Link | None = None     # the ground-station port, where the bench plays the pilot
     can: dict | None = None     # python-can keywords of the actuator CAN bus, if there is one
+    can_hub: tuple[str, int] | None = None  # the loopback hub's address: bus faults (bridges/can/hub.py)
 
 
 @dataclass(frozen=True)
@@ -189,7 +190,7 @@ class LoopbackFc(FcTarget):
             cmd.append("--realtime")
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
-        return FcLinks(self.link, self.gcs, self.bench_can(can_kw))
+        return FcLinks(self.link, self.gcs, self.bench_can(can_kw), can_hub=(can_kw["host"], can_kw["port"]))
 
     def link_up(self) -> None:
         assert self.link is not None

@@ -50,6 +50,8 @@ class _Node:
     next_node_status_us: int = 0
     boot_us: int = 0              # when it last started: NodeStatus uptime counts from here
     down_until_us: int = -1       # restarting: neither talking nor acting until then
+    error: bool = False           # a latched fault (a driver's over-current trip): reports it, drives nothing
+    error_count: int = 0          # esc.Status error_count: errors since boot
 
 
 class ActuatorNodes:
@@ -89,6 +91,9 @@ class ActuatorNodes:
         self._own_ids = {n.spec.node_id for n in self.nodes}
         self._tilt_range = physics.params.servo.range_rad
         self._volt = physics.params.wheel_motor.voltage_max_v
+        self._cmd_timeout_us = round(physics.params.can.command_timeout_s * 1e6)
+        self._last_cmd_us = [0, 0]             # when each wheel driver last took a RawCommand
+        self.bus_off_until_us = -1             # the nodes' side of the bus is off until then
         self.last_rx = "nothing yet"
 
     def stats(self, window_s: float, bitrate: float = 1_000_000.0) -> dict:
@@ -103,32 +108,55 @@ class ActuatorNodes:
         return {"frames_rx_per_s": d_rx / window_s, "frames_tx_per_s": d_tx / window_s,
                 "bus_load_pct": 100.0 * bits / (bitrate * window_s), "lost_transfers": rx.lost_transfers,
                 "bad_transfers": rx.bad_transfers, "error_frames": rx.error_frames,
-                "silent_nodes": [n.spec.name for n in self.nodes if n.silent]}
+                "silent_nodes": [n.spec.name for n in self.nodes if n.silent],
+                "failed_nodes": [n.spec.name for n in self.nodes if n.error],
+                "bus_off": self._now_us < self.bus_off_until_us}
+
+    def _node(self, name: str) -> "_Node":
+        for n in self.nodes:
+            if n.spec.name == name:
+                return n
+        raise KeyError(f"no CAN node {name!r}; nodes: {[n.spec.name for n in self.nodes]}")
 
     def silence(self, name: str) -> None:
         """The node stops talking and stops acting on commands (a pulled connector)."""
-        for n in self.nodes:
-            if n.spec.name == name:
-                n.silent = True
-                return
-        raise KeyError(f"no CAN node {name!r}; nodes: {[n.spec.name for n in self.nodes]}")
+        self._node(name).silent = True
+
+    def fail(self, name: str) -> None:
+        """The node trips (a wheel driver's over-current, a servo's stall): it keeps talking,
+        reports health ERROR in NodeStatus and counts errors in its status, and drives nothing."""
+        self._node(name).error = True
 
     def reset(self, name: str, t_us: int, down_s: float) -> None:
         """The node reboots: silent and inert for down_s, then back with its uptime from zero."""
-        for n in self.nodes:
-            if n.spec.name == name:
-                n.down_until_us = t_us + round(down_s * 1e6)
-                n.boot_us = n.down_until_us
-                n.next_node_status_us = n.next_status_us = n.down_until_us
-                self._now_us = t_us
-                return
-        raise KeyError(f"no CAN node {name!r}; nodes: {[n.spec.name for n in self.nodes]}")
+        n = self._node(name)
+        n.down_until_us = t_us + round(down_s * 1e6)
+        n.boot_us = n.down_until_us
+        n.next_node_status_us = n.next_status_us = n.down_until_us
+        n.error = False  # a reboot clears a latched fault
+        self._now_us = t_us
 
-    def _up(self, n: "_Node") -> bool:
-        return not n.silent and self._now_us >= n.down_until_us
+    def bus_off(self, t_us: int, down_s: float) -> None:
+        """The nodes' side of the bus goes bus-off (error counters past 255): for down_s they
+        send nothing and hear nothing, then recover as error-active nodes. No reboot: their
+        uptime runs on. A wheel driver keeps its last command for [can] command_timeout_s,
+        then stops; a servo holds its angle."""
+        self.bus_off_until_us = t_us + round(down_s * 1e6)
+        self._now_us = t_us
+
+    def _talks(self, n: "_Node") -> bool:
+        """On the bus: powered, booted, and not bus-off."""
+        return not n.silent and self._now_us >= n.down_until_us and self._now_us >= self.bus_off_until_us
 
     def _live(self, kind: str, index: int) -> bool:
-        return any(n.spec.kind == kind and n.spec.index == index and self._up(n) for n in self.nodes)
+        """Takes commands from the bus and acts on them."""
+        return any(n.spec.kind == kind and n.spec.index == index and self._talks(n) and not n.error
+                   for n in self.nodes)
+
+    def _drives(self, index: int) -> bool:
+        """The wheel driver's power stage is on: powered, booted, no latched fault (bus-off or not)."""
+        return any(n.spec.kind == "esc" and n.spec.index == index and not n.silent and not n.error
+                   and self._now_us >= n.down_until_us for n in self.nodes)
 
     # --- node -> bus ---------------------------------------------------------------------------
     def publish(self, t_us: int) -> None:
@@ -137,23 +165,26 @@ class ActuatorNodes:
         The echo means the frames are in the FC's socket before HIL_SENSOR is written, so the
         FC takes them into this cycle: the run stays deterministic (the bus is opened as
         `<channel>+echo` on the loopback hub)."""
-        sent: list[can.Message] = list(self._queued)
+        self._now_us = t_us
+        sent: list[can.Message] = list(self._queued) if t_us >= self.bus_off_until_us else []
         self._queued.clear()
         for frame in sent:
             self.bus.send(frame)
         gt = None
-        self._now_us = t_us
         for n in self.nodes:
-            if not self._up(n):
+            if not self._talks(n):
                 continue
             payloads = []
             if t_us >= n.next_node_status_us:
                 n.next_node_status_us = t_us + 1_000_000
-                payloads.append(dc.node_status((t_us - n.boot_us) // 1_000_000))
+                health = dc.uavcan.protocol.NodeStatus().HEALTH_ERROR if n.error else 0
+                payloads.append(dc.node_status((t_us - n.boot_us) // 1_000_000, health=health))
             if t_us >= n.next_status_us:
                 n.next_status_us = t_us + self.status_period_us
                 gt = gt or self.physics.ground_truth()
-                payloads.append(self._status(n.spec, gt))
+                if n.error:
+                    n.error_count += 1
+                payloads.append(self._status(n, gt))
             for p in payloads:
                 for frame in n.codec.encode(p):
                     self.bus.send(frame)
@@ -169,12 +200,15 @@ class ActuatorNodes:
             if msg is None:
                 raise CanTimeout(f"CAN: the hub did not echo the nodes' frames for time_usec={t_us} within "
                                  f"{self.timeout_s} s on {self.bus.channel_info}")
-            if msg.arbitration_id == last.arbitration_id and bytes(msg.data) == bytes(last.data):
+            if msg.is_error_frame:
+                self._pending_rx.append(msg)
+            elif msg.arbitration_id == last.arbitration_id and bytes(msg.data) == bytes(last.data):
                 return
-            if (msg.arbitration_id & 0x7F) not in self._own_ids:
+            elif (msg.arbitration_id & 0x7F) not in self._own_ids:
                 self._pending_rx.append(msg)
 
-    def _status(self, spec: NodeSpec, gt) -> object:
+    def _status(self, n: "_Node", gt) -> object:
+        spec = n.spec
         i = spec.index
         if spec.kind == "servo":
             s = dc.uavcan.equipment.actuator.Status()
@@ -191,13 +225,13 @@ class ActuatorNodes:
         s.current = abs(gt.wheel_torque_nm[i]) / (wm.kt_nm_per_a * wm.gear_ratio)
         s.voltage = self._volt
         s.temperature = 298.15
-        s.error_count = 0
+        s.error_count = n.error_count
         s.power_rating_pct = min(100, round(100 * abs(self.wheel_duty[i])))
         return s
 
     def _answer_node_info(self, r: dc.Received, t_us: int) -> None:
         for n in self.nodes:
-            if n.spec.node_id == r.dest_node_id and self._up(n):
+            if n.spec.node_id == r.dest_node_id and self._talks(n):
                 resp = dc.uavcan.protocol.GetNodeInfo.Response()
                 resp.name = f"doublebee.{n.spec.name}"
                 resp.status.uptime_sec = t_us // 1_000_000
@@ -210,7 +244,9 @@ class ActuatorNodes:
     def take_commands(self, t_us: int, block: bool = True) -> None:
         """Read the FC's commands of this cycle (up to its RawCommand); raise CanTimeout.
 
-        With block=False (real time) take whatever has arrived and keep the latest."""
+        With block=False (real time) take whatever has arrived and keep the latest. While the
+        nodes are bus-off the FC's frames are still read (lockstep needs them) but nobody hears them."""
+        self._now_us = t_us
         deadline = time.monotonic() + self.timeout_s
         while True:
             wait = max(0.0, deadline - time.monotonic()) if block else 0.0
@@ -219,6 +255,7 @@ class ActuatorNodes:
                 self.rx.feed(msg)  # counted
                 continue
             if msg is None and not block:
+                self._watchdog(t_us)
                 return
             if msg is None:
                 raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
@@ -247,7 +284,14 @@ class ActuatorNodes:
                 for i in (0, 1):
                     if i < len(cmd) and self._live("esc", i):
                         self.wheel_duty[i] = max(-1.0, min(1.0, cmd[i] / 8191.0))
-                    elif not self._live("esc", i):
-                        self.wheel_duty[i] = 0.0  # a dead driver drives nothing
+                        self._last_cmd_us[i] = t_us
                 if block:
+                    self._watchdog(t_us)
                     return
+
+    def _watchdog(self, t_us: int) -> None:
+        """A driver that is off drives nothing; one that has heard no command for
+        command_timeout_s stops (bus-off, an FC that went away)."""
+        for i in (0, 1):
+            if not self._drives(i) or t_us - self._last_cmd_us[i] > self._cmd_timeout_us:
+                self.wheel_duty[i] = 0.0

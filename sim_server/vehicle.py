@@ -142,6 +142,7 @@ class CanParams:
     tilt_right_node: int
     wheel_left_node: int
     wheel_right_node: int
+    command_timeout_s: float     # a node that hears no command for this long zeroes its output (wheels)
 
 
 @dataclass(frozen=True)
@@ -267,7 +268,7 @@ def _check(path: Path, p: VehicleParams) -> None:
         "power.thrust_reference_voltage_v": p.power.thrust_reference_voltage_v,
         "battery.cells": p.battery.cells, "battery.capacity_mah": p.battery.capacity_mah,
         "battery.internal_resistance_ohm": p.battery.internal_resistance_ohm,
-        "vehicle.mass_total_kg": p.vehicle.mass_total_kg,
+        "vehicle.mass_total_kg": p.vehicle.mass_total_kg, "can.command_timeout_s": p.can.command_timeout_s,
     }
     for name, value in positive.items():
         if not value > 0:

@@ -9,7 +9,7 @@ import pytest
 
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
-from bridges.can.hub import CanHub, ScaleCommand
+from bridges.can.hub import CanHub, HubControl, ScaleCommand
 
 
 def _roundtrip(payload, node_id=10):
@@ -129,3 +129,31 @@ def test_bus_config_errors_name_the_config():
         open_bus(interface="no_such_interface", channel="x")
     assert parse_bus_spec("interface=socketcand,channel=can0,port=29536") == {
         "interface": "socketcand", "channel": "can0", "port": 29536}
+
+
+def test_hub_control_puts_error_frames_on_the_bus_for_every_client():
+    hub = CanHub().start()
+    try:
+        a, b = _bus(hub.port), _bus(hub.port)
+        ctl = HubControl(hub.host, hub.port)
+        ctl.error_frames(5)  # returns once both clients have them in their sockets
+        for bus in (a, b):
+            got = [bus.recv(1.0) for _ in range(5)]
+            assert all(m is not None and m.is_error_frame for m in got)
+            assert {m.arbitration_id for m in got} == {HubControl.CAN_ERR_PROT | HubControl.CAN_ERR_BUSERROR}
+            assert bus.recv(0.05) is None
+        codec = dc.DroneCanCodec(1)
+        ctl.error_frames(3)
+        for _ in range(3):
+            codec.feed(a.recv(1.0))
+        assert codec.stats.error_frames == 3 and codec.stats.bad_transfers == 0
+        assert hub.error_frames == 8
+        with pytest.raises(RuntimeError, match="bad errors command"):
+            ctl.sock.sendall(b"< errors -1 zz >")
+            ctl._expect("ok")
+        assert hub.malformed == 1
+        ctl.close()
+        a.shutdown()
+        b.shutdown()
+    finally:
+        hub.stop()

@@ -3,6 +3,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
+from bridges.can import dronecan_codec as dc
 from bridges.mavlink_hil import Mode
 from ci.fc import FlightController
 from ci.params import PARAM_DEFS, ParamStore
@@ -152,3 +153,57 @@ def test_sensor_faults_off_stuck_noise_bias():
     assert out.mag_frd_gauss != s1.mag_frd_gauss
     f.set("mag", None)
     assert f.apply(s1)[0].mag_frd_gauss == s1.mag_frd_gauss
+
+
+def _esc_status(node, errors, t_us):
+    st = dc.uavcan.equipment.esc.Status()
+    st.esc_index, st.error_count = 0, errors
+    return dc.Received(node, dc.DTID_ESC_STATUS, 0, st, 3)
+
+
+def _node_status(node, health):
+    return dc.Received(node, dc.DTID_NODE_STATUS, 0, dc.node_status(5, health=health), 1)
+
+
+def test_a_wheel_driver_error_disarms_on_the_ground_and_refuses_ground_modes():
+    fc = _armed_fc()
+    fc.can_cycle([_esc_status(13, 0, 0), _node_status(13, 0)], 0)
+    assert fc.armed and not _texts(fc)[1:]
+    fc.can_cycle([_esc_status(13, 1, 2500)], 2500)
+    texts = _texts(fc)
+    assert not fc.armed and any("CAN node 13 reports 1 errors: disarming" in str(t) for t in texts)
+    fc.can_cycle([_esc_status(13, 2, 5000), _node_status(13, 2)], 5000)
+    assert not [t for t in _texts(fc) if "CAN node" in t]  # reported once
+    assert fc._mode_refusal(Mode.DECOUPLED) and fc._mode_refusal(Mode.TRANSITION)
+    acks = fc._arm(True)
+    assert acks[0].result == mavlink.MAV_RESULT_DENIED
+
+
+def test_a_wheel_driver_failing_in_the_air_keeps_flying_without_ground_modes():
+    fc = _armed_fc()
+    fc.mode = Mode.AERIAL
+    fc.can_cycle([_esc_status(13, 0, 0), _node_status(13, 0)], 0)
+    fc.can_cycle([_node_status(13, 2)], 2500)
+    texts = _texts(fc)
+    assert fc.armed and any("CAN node 13 health ERROR: no ground modes" in str(t) for t in texts)
+    assert fc._mode_refusal(Mode.GROUND) == "GROUND: a wheel driver has failed"
+
+
+def test_a_failing_servo_disarms_in_any_mode():
+    fc = _armed_fc()
+    fc.mode = Mode.AERIAL
+    st = dc.uavcan.equipment.actuator.Status()
+    fc.can_cycle([dc.Received(11, dc.DTID_ACTUATOR_STATUS, 0, st, 2), _node_status(11, 3)], 0)
+    assert not fc.armed and any("CAN node 11 health CRITICAL: disarming" in str(t) for t in _texts(fc))
+
+
+def test_error_frames_are_reported_at_most_once_a_second_with_their_count():
+    fc = _armed_fc()
+    fc.can_cycle([], 0, error_frames=4)
+    assert [t for t in _texts(fc) if "CAN1" in t] == ["CAN1: 4 error frames (total 4)"]
+    fc.can_cycle([], 2500, error_frames=10)
+    assert not _texts(fc)
+    fc.can_cycle([], 1_000_000, error_frames=10)
+    assert [t for t in _texts(fc) if "CAN1" in t] == ["CAN1: 6 error frames (total 10)"]
+    fc.can_cycle([], 2_100_000, error_frames=10)
+    assert not _texts(fc)

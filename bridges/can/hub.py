@@ -14,6 +14,13 @@ A client that opens channel `<name>+echo` also gets each of its own frames back,
 hub has written it to every other client. On loopback TCP a written frame is in the peer's
 socket buffer, so the echo tells the sender its frames are there to be read: the bench uses
 this to keep lockstep deterministic with CAN (docs/can.md).
+
+A client that says `< control >` instead of `< open CH >` drives the bus itself, for fault
+injection (`HubControl`): `< errors N CLASS >` puts N error frames on the bus, which every
+raw client reads as socketcand's `< error CLASS SECS.USECS >` (python-can: a Message with
+is_error_frame). The hub answers `< ok >` once they are written to every client, so the bench
+knows they are in the FC's socket before it writes the period's HIL_SENSOR. Error frames
+cannot be put on a real bus from software; that needs a bus disruptor.
 """
 from __future__ import annotations
 
@@ -53,6 +60,7 @@ class CanHub:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.frames = 0
+        self.error_frames = 0
         self.malformed = 0
         self._out: dict[_Client, list[bytes]] = {}
 
@@ -133,6 +141,11 @@ class CanHub:
             c.sock.sendall(b"< ok >")
         elif words[0] == "send" and c.state == "raw":
             self._send(c, words[1:])
+        elif words[0] == "control" and c.state == "hi":
+            c.state = "control"
+            c.sock.sendall(b"< ok >")
+        elif words[0] == "errors" and c.state == "control":
+            self._error_frames(c, words[1:])
         else:
             self.malformed += 1
             c.sock.sendall(b"< error unknown command >")
@@ -158,6 +171,66 @@ class CanHub:
                     self._out.setdefault(other, []).append(line)
         if c.echo and frames:  # queued after every other client: the echo proves the frames are there
             self._out.setdefault(c, []).append(line)
+
+
+    def _error_frames(self, c: _Client, args: list[str]) -> None:
+        try:
+            count, err_class = int(args[0]), int(args[1], 16)
+            if not 0 < count <= 1000 or not 0 <= err_class <= 0x1FFFFFFF:
+                raise ValueError("out of range")
+        except (ValueError, IndexError):
+            self.malformed += 1
+            self._out.setdefault(c, []).append(b"< error bad errors command >")
+            return
+        self.error_frames += count
+        line = f"< error {err_class:08X} {time.time():.6f} >".encode()
+        raw = [o for o in self._clients.values() if o.state == "raw"]
+        for other in sorted(raw, key=lambda o: o.echo):  # echo clients last, as for frames
+            self._out.setdefault(other, []).extend([line] * count)
+        self._out.setdefault(c, []).append(b"< ok >")  # after every client's lines: they are written
+
+
+class HubControl:
+    """The bench's control connection to a CanHub: faults that belong to the bus itself."""
+
+    # SocketCAN error classes (linux/can/error.h), as a receiving controller reports them
+    CAN_ERR_PROT = 0x08       # a protocol violation (bit, form, stuff error)
+    CAN_ERR_BUSERROR = 0x80
+
+    def __init__(self, host: str, port: int, timeout_s: float = 2.0) -> None:
+        self.where = f"CAN hub {host}:{port}"
+        self.timeout_s = timeout_s
+        try:
+            self.sock = socket.create_connection((host, port), timeout=timeout_s)
+        except OSError as exc:
+            raise ConnectionError(f"{self.where}: cannot connect for fault injection: {exc}") from exc
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._buf = b""
+        self._expect("hi")
+        self.sock.sendall(b"< control >")
+        self._expect("ok")
+
+    def _expect(self, word: str) -> None:
+        deadline = time.monotonic() + self.timeout_s
+        while b">" not in self._buf:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.where}: no `< {word} >` within {self.timeout_s} s")
+            data = self.sock.recv(256)
+            if not data:
+                raise ConnectionError(f"{self.where}: closed while waiting for `< {word} >`")
+            self._buf += data
+        line, _, self._buf = self._buf.partition(b">")
+        got = line.strip(b"< ").decode(errors="replace")
+        if got != word:
+            raise RuntimeError(f"{self.where}: expected `< {word} >`, got `< {got} >`")
+
+    def error_frames(self, count: int, err_class: int = CAN_ERR_PROT | CAN_ERR_BUSERROR) -> None:
+        """Put `count` error frames on the bus; returns once every client has them."""
+        self.sock.sendall(f"< errors {count} {err_class:X} >".encode())
+        self._expect("ok")
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 class ScaleCommand:

@@ -1,0 +1,40 @@
+"""A wheel driver trips while balancing (an over-current fault: the node keeps talking, says
+health ERROR, counts errors in esc.Status and drives nothing). The FC must notice from the
+node's own report within one esc.Status period, say which node and why, disarm (a balance
+bot cannot stand on one wheel), and then refuse to arm or to enter another ground mode.
+Measured from the FC's STATUSTEXT, HEARTBEAT and COMMAND_ACKs on the GCS link."""
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges.mavlink_hil import Mode
+
+pytestmark = pytest.mark.hil
+
+PERIOD_S = 0.0025
+REFUSED = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+
+
+def test_faults_can_driver_error(bench, vehicle, measure):
+    bench.hold_at_pitch(0.0)
+    bench.run_for(1.2)
+    vehicle.set_mode(Mode.GROUND)
+    vehicle.arm()
+    bench.release()
+    bench.run_for(2.0)
+    node = bench.params.can.wheel_left_node
+    status_period_s = 1.0 / bench.params.can.status_rate_hz
+    n = len(vehicle.status_texts)
+    t0 = bench.physics.time_s
+    bench.inject_can_fault("wheel_left", "error")
+    bench.run_until(lambda: any(f"CAN node {node} reports" in t and "disarming" in t for t in vehicle.status_texts[n:]),
+                    1.0, "the FC reporting the driver's error")
+    measure("driver_error_reported_after_s", bench.physics.time_s - t0, "s", high=status_period_s + 2 * PERIOD_S)
+    bench.run_until(lambda: not vehicle.armed, 0.1, "disarm after the driver's error")
+    measure("disarmed_after_s", bench.physics.time_s - t0, "s", high=status_period_s + 3 * PERIOD_S)
+    bench.hold_at_pitch(0.0)  # a hand catches it
+    bench.run_for(0.5)
+    arm = vehicle.try_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    mode = vehicle.try_set_mode(Mode.DECOUPLED)
+    measure("arm_refused", float(arm in REFUSED), "1", low=1.0)
+    measure("decoupled_refused", float(mode in REFUSED), "1", low=1.0)
+    measure("still_disarmed", float(not vehicle.armed), "1", low=1.0)

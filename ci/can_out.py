@@ -33,6 +33,13 @@ class CanActuatorOutput:
         self._new_failures: list[tuple[int, str]] = []
         self._error_frames_reported = 0
         self._next_error_report_us = 0
+        # servo monitor: where each servo should be (its command through its slew rate), and
+        # since when its actuator.Status has disagreed
+        self._srv_model_rad = [0.0, 0.0]
+        self._srv_model_us: int | None = None
+        self._srv_bad_since_us: list[int | None] = [None, None]
+        self.stuck: set[int] = set()              # actuator ids found stuck (latched)
+        self._new_stuck: list[tuple[int, int, float, float]] = []  # node, actuator id, model, reported (rad)
         self.names: dict[int, str] = {}           # from GetNodeInfo
         # built once and updated in place: building dronecan objects costs ~150 us an ArrayCommand
         self._array = dc.array_command({0: 0.0, 1: 0.0})
@@ -42,6 +49,13 @@ class CanActuatorOutput:
     def outputs(self, t_us: int, controls: list[float]) -> list[Any]:
         """This cycle's DroneCAN payloads, servos before wheels (the bench relies on the order)."""
         out: list[Any] = []
+        if self._srv_model_us is not None:
+            step = self.p["SRV_RATE_MAX"] * (t_us - self._srv_model_us) * 1e-6
+            for i in (0, 1):
+                cmd = controls[hil.CH_TILT[i]] * self.p["SERVO_RANGE"]
+                m = self._srv_model_rad[i]
+                self._srv_model_rad[i] = m + max(-step, min(step, cmd - m))
+        self._srv_model_us = t_us
         if t_us >= self._next_status_us:
             self._next_status_us = t_us + 1_000_000
             out.append(dc.node_status(t_us // 1_000_000))
@@ -75,6 +89,7 @@ class CanActuatorOutput:
                 self._fail(node, f"reports {count} errors")
         elif r.data_type_id == dc.DTID_ACTUATOR_STATUS:
             self.kind[node] = "servo"
+            self._monitor_servo(node, int(r.payload.actuator_id), float(r.payload.position), t_us)
         if r.data_type_id == dc.DTID_NODE_STATUS:
             uptime = int(r.payload.uptime_sec)
             if r.payload.health >= r.payload.HEALTH_ERROR:
@@ -92,6 +107,26 @@ class CanActuatorOutput:
                 self._error_counts.pop(node, None)
                 return f"CAN node {node} restarted (uptime {before} s -> {uptime} s)"
         return None
+
+    def _monitor_servo(self, node: int, aid: int, position_rad: float, t_us: int) -> None:
+        """A servo that stays away from where its command should have taken it is stuck."""
+        if aid not in (0, 1) or self.p["SRV_MON_TIME"] <= 0 or aid in self.stuck:
+            return
+        model = self._srv_model_rad[aid]
+        if abs(position_rad - model) <= self.p["SRV_MON_ERR"]:
+            self._srv_bad_since_us[aid] = None
+            return
+        since = self._srv_bad_since_us[aid]
+        if since is None:
+            self._srv_bad_since_us[aid] = t_us
+        elif t_us - since >= self.p["SRV_MON_TIME"] * 1e6:
+            self.stuck.add(aid)
+            self._new_stuck.append((node, aid, model, position_rad))
+
+    def newly_stuck(self) -> list[tuple[int, int, float, float]]:
+        """(node, actuator id, modelled rad, reported rad) of servos found stuck since the last call."""
+        out, self._new_stuck = self._new_stuck, []
+        return out
 
     def _fail(self, node: int, why: str) -> None:
         if node not in self.failed:

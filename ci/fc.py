@@ -83,7 +83,7 @@ class FlightController:
         self.setpoint = (0.0, 0.0, 0.0, 0.0)   # roll, theta (paper pitch), yaw NWU, thrust: rad, 0..1
         self.battery: tuple[float, float, int, int] | None = None  # V, A, remaining %, consumed mAh
         self.battery_cells = 0
-        # failsafes (docs/firmware-contract.md): None, "gcs" or "battery"; when it began (HIL us)
+        # failsafes (docs/firmware-contract.md): None, "gcs", "battery" or "servo"; when it began (HIL us)
         self.failsafe: str | None = None
         self._failsafe_since_us = 0
         self._failsafe_throttle = 0.0
@@ -156,7 +156,21 @@ class FlightController:
             self._broadcast.append(_statustext(line, mavlink.MAV_SEVERITY_WARNING))
         for node, why in self.can.newly_failed(t_us):
             self._actuator_node_failed(node, why)
+        for node, aid, model, pos in self.can.newly_stuck():
+            self._servo_stuck(node, aid, model, pos, t_us)
         return self.can.outputs(t_us, self.controls)
+
+    def _servo_stuck(self, node: int, aid: int, model_rad: float, pos_rad: float, t_us: int) -> None:
+        """A tilt servo stuck: a bicopter cannot hold pitch and yaw on one servo, so in the air
+        the FC levels and lands as in the GCS failsafe; on the ground it only reports."""
+        self._broadcast.append(_statustext(
+            f"Servo {aid} (node {node}) stuck: {math.degrees(pos_rad):.0f} deg, "
+            f"want {math.degrees(model_rad):.0f}", mavlink.MAV_SEVERITY_CRITICAL))
+        if self.armed and self.mode in (Mode.AERIAL, Mode.TRANSITION) and self.failsafe is None:
+            self.failsafe = "servo"
+            self._failsafe_since_us = t_us
+            self._failsafe_throttle = min(self.sticks["throttle"], self.params["TRANS_T_HOVER"])
+            self._broadcast.append(_statustext("Failsafe: tilt servo stuck", mavlink.MAV_SEVERITY_CRITICAL))
 
     def _actuator_node_failed(self, node: int, why: str) -> None:
         """Failsafe: an actuator node is gone or faulty, so the outputs it carries are not applied.

@@ -164,6 +164,8 @@ class Bench:
         self._batt_div = max(1, round(c / BATTERY_STATUS_HZ))
         self._next_heartbeat_us = 0
         self._last_controls: list[float] = [0.0] * 16
+        self._fc_down_until_s: float | None = None  # the FC was killed; restarted at this sim time
+        self.dropped_while_fc_down = 0              # ground-station messages sent into the void meanwhile
         self._started = False
 
     # --- life cycle ----------------------------------------------------------------------
@@ -231,17 +233,24 @@ class Bench:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _await_heartbeat(self) -> None:
+    def _await_heartbeat(self, after_restart: bool = False) -> None:
+        """The FC's first HEARTBEAT (after a restart: on the GCS link too, so replies find it)."""
         deadline = time.monotonic() + self.config.connect_timeout_s
         assert self.endpoint is not None
+        heard_hil = heard_gcs = False
         while time.monotonic() < deadline:
             try:
                 frames = self.endpoint.receive(0.1)
                 gcs_frames = self.gcs.drain() if self.gcs is not None else frames
             except LinkClosedError as exc:
+                if after_restart and self.target.health() is None:
+                    time.sleep(0.01)  # the new process has not opened its end of the pty yet
+                    continue
                 raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
             self._hear(gcs_frames)
-            if any(f.msg.get_type() == "HEARTBEAT" for f in frames + gcs_frames):
+            heard_hil = heard_hil or any(f.msg.get_type() == "HEARTBEAT" for f in frames)
+            heard_gcs = heard_gcs or any(f.msg.get_type() == "HEARTBEAT" for f in gcs_frames)
+            if (heard_hil and heard_gcs) or (not after_restart and (heard_hil or heard_gcs)):
                 return
             reason = self.target.health()
             if reason:
@@ -304,6 +313,31 @@ class Bench:
         if kind == "bus_off":
             self.can_nodes.bus_off(round(self.physics.time_s * 1e6), down_s)
         self._fault_record("can_bus", kind=kind, error_frames=errors, down_s=down_s if kind == "bus_off" else 0.0)
+
+    def inject_fc_fault(self, kind: str, down_s: float = 1.0) -> None:
+        """`restart`: the FC process is killed now and started again down_s of sim time later
+        on the same links, as after a watchdog reset or a brown-out. While it is gone the bench
+        steps on alone: no HIL frames, propellers unpowered, servos holding, wheel drivers
+        stopping after their command watchdog; ground-station frames go nowhere. Lockstep only
+        (in real time the wall clock would run on while a process starts), and not with signing
+        (a rebooted FC's first frames carry an old timestamp)."""
+        if kind != "restart":
+            raise ValueError(f"FC fault: unknown kind {kind!r} (restart)")
+        if not self.clock.lockstep:
+            raise ValueError(f"FC restart: lockstep only ({self.target.describe()} runs in real time)")
+        if self.signing is not None:
+            raise ValueError("FC restart: not with MAVLink signing")
+        if not down_s > 0:
+            raise ValueError(f"FC restart: down_s must be > 0, got {down_s!r}")
+        self.target.kill()
+        self._fc_down_until_s = self.physics.time_s + down_s
+        self._fault_record("fc", kind=kind, down_s=down_s)
+
+    def _restart_fc(self) -> None:
+        self.target.restart()
+        self._fc_down_until_s = None
+        self._await_heartbeat(after_restart=True)
+        self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down)
 
     def inject_actuator_fault(self, thrust_scale: tuple[float, float] = (1.0, 1.0),
                               servo_stuck: tuple[bool, bool] = (False, False)) -> None:
@@ -412,6 +446,9 @@ class Bench:
         t0 = pc()
         ph = self.physics
         self.clock.wait_until(ph.time_s, None if self.clock.lockstep else self._idle_realtime)
+        if self._fc_down_until_s is not None and ph.time_s >= self._fc_down_until_s - 1e-9:
+            self._restart_fc()
+        fc_up = self._fc_down_until_s is None
         for faulty in (self.faulty_link, self._faulty_gcs):
             if faulty is not None:
                 faulty.now_s = ph.time_s
@@ -428,6 +465,9 @@ class Bench:
             for ep in (self.endpoint, self.gcs):
                 if ep is not None:
                     ep.sync_signing_clock(t_us)
+        if not fc_up:  # nobody at the other end of the links
+            self.dropped_while_fc_down += len(self._gcs_queue) + len(self._queue) + sum(n for _, n in self._gcs_raw)
+            self._gcs_queue, self._queue, self._gcs_raw = [], [], []
         if self._gcs_queue:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
@@ -458,7 +498,8 @@ class Bench:
         msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
                                    s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c, fields_updated))
         try:
-            self.endpoint.send(msgs)
+            if fc_up:
+                self.endpoint.send(msgs)
         except LinkClosedError as exc:
             raise self._fc_error(t_us, str(exc)) from exc
         t2 = pc()
@@ -476,18 +517,20 @@ class Bench:
                 self._next_link_stats_us = t_us + 1_000_000
                 rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
         t3 = pc()
-        if self.clock.lockstep:
+        if not fc_up:
+            controls = hil_controls = [0.0] * 16  # no FC: no PWM, the propellers' ESCs stop
+        elif self.clock.lockstep:
             controls = hil_controls = self._await_actuators(t_us)
         else:
             self._sent_at.setdefault(t_us, t2)
             controls = hil_controls = self._latest_actuators(t_us, t2 + self.config.reply_window_s)
-        if self.gcs is not None:  # the FC sent this cycle's GCS traffic before its HIL reply
+        if self.gcs is not None and fc_up:  # the FC sent this cycle's GCS traffic before its HIL reply
             self._hear(self.gcs.drain())
         nodes = self.can_nodes
         if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
             tc = pc()
             try:
-                nodes.take_commands(t_us, block=self.clock.lockstep)
+                nodes.take_commands(t_us, block=self.clock.lockstep and fc_up)
             except (CanTimeout, OSError, can.CanError) as exc:
                 raise self._fc_error(t_us, str(exc)) from exc
             tm.can_rx_s += pc() - tc

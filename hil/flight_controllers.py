@@ -61,6 +61,15 @@ class FcTarget(ABC):
     def close(self) -> dict:
         """Shut down; return whatever statistics the FC left."""
 
+    def kill(self) -> None:
+        """Fault injection: the FC dies at once (SIGKILL for a process the bench started)."""
+        raise NotImplementedError(f"{self.describe()}: the bench cannot kill this flight controller "
+                                  f"(power-cycle real hardware yourself)")
+
+    def restart(self) -> None:
+        """Start the FC again after kill(), on the same links."""
+        raise NotImplementedError(f"{self.describe()}: the bench cannot restart this flight controller")
+
     @abstractmethod
     def describe(self) -> str: ...
 
@@ -188,9 +197,25 @@ class LoopbackFc(FcTarget):
             cmd += ["--param", a]
         if not self.lockstep:
             cmd.append("--realtime")
+        self._cmd = cmd
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
         return FcLinks(self.link, self.gcs, self.bench_can(can_kw), can_hub=(can_kw["host"], can_kw["port"]))
+
+    def kill(self) -> None:
+        if self.proc is None:
+            raise FcTargetError("emulated FC process not started")
+        self.proc.kill()
+        self.proc.wait()
+        self._log.write(f"--- bench: FC process {self.proc.pid} killed (fault injection)\n".encode())
+        self._log.flush()
+
+    def restart(self) -> None:
+        """The same command on the same pty path, UDP port and CAN hub: a reboot. The pty's
+        master stays open on the bench's side, so the new process opens the same slave."""
+        if self.proc is None or self.proc.poll() is None:
+            raise FcTargetError("emulated FC: restart() after kill() only")
+        self.proc = subprocess.Popen(self._cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
 
     def link_up(self) -> None:
         assert self.link is not None

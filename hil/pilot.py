@@ -8,7 +8,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from typing import TYPE_CHECKING
+
+from bridges.mavlink_hil import Mode
 from sim_server.physics import GroundTruth
+
+if TYPE_CHECKING:
+    from .bench import Bench
+    from .vehicle import GroundStation
+
+GYRO_CAL_S = 1.2  # held still this long after boot, the FC's gyro calibration is done
+
+
+def stand_up_and_arm(bench: "Bench", vehicle: "GroundStation", mode: Mode = Mode.GROUND) -> None:
+    """What a person does first: hold the robot upright and still while the FC calibrates
+    its gyro, select the mode, arm, let go."""
+    bench.hold_at_pitch(0.0)
+    bench.run_for(GYRO_CAL_S)
+    vehicle.set_mode(mode)
+    vehicle.arm()
+    bench.release()
 
 
 @dataclass

@@ -167,6 +167,7 @@ class Vehicle(GroundStation):
         self.mode: Mode | None = None
         self.armed = False
         self.heartbeats = 0
+        self.last_heartbeat_s = math.nan   # sim time of the FC's last HEARTBEAT heard
         self.landed_state: int | None = None
         self.attitude = Attitude()
         self.status_texts: list[str] = []
@@ -182,6 +183,7 @@ class Vehicle(GroundStation):
         t = msg.get_type()
         if t == "HEARTBEAT" and msg.get_srcComponent() == hil.FC_COMPONENT_ID:
             self.heartbeats += 1
+            self.last_heartbeat_s = self._bench.physics.time_s
             try:
                 mode = Mode(msg.custom_mode)
             except ValueError:

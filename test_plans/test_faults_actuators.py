@@ -1,14 +1,19 @@
-"""An actuator fault in a hover (injected in the sim, docs/faults.md): the left motor loses
-15 % of its thrust. The FC has no actuator monitor, so there is nothing to detect; the plan
-asserts that the attitude loops absorb it (roll stays small, the scripted pilot holds the
-height). A stuck tilt servo is not survivable for a bicopter (pitch and yaw both need the
-tilts): tried here, it rolled past 45 deg within 4 s; no plan pretends otherwise."""
-import math
+"""Actuator faults in a hover (injected in the sim, docs/faults.md).
+
+1. The left motor loses 15 % of its thrust. The FC has no motor monitor, so there is nothing
+   to detect; the attitude loops must absorb it (roll stays small, the scripted pilot holds
+   the height).
+2. Then the left tilt servo sticks where it is. The FC's servo monitor compares each servo's
+   actuator.Status angle with where its command should have taken it (slew-rate model) and
+   must name the stuck servo within a second and start the landing failsafe, with no false
+   alarm before (takeoff, transition and hover all move the servos). A stuck tilt servo is
+   not survivable for a bicopter (pitch and yaw both need the tilts): it still ends on the
+   ground lying flat, and no limit here pretends otherwise."""
 
 import pytest
 
 from bridges.mavlink_hil import Mode
-from hil.pilot import AltitudePilot, roll_pitch_deg
+from hil.pilot import AltitudePilot, roll_pitch_deg, stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -26,11 +31,7 @@ def _hover(bench, vehicle, pilot, seconds):
 
 
 def test_faults_actuators(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     bench.run_for(0.5)
     pilot = AltitudePilot(hover_throttle=vehicle.get_param("TRANS_T_HOVER"),
                           angle_max_rad=vehicle.get_param("PILOT_ANGLE_MAX"))
@@ -50,3 +51,19 @@ def test_faults_actuators(bench, vehicle, measure):
     measure("weak_motor_height_error_m", max(abs(z - HOVER_M) for _, z in late), "m", high=0.3)
 
     assert vehicle.armed and vehicle.mode == Mode.AERIAL
+
+    bench.inject_actuator_fault()  # the motor is whole again
+    _hover(bench, vehicle, pilot, 1.0)
+    measure("servo_false_alarms", sum("stuck" in t for t in vehicle.status_texts), "count", high=0)
+    n = len(vehicle.status_texts)
+    t0 = bench.physics.time_s
+    bench.inject_actuator_fault(servo_stuck=(True, False))
+    node = bench.params.can.tilt_left_node
+    stuck = lambda: any(f"Servo 0 (node {node}) stuck" in t for t in vehicle.status_texts[n:])
+    while not stuck() and bench.physics.time_s - t0 < 2.0:
+        _hover(bench, vehicle, pilot, 0.0025)
+    measure("stuck_servo_named_after_s", bench.physics.time_s - t0, "s",
+            low=vehicle.get_param("SRV_MON_TIME"), high=1.0)
+    measure("attitude_at_detection_deg", max(abs(a) for a in roll_pitch_deg(bench.physics.ground_truth())), "deg")
+    bench.run_until(lambda: any("Failsafe: tilt servo stuck" in t for t in vehicle.status_texts[n:]), 0.01,
+                    "the landing failsafe")

@@ -8,7 +8,7 @@ import re
 
 import pytest
 
-from bridges.mavlink_hil import Mode
+from hil.pilot import stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -28,11 +28,7 @@ def _reports(vehicle, since: int) -> list[tuple[int, int]]:
 
 
 def test_faults_can_bus(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     bench.run_for(2.0)
 
     n = len(vehicle.status_texts)

@@ -7,6 +7,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.mavlink_hil import Mode
+from hil.pilot import stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -15,11 +16,7 @@ REFUSED = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
 
 
 def test_faults_can_driver_error(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     bench.run_for(2.0)
     node = bench.params.can.wheel_left_node
     status_period_s = 1.0 / bench.params.can.status_rate_hz

@@ -6,17 +6,13 @@ lost node by STATUSTEXT on the GCS link within its CAN_NODE_TIMEOUT of the last 
 """
 import pytest
 
-from bridges.mavlink_hil import Mode
+from hil.pilot import stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
 
 def test_faults_can_node_lost(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     bench.run_for(1.0)
     timeout_s = vehicle.get_param("CAN_NODE_TIMEOUT")
     bench.inject_can_fault("wheel_left", "silent")

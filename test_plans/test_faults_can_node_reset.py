@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from bridges.mavlink_hil import Mode
+from hil.pilot import stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -15,11 +15,7 @@ PERIOD_S = 0.0025
 
 
 def test_faults_can_node_reset(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     bench.run_for(2.0)
     node = bench.params.can.wheel_left_node
     n = len(vehicle.status_texts)

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from bridges.faults import LinkFaults
-from bridges.mavlink_hil import Mode
+from hil.pilot import stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -17,11 +17,7 @@ STOP_WITHIN_S = 6.0     # the balance loop's speed control is gentle (GND_KV): a
 
 
 def test_faults_gcs_lost(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     vehicle.set_sticks(pitch=0.5)  # 0.5 m/s forward
     bench.run_for(4.0)
     speed = lambda: bench.physics.ground_truth().velocity_m_s[0]

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from bridges.mavlink_hil import Mode
+from hil.pilot import stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -19,11 +19,7 @@ def _detect(bench, vehicle, text, timeout_s):
 
 
 def test_faults_sensors(bench, vehicle, measure):
-    bench.hold_at_pitch(0.0)
-    bench.run_for(1.2)
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
+    stand_up_and_arm(bench, vehicle)
     bench.run_for(2.0)
     timeout_s = vehicle.get_param("FS_SENS_TIMEOUT")
     stuck_n = vehicle.get_param("FS_STUCK_SAMPLES")

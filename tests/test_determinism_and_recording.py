@@ -89,3 +89,32 @@ def test_recording_layout_and_contents(make_bench):
     applied = [Applied.FromString(d) for tp, _, _, d in msgs if tp == "/sim/actuators_applied"]
     assert len(applied) == len(replies)
     assert any(abs(a.wheel_voltage_v[0]) > 0.1 for a in applied)  # the FC drove the wheels
+
+
+def test_an_fc_restart_loses_no_period_and_replays_the_same(make_bench):
+    """The FC killed and booted again: every period is still recorded, nothing reaches the dead
+    FC, the fault and the restart are on record, and the same seed gives the same recording."""
+    runs = {}
+    for name in ("a", "b"):
+        b = make_bench(name, seed=3)
+        b.hold_at_pitch(0.0)
+        b.run_for(0.5)
+        pid = b.target.proc.pid
+        b.inject_fc_fault("restart", 0.3)
+        b.run_for(0.6)
+        assert b.target.proc.pid != pid and b.target.health() is None
+        assert b.dropped_while_fc_down > 0  # the pilot's stick keep-alive went nowhere
+        b.close()
+        runs[name] = _messages(b.mcap_path)
+    assert _digest(runs["a"]) == _digest(runs["b"]), _first_difference(runs["a"], runs["b"])
+    msgs = runs["a"]
+    gt = [t for topic, t, *_ in msgs if topic == "/sim/ground_truth"]
+    assert len(gt) == round(1.1 / 0.0025) and set(b - a for a, b in zip(gt, gt[1:])) == {2_500_000}
+    down = [t for topic, t, _, data in msgs if topic == "/hil/mavlink/tx" and 0.5e9 <= t < 0.8e9]
+    assert not down  # no HIL frame written while the FC was gone
+    after = [t for topic, t, *_ in msgs if topic == "/hil/mavlink/rx" and t >= 0.8e9]
+    assert after and min(after) == 800_000_000  # the new FC answers from the period it is back
+    from hil.runfile import read_run
+    run = read_run(b.mcap_path)
+    kinds = [(e["event"], e.get("target")) for e in run.events]
+    assert ("fault", "fc") in kinds and ("fc_restarted", None) in kinds

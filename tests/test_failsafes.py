@@ -207,3 +207,48 @@ def test_error_frames_are_reported_at_most_once_a_second_with_their_count():
     assert [t for t in _texts(fc) if "CAN1" in t] == ["CAN1: 6 error frames (total 10)"]
     fc.can_cycle([], 2_100_000, error_frames=10)
     assert not _texts(fc)
+
+
+def _servo_status(node, aid, position_rad):
+    st = dc.uavcan.equipment.actuator.Status()
+    st.actuator_id, st.position = aid, position_rad
+    return dc.Received(node, dc.DTID_ACTUATOR_STATUS, 0, st, 2)
+
+
+def _servo_run(fc, positions, cmd_units=0.5):
+    """A step command of cmd_units to servo 0; positions(t_s, model_rad) is what it reports at 10 Hz."""
+    texts = []
+    for k in range(400):  # 1 s at 400 Hz
+        t_us = k * 2500
+        fc.controls[hil.CH_TILT[0]] = cmd_units
+        rx = [_servo_status(11, 0, positions(t_us * 1e-6, fc.can._srv_model_rad[0]))] if k % 40 == 0 else []
+        fc.can_cycle(rx, t_us)
+        texts += [(t_us * 1e-6, t) for t in _texts(fc)]
+    return texts
+
+
+def test_the_servo_monitor_lets_a_slewing_servo_be_and_names_a_stuck_one():
+    fc = _armed_fc()
+    fc.mode = Mode.AERIAL
+    # a servo at its slew rate, a period behind the model: no alarm
+    assert not [t for _, t in _servo_run(fc, lambda t, model: model - 0.02) if "stuck" in t]
+    fc = _armed_fc()
+    fc.mode = Mode.AERIAL
+    texts = _servo_run(fc, lambda t, model: 0.0)  # never moves
+    stuck = [(t, x) for t, x in texts if "stuck" in x]
+    hold = fc.params["SRV_MON_TIME"]
+    # the model leaves the SRV_MON_ERR band within 13 ms; the first report outside it is at
+    # 0.1 s, and the first one SRV_MON_TIME (0.25 s) after that is at 0.4 s
+    assert hold == 0.25 and stuck and stuck[0][0] == pytest.approx(0.4)
+    assert "Servo 0 (node 11) stuck: 0 deg" in stuck[0][1]
+    assert fc.failsafe == "servo" and fc.armed and any("Failsafe: tilt servo stuck" in x for _, x in texts)
+
+
+def test_only_the_loopback_fc_can_be_killed_and_restarted(tmp_path):
+    from hil.flight_controllers import make_target
+    serial = make_target("serial:/dev/ttyACM9,921600", tmp_path)
+    with pytest.raises(NotImplementedError, match="serial /dev/ttyACM9"):
+        serial.kill()
+    loop = make_target("loopback", tmp_path)
+    with pytest.raises(Exception, match="not started"):
+        loop.kill()

@@ -65,6 +65,8 @@ def test_static_parts_match_the_code(contract):
     assert fs["hil_lost_after_s"] == PARAM_DEFS["FS_HIL_TIMEOUT"][0]
     assert fs["sensor_lost_after_s"] == PARAM_DEFS["FS_SENS_TIMEOUT"][0]
     assert fs["sensor_stuck_after_samples"] == PARAM_DEFS["FS_STUCK_SAMPLES"][0]
+    assert fs["servo_stuck_error_rad"] == PARAM_DEFS["SRV_MON_ERR"][0]
+    assert fs["servo_stuck_after_s"] == PARAM_DEFS["SRV_MON_TIME"][0]
 
 
 def test_one_reply_per_hil_sensor_with_its_time_and_the_lockstep_flag(contract, run):

@@ -23,6 +23,18 @@ def _hil(*args, cwd=ROOT):
                           timeout=900, cwd=cwd)
 
 
+def _hil_both(args_a, args_b):
+    """Two independent runs side by side (each is its own bench, FC and hub on free ports):
+    the replay test's two half-minute replays take the time of one on two cores."""
+    procs = [subprocess.Popen([sys.executable, "-m", "hil.cli", *map(str, a)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=ROOT) for a in (args_a, args_b)]
+    out = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=900)
+        out.append(subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr))
+    return out
+
+
 @pytest.fixture(scope="module")
 def mission(tmp_path_factory):
     out = tmp_path_factory.mktemp("mission")
@@ -53,17 +65,17 @@ def test_paper_mission_ground_below_decoupled_below_aerial(mission):
 
 def test_replaying_the_recording_reproduces_each_phase_and_shows_a_change(mission, tmp_path):
     _, out = mission
-    same = _hil("replay", out / "run.mcap", "--out", tmp_path / "same")
+    # the same parameters, and a worn pack (four times the internal resistance) with the same sticks
+    worn = tmp_path / "worn.toml"
+    worn.write_text(DEFAULT_VEHICLE.read_text().replace("internal_resistance_ohm = 0.025", "internal_resistance_ohm = 0.1"))
+    same, changed = _hil_both(("replay", out / "run.mcap", "--out", tmp_path / "same"),
+                              ("replay", out / "run.mcap", "--out", tmp_path / "worn", "--vehicle", worn))
     assert same.returncode == 0, same.stdout[-3000:] + same.stderr[-2000:]
     doc = json.loads((tmp_path / "same" / "paper_mission" / "power.json").read_text())
     original = {o["name"]: o for o in doc["original"]}
     for p in doc["phases"]:
         o = original[p["name"]]
         assert p["energy_wh"] == pytest.approx(o["energy_wh"], rel=0.01), p["name"]  # within 1 %
-    # a worn pack: four times the internal resistance; the same sticks give another run
-    worn = tmp_path / "worn.toml"
-    worn.write_text(DEFAULT_VEHICLE.read_text().replace("internal_resistance_ohm = 0.025", "internal_resistance_ohm = 0.1"))
-    changed = _hil("replay", out / "run.mcap", "--out", tmp_path / "worn", "--vehicle", worn)
     assert changed.returncode == 0, changed.stdout[-3000:]
     doc2 = json.loads((tmp_path / "worn" / "paper_mission" / "power.json").read_text())
     by2 = {p["name"]: p for p in doc2["phases"]}

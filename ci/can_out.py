@@ -91,13 +91,11 @@ class CanActuatorOutput:
             self.kind[node] = "servo"
             self._monitor_servo(node, int(r.payload.actuator_id), float(r.payload.position), t_us)
         if r.data_type_id == dc.DTID_NODE_STATUS:
-            uptime = int(r.payload.uptime_sec)
-            if r.payload.health >= r.payload.HEALTH_ERROR:
-                self._fail(node, "health " + ("CRITICAL" if r.payload.health >= r.payload.HEALTH_CRITICAL else "ERROR"))
+            uptime, line = int(r.payload.uptime_sec), None
             if node not in self.last_seen_us:
                 self._info_requests.append(node)
             self.last_seen_us[node] = t_us
-            if node in self.lost:
+            if node in self.lost:  # heard again
                 self.lost.discard(node)
                 self.failed.discard(node)
             before = self.uptime.get(node)
@@ -105,7 +103,11 @@ class CanActuatorOutput:
             if before is not None and uptime < before:  # it rebooted: ask again who it is
                 self._info_requests.append(node)
                 self._error_counts.pop(node, None)
-                return f"CAN node {node} restarted (uptime {before} s -> {uptime} s)"
+                self.failed.discard(node)  # a reboot clears a node's own fault report
+                line = f"CAN node {node} restarted (uptime {before} s -> {uptime} s)"
+            if r.payload.health >= r.payload.HEALTH_ERROR:  # after the above: a fault that outlives them
+                self._fail(node, "health " + ("CRITICAL" if r.payload.health >= r.payload.HEALTH_CRITICAL else "ERROR"))
+            return line
         return None
 
     def _monitor_servo(self, node: int, aid: int, position_rad: float, t_us: int) -> None:

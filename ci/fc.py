@@ -75,7 +75,6 @@ class FlightController:
         self.mode = Mode.IDLE
         self.armed = False
         self.airborne = False        # has been in AERIAL since leaving the ground
-        self.wheels_failed = False   # a wheel driver failed (CAN): ground modes are refused
         self.sticks = {"roll": 0.0, "pitch": 0.0, "throttle": 0.0, "yaw": 0.0}
         self.last_time_us: int | None = None
         self.cycles = 0
@@ -172,17 +171,20 @@ class FlightController:
             self._failsafe_throttle = min(self.sticks["throttle"], self.params["TRANS_T_HOVER"])
             self._broadcast.append(_statustext("Failsafe: tilt servo stuck", mavlink.MAV_SEVERITY_CRITICAL))
 
+    @property
+    def wheels_failed(self) -> bool:
+        """A wheel driver is lost or has reported a fault (until it is heard again or reboots):
+        the ground modes and arming are refused."""
+        return any(self.can.kind.get(n) == "esc" for n in self.can.failed)
+
     def _actuator_node_failed(self, node: int, why: str) -> None:
         """Failsafe: an actuator node is gone or faulty, so the outputs it carries are not applied.
         Flying, the wheels are not needed: a wheel driver's failure refuses the ground modes
         instead. Anything else disarms (docs/firmware-contract.md)."""
         if self.can.kind.get(node) == "esc" and self.mode == Mode.AERIAL:
-            self.wheels_failed = True
             self._broadcast.append(_statustext(f"CAN node {node} {why}: no ground modes",
                                                mavlink.MAV_SEVERITY_CRITICAL))
             return
-        if self.can.kind.get(node) == "esc":
-            self.wheels_failed = True
         self._broadcast.append(_statustext(f"CAN node {node} {why}: disarming", mavlink.MAV_SEVERITY_CRITICAL))
         if self.armed:
             self.armed = False

@@ -177,6 +177,10 @@ def test_a_wheel_driver_error_disarms_on_the_ground_and_refuses_ground_modes():
     assert fc._mode_refusal(Mode.DECOUPLED) and fc._mode_refusal(Mode.TRANSITION)
     acks = fc._arm(True)
     assert acks[0].result == mavlink.MAV_RESULT_DENIED
+    # the driver reboots (its uptime drops) healthy: the ground modes are back
+    rebooted = dc.Received(13, dc.DTID_NODE_STATUS, 1, dc.node_status(0), 1)
+    fc.can_cycle([rebooted], 7500)
+    assert not fc.wheels_failed and fc._mode_refusal(Mode.DECOUPLED) is None
 
 
 def test_a_wheel_driver_failing_in_the_air_keeps_flying_without_ground_modes():

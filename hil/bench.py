@@ -165,6 +165,8 @@ class Bench:
         self._next_heartbeat_us = 0
         self._last_controls: list[float] = [0.0] * 16
         self._fc_down_until_s: float | None = None  # the FC was killed; restarted at this sim time
+        self._fc_booting_since: float | None = None # real time: restarted at this wall time, not heard yet
+        self._boot_heard = [False, False]           # its HEARTBEAT heard on the HIL link, the GCS link
         self.dropped_while_fc_down = 0              # ground-station messages sent into the void meanwhile
         self._started = False
 
@@ -318,13 +320,12 @@ class Bench:
         """`restart`: the FC process is killed now and started again down_s of sim time later
         on the same links, as after a watchdog reset or a brown-out. While it is gone the bench
         steps on alone: no HIL frames, propellers unpowered, servos holding, wheel drivers
-        stopping after their command watchdog; ground-station frames go nowhere. Lockstep only
-        (in real time the wall clock would run on while a process starts), and not with signing
-        (a rebooted FC's first frames carry an old timestamp)."""
+        stopping after their command watchdog; ground-station frames go nowhere. In lockstep the
+        bench waits (wall time) for the new FC's HEARTBEAT; in real time the sim runs on while
+        the new process starts, as it would while real firmware boots. Not with signing (a
+        rebooted FC's first frames carry an old timestamp)."""
         if kind != "restart":
             raise ValueError(f"FC fault: unknown kind {kind!r} (restart)")
-        if not self.clock.lockstep:
-            raise ValueError(f"FC restart: lockstep only ({self.target.describe()} runs in real time)")
         if self.signing is not None:
             raise ValueError("FC restart: not with MAVLink signing")
         if not down_s > 0:
@@ -333,11 +334,43 @@ class Bench:
         self._fc_down_until_s = self.physics.time_s + down_s
         self._fault_record("fc", kind=kind, down_s=down_s)
 
+    @property
+    def fc_up(self) -> bool:
+        """False from an injected FC kill until the restarted FC has been heard."""
+        return self._fc_down_until_s is None and self._fc_booting_since is None
+
     def _restart_fc(self) -> None:
         self.target.restart()
         self._fc_down_until_s = None
-        self._await_heartbeat(after_restart=True)
-        self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down)
+        if self.clock.lockstep:
+            self._await_heartbeat(after_restart=True)
+            self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down)
+        else:
+            self._fc_booting_since = time.monotonic()
+            self._boot_heard = [False, self.gcs is None]
+
+    def _poll_boot(self) -> None:
+        """Real time, while the restarted FC boots: its first HEARTBEAT on each link, without waiting."""
+        assert self.endpoint is not None and self._fc_booting_since is not None
+        try:
+            frames = self.endpoint.drain()
+        except LinkClosedError:
+            frames = []  # it has not opened its end of the pty yet
+        gcs_frames = self.gcs.drain() if self.gcs is not None else []
+        self._hear(gcs_frames if self.gcs is not None else frames)
+        for i, got in enumerate((frames, gcs_frames)):
+            self._boot_heard[i] = self._boot_heard[i] or any(f.msg.get_type() == "HEARTBEAT" for f in got)
+        boot_s = time.monotonic() - self._fc_booting_since
+        if all(self._boot_heard):
+            self._fc_booting_since = None
+            self._last_reply_wall = 0.0  # stall detection starts again with the first reply
+            self._sent_at.clear()
+            self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down, boot_wall_s=round(boot_s, 3))
+            return
+        reason = self.target.health()
+        if reason or boot_s > self.config.connect_timeout_s:
+            raise FcLinkError(f"{self.target.describe()}: restarted FC not heard within {boot_s:.1f} s (wall)"
+                              + (f": {reason}" if reason else ""))
 
     def inject_actuator_fault(self, thrust_scale: tuple[float, float] = (1.0, 1.0),
                               servo_stuck: tuple[bool, bool] = (False, False)) -> None:
@@ -448,7 +481,9 @@ class Bench:
         self.clock.wait_until(ph.time_s, None if self.clock.lockstep else self._idle_realtime)
         if self._fc_down_until_s is not None and ph.time_s >= self._fc_down_until_s - 1e-9:
             self._restart_fc()
-        fc_up = self._fc_down_until_s is None
+        if self._fc_booting_since is not None:
+            self._poll_boot()
+        fc_up = self.fc_up
         for faulty in (self.faulty_link, self._faulty_gcs):
             if faulty is not None:
                 faulty.now_s = ph.time_s
@@ -608,6 +643,9 @@ class Bench:
     def _idle_realtime(self, timeout_s: float) -> None:
         """Real time, between periods: read replies as they arrive, so round trips are true."""
         assert self.endpoint is not None
+        if not self.fc_up:
+            time.sleep(timeout_s)  # nobody to read from yet
+            return
         try:
             frames = self.endpoint.receive(timeout_s)
         except LinkClosedError as exc:

@@ -47,3 +47,23 @@ def test_hil_bench_realtime_prints_the_figures_line():
     keys = [kv.split("=")[0] for kv in last.split()]
     assert keys == ["period_err_p99_ms", "rtt_p50_ms", "rtt_p99_ms"]
     assert all(float(kv.split("=")[1]) >= 0 for kv in last.split())
+
+
+def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
+    b = make_bench("rt_restart", fc="loopback:realtime")
+    b.hold_at_pitch(0.0)
+    b.run_for(0.5)
+    pid = b.target.proc.pid
+    b.inject_fc_fault("restart", 0.2)
+    t0 = b.physics.time_s
+    b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
+    boot_s = b.physics.time_s - t0  # sim time is wall time: the kill, 0.2 s, and the new process's start-up
+    assert 0.2 <= boot_s < 8.0 and b.target.proc.pid != pid and b.target.health() is None
+    replies = len(b.rtt_s)
+    b.run_for(0.5)
+    assert len(b.rtt_s) - replies > 0.8 * 200  # the new FC answers (no stall, no lost link)
+    assert b.vehicle.mode == 0 and not b.vehicle.armed  # booted in IDLE, disarmed
+    b.close()
+    from hil.runfile import read_run
+    ev = [e for e in read_run(b.mcap_path).events if e["event"] == "fc_restarted"]
+    assert len(ev) == 1 and ev[0]["boot_wall_s"] >= 0.0

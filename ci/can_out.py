@@ -26,8 +26,8 @@ class CanActuatorOutput:
         self._next_status_us = 0
         self.last_seen_us: dict[int, int] = {}
         self.uptime: dict[int, int] = {}          # NodeStatus.uptime_sec last heard: a drop is a reboot
-        self.lost: set[int] = set()
-        self.failed: set[int] = set()             # lost, or reported its own fault: its outputs are not applied
+        self.lost: set[int] = set()               # silent for CAN_NODE_TIMEOUT; taken back when heard again
+        self.faulty: set[int] = set()             # reported its own fault; taken back when it reboots
         self.kind: dict[int, str] = {}            # "esc" or "servo", from the status it publishes
         self._error_counts: dict[int, int] = {}
         self._new_failures: list[tuple[int, str]] = []
@@ -38,7 +38,8 @@ class CanActuatorOutput:
         self._srv_model_rad = [0.0, 0.0]
         self._srv_model_us: int | None = None
         self._srv_bad_since_us: list[int | None] = [None, None]
-        self.stuck: set[int] = set()              # actuator ids found stuck (latched)
+        self.stuck: set[int] = set()              # actuator ids found stuck; taken back when the servo reboots
+        self._servo_node: dict[int, int] = {}     # actuator id -> the node that reports it
         self._new_stuck: list[tuple[int, int, float, float]] = []  # node, actuator id, model, reported (rad)
         self.names: dict[int, str] = {}           # from GetNodeInfo
         # built once and updated in place: building dronecan objects costs ~150 us an ArrayCommand
@@ -83,10 +84,10 @@ class CanActuatorOutput:
         node = r.source_node_id
         if r.data_type_id == dc.DTID_ESC_STATUS:
             self.kind[node] = "esc"
-            count, before = int(r.payload.error_count), self._error_counts.get(node, 0)
+            count, before = int(r.payload.error_count), self._error_counts.get(node)
             self._error_counts[node] = count
-            if count > before:
-                self._fail(node, f"reports {count} errors")
+            if before is not None and count > before:  # the first count heard is the baseline
+                self._fail(node, f"reports errors ({min(count, 9999)})")
         elif r.data_type_id == dc.DTID_ACTUATOR_STATUS:
             self.kind[node] = "servo"
             self._monitor_servo(node, int(r.payload.actuator_id), float(r.payload.position), t_us)
@@ -95,15 +96,14 @@ class CanActuatorOutput:
             if node not in self.last_seen_us:
                 self._info_requests.append(node)
             self.last_seen_us[node] = t_us
-            if node in self.lost:  # heard again
-                self.lost.discard(node)
-                self.failed.discard(node)
+            self.lost.discard(node)  # heard again
             before = self.uptime.get(node)
             self.uptime[node] = uptime
             if before is not None and uptime < before:  # it rebooted: ask again who it is
                 self._info_requests.append(node)
                 self._error_counts.pop(node, None)
-                self.failed.discard(node)  # a reboot clears a node's own fault report
+                self.faulty.discard(node)  # a reboot clears a node's own fault report, and a stuck servo
+                self.stuck -= {aid for aid, n in self._servo_node.items() if n == node}
                 line = f"CAN node {node} restarted (uptime {before} s -> {uptime} s)"
             if r.payload.health >= r.payload.HEALTH_ERROR:  # after the above: a fault that outlives them
                 self._fail(node, "health " + ("CRITICAL" if r.payload.health >= r.payload.HEALTH_CRITICAL else "ERROR"))
@@ -114,6 +114,7 @@ class CanActuatorOutput:
         """A servo that stays away from where its command should have taken it is stuck."""
         if aid not in (0, 1) or self.p["SRV_MON_TIME"] <= 0 or aid in self.stuck:
             return
+        self._servo_node[aid] = node
         model = self._srv_model_rad[aid]
         if abs(position_rad - model) <= self.p["SRV_MON_ERR"]:
             self._srv_bad_since_us[aid] = None
@@ -130,9 +131,14 @@ class CanActuatorOutput:
         out, self._new_stuck = self._new_stuck, []
         return out
 
+    @property
+    def failed(self) -> set[int]:
+        """Nodes whose outputs cannot be trusted: lost or faulty."""
+        return self.lost | self.faulty
+
     def _fail(self, node: int, why: str) -> None:
-        if node not in self.failed:
-            self.failed.add(node)
+        if node not in self.faulty:
+            self.faulty.add(node)
             self._new_failures.append((node, why))
 
     def error_frame_report(self, total: int, t_us: int) -> str | None:
@@ -150,12 +156,11 @@ class CanActuatorOutput:
 
     def newly_failed(self, t_us: int) -> list[tuple[int, str]]:
         """Nodes that failed since the last call, and why: lost (no NodeStatus for
-        CAN_NODE_TIMEOUT) or their own report. A lost node that comes back is taken back."""
+        CAN_NODE_TIMEOUT) or their own report."""
         timeout_us = round(self.p["CAN_NODE_TIMEOUT"] * 1e6)
         for n, seen in self.last_seen_us.items():
             if n not in self.lost and t_us - seen > timeout_us:
                 self.lost.add(n)
-                self.failed.discard(n)
-                self._fail(n, "lost")
+                self._new_failures.append((n, "lost"))
         out, self._new_failures = self._new_failures, []
         return out

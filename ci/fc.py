@@ -165,7 +165,8 @@ class FlightController:
         self._broadcast.append(_statustext(
             f"Servo {aid} (node {node}) stuck: {math.degrees(pos_rad):.0f} deg, "
             f"want {math.degrees(model_rad):.0f}", mavlink.MAV_SEVERITY_CRITICAL))
-        if self.armed and self.mode in (Mode.AERIAL, Mode.TRANSITION) and self.failsafe is None:
+        if self.armed and self.mode in (Mode.AERIAL, Mode.TRANSITION) and self.failsafe in (None, "gcs"):
+            # it outranks the GCS failsafe, which a returning GCS would end
             self.failsafe = "servo"
             self._failsafe_since_us = t_us
             self._failsafe_throttle = min(self.sticks["throttle"], self.params["TRANS_T_HOVER"])
@@ -179,9 +180,10 @@ class FlightController:
 
     def _actuator_node_failed(self, node: int, why: str) -> None:
         """Failsafe: an actuator node is gone or faulty, so the outputs it carries are not applied.
-        Flying, the wheels are not needed: a wheel driver's failure refuses the ground modes
-        instead. Anything else disarms (docs/firmware-contract.md)."""
-        if self.can.kind.get(node) == "esc" and self.mode == Mode.AERIAL:
+        Flying (AERIAL, or TRANSITION on the way down), the wheels are not needed: a wheel
+        driver's failure refuses the ground modes instead, and touching down disarms.
+        Anything else disarms (docs/firmware-contract.md)."""
+        if self.can.kind.get(node) == "esc" and self.mode in (Mode.AERIAL, Mode.TRANSITION):
             self._broadcast.append(_statustext(f"CAN node {node} {why}: no ground modes",
                                                mavlink.MAV_SEVERITY_CRITICAL))
             return
@@ -356,6 +358,8 @@ class FlightController:
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: only in GROUND or DECOUPLED")
             if self.wheels_failed:
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: a wheel driver has failed")
+            if self.can.stuck:
+                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Arm: a tilt servo is stuck")
             if not self.ahrs.calibrated:
                 return self._ack(cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "Arm: gyro calibration running, keep still")
             if not self.armed:
@@ -371,7 +375,7 @@ class FlightController:
         cur = self.mode
         if mode == cur or mode == Mode.IDLE:
             return None
-        if self.wheels_failed and mode in (Mode.GROUND, Mode.DECOUPLED, Mode.TRANSITION):
+        if self.wheels_failed and mode in (Mode.GROUND, Mode.DECOUPLED):
             return f"{mode.name}: a wheel driver has failed"
         if mode == Mode.GROUND:
             if cur in (Mode.TRANSITION, Mode.AERIAL) and self.transition_scale > 0.0:
@@ -393,6 +397,10 @@ class FlightController:
         self.mode = mode
         if mode == Mode.IDLE:
             self.armed = False
+        if mode in (Mode.GROUND, Mode.DECOUPLED) and self.armed and self.wheels_failed:
+            self.armed = False  # touched down with a failed wheel driver: it cannot balance
+            self._broadcast.append(_statustext(f"{mode.name}: a wheel driver has failed, disarming",
+                                               mavlink.MAV_SEVERITY_CRITICAL))
         if mode in (Mode.GROUND, Mode.DECOUPLED, Mode.IDLE):
             self.airborne = False
         if mode == Mode.TRANSITION and prev == Mode.GROUND:

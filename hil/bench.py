@@ -36,7 +36,7 @@ from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .clock import Clock, LockstepClock, RealtimeClock
-from .flight_controllers import FcTarget, TargetOptions, make_target
+from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
 from .provenance import git_revision, package_versions, vehicle_metadata
 from .recorder import McapRecorder, RecordingError
 from .telemetry import TelemetryDecoder
@@ -305,13 +305,16 @@ class Bench:
             raise ValueError(f"no CAN bus on {self.target.describe()}")
         if kind not in ("error_frames", "bus_off"):
             raise ValueError(f"CAN bus fault: unknown kind {kind!r} (error_frames, bus_off)")
-        if self._hub_control is None:
-            if self._can_hub is None:
-                raise ValueError(f"CAN bus faults need the loopback CAN hub; {self.target.describe()} has a real "
-                                 f"bus (error frames on a real bus need a hardware disruptor)")
-            self._hub_control = HubControl(*self._can_hub)
+        if self._can_hub is None:
+            raise ValueError(f"CAN bus faults need the loopback CAN hub; {self.target.describe()} has a real "
+                             f"bus (error frames on a real bus need a hardware disruptor)")
         errors = self.BUS_OFF_ERRORS if kind == "bus_off" else count
-        self._hub_control.error_frames(errors)
+        try:
+            if self._hub_control is None:
+                self._hub_control = HubControl(*self._can_hub)
+            self._hub_control.error_frames(errors)
+        except (OSError, RuntimeError) as exc:  # the hub vanished or stalled
+            raise FcLinkError(f"CAN bus fault {kind!r}: {exc}") from exc
         if kind == "bus_off":
             self.can_nodes.bus_off(round(self.physics.time_s * 1e6), down_s)
         self._fault_record("can_bus", kind=kind, error_frames=errors, down_s=down_s if kind == "bus_off" else 0.0)
@@ -340,12 +343,16 @@ class Bench:
         return self._fc_down_until_s is None and self._fc_booting_since is None
 
     def _restart_fc(self) -> None:
-        self.target.restart()
-        self._fc_down_until_s = None
+        try:
+            self.target.restart()
+        except (OSError, FcTargetError) as exc:
+            raise FcLinkError(f"{self.target.describe()}: could not restart the FC: {exc}") from exc
         if self.clock.lockstep:
             self._await_heartbeat(after_restart=True)
+            self._fc_down_until_s = None
             self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down)
         else:
+            self._fc_down_until_s = None
             self._fc_booting_since = time.monotonic()
             self._boot_heard = [False, self.gcs is None]
 

@@ -133,7 +133,7 @@ class ActuatorNodes:
         n.down_until_us = t_us + round(down_s * 1e6)
         n.boot_us = n.down_until_us
         n.next_node_status_us = n.next_status_us = n.down_until_us
-        n.error = False  # a reboot clears a latched fault
+        n.error, n.error_count = False, 0  # a reboot clears a latched fault and counts from zero
         self._now_us = t_us
 
     def bus_off(self, t_us: int, down_s: float) -> None:

@@ -39,6 +39,7 @@ def test_faults_can_bus(bench, vehicle, measure):
     bench.run_for(1.5)  # the FC reports at most once a second
 
     timeout_s = vehicle.get_param("CAN_NODE_TIMEOUT")  # asked first: the answer takes periods
+    assert BUS_OFF_S < timeout_s  # the premise: the nodes come back before the FC gives them up
     n = len(vehicle.status_texts)
     seen_before = bench.can_nodes.rx.stats.error_frames
     bench.inject_can_bus_fault("bus_off", down_s=BUS_OFF_S)
@@ -62,4 +63,3 @@ def test_faults_can_bus(bench, vehicle, measure):
     measure("armed_through_bus_off", float(vehicle.armed), "1", low=1.0)
     lost = [t for t in vehicle.status_texts[n:] if "lost" in t]
     measure("nodes_reported_lost", len(lost), "nodes", high=0)  # shorter than CAN_NODE_TIMEOUT
-    assert BUS_OFF_S < timeout_s

@@ -12,7 +12,6 @@ from hil.pilot import stand_up_and_arm
 pytestmark = pytest.mark.hil
 
 PERIOD_S = 0.0025
-REFUSED = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
 
 
 def test_faults_can_driver_error(bench, vehicle, measure):
@@ -30,8 +29,12 @@ def test_faults_can_driver_error(bench, vehicle, measure):
     measure("disarmed_after_s", bench.physics.time_s - t0, "s", high=status_period_s + 3 * PERIOD_S)
     bench.hold_at_pitch(0.0)  # a hand catches it
     bench.run_for(0.5)
+    m = len(vehicle.status_texts)
     arm = vehicle.try_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     mode = vehicle.try_set_mode(Mode.DECOUPLED)
-    measure("arm_refused", float(arm in REFUSED), "1", low=1.0)
-    measure("decoupled_refused", float(mode in REFUSED), "1", low=1.0)
+    why = vehicle.status_texts[m:]
+    measure("arm_refused", float(arm == mavlink.MAV_RESULT_DENIED and "Arm: a wheel driver has failed" in why), "1",
+            low=1.0)
+    measure("decoupled_refused", float(mode == mavlink.MAV_RESULT_DENIED
+                                       and "DECOUPLED: a wheel driver has failed" in why), "1", low=1.0)
     measure("still_disarmed", float(not vehicle.armed), "1", low=1.0)

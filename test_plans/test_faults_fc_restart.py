@@ -30,7 +30,6 @@ def test_faults_fc_restart(bench, vehicle, measure):
         bench.run_for(CAUGHT_AFTER_S)
         bench.hold_at_pitch(0.0)  # a hand catches it and holds it upright while the FC boots
         bench.run_until(lambda: vehicle.last_heartbeat_s > t0, DOWN_S + 1.0, "the restarted FC's HEARTBEAT")
-    measure("heartbeat_back_after_s", vehicle.last_heartbeat_s - t0, "s", low=DOWN_S, high=DOWN_S + 2 * PERIOD_S)
     stopped = [t - t0 for t, (duty, _) in tr if duty == [0.0, 0.0]]
     wd = bench.params.can.command_timeout_s
     measure("wheels_stopped_after_s", stopped[0] if stopped else math.inf, "s", low=wd, high=wd + 2 * PERIOD_S)

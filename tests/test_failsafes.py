@@ -171,16 +171,25 @@ def test_a_wheel_driver_error_disarms_on_the_ground_and_refuses_ground_modes():
     assert fc.armed and not _texts(fc)[1:]
     fc.can_cycle([_esc_status(13, 1, 2500)], 2500)
     texts = _texts(fc)
-    assert not fc.armed and any("CAN node 13 reports 1 errors: disarming" in str(t) for t in texts)
+    assert not fc.armed and any("CAN node 13 reports errors (1): disarming" in str(t) for t in texts)
     fc.can_cycle([_esc_status(13, 2, 5000), _node_status(13, 2)], 5000)
     assert not [t for t in _texts(fc) if "CAN node" in t]  # reported once
     assert fc._mode_refusal(Mode.DECOUPLED) and fc._mode_refusal(Mode.TRANSITION)
     acks = fc._arm(True)
     assert acks[0].result == mavlink.MAV_RESULT_DENIED
-    # the driver reboots (its uptime drops) healthy: the ground modes are back
+    # the driver reboots (its uptime drops) healthy, counting errors from its own baseline
     rebooted = dc.Received(13, dc.DTID_NODE_STATUS, 1, dc.node_status(0), 1)
-    fc.can_cycle([rebooted], 7500)
+    fc.can_cycle([rebooted, _esc_status(13, 7, 7500)], 7500)
     assert not fc.wheels_failed and fc._mode_refusal(Mode.DECOUPLED) is None
+    fc.can_cycle([_esc_status(13, 7, 10000)], 10000)
+    assert not fc.wheels_failed
+    # lost, then heard again: a node's own fault report outlives that, the loss does not
+    fc.can_cycle([_esc_status(13, 8, 12500)], 12500)
+    assert fc.wheels_failed
+    fc.can_cycle([], 12500 + 2_100_000)
+    assert 13 in fc.can.lost and any("lost" in t for t in _texts(fc))
+    fc.can_cycle([dc.Received(13, dc.DTID_NODE_STATUS, 2, dc.node_status(3), 1)], 12500 + 2_200_000)
+    assert 13 not in fc.can.lost and fc.wheels_failed
 
 
 def test_a_wheel_driver_failing_in_the_air_keeps_flying_without_ground_modes():
@@ -191,6 +200,17 @@ def test_a_wheel_driver_failing_in_the_air_keeps_flying_without_ground_modes():
     texts = _texts(fc)
     assert fc.armed and any("CAN node 13 health ERROR: no ground modes" in str(t) for t in texts)
     assert fc._mode_refusal(Mode.GROUND) == "GROUND: a wheel driver has failed"
+
+
+def test_a_wheel_driver_failing_on_the_way_down_disarms_at_touchdown():
+    fc = _armed_fc()
+    fc.mode = Mode.TRANSITION
+    fc.can_cycle([_esc_status(13, 0, 0), _node_status(13, 0)], 0)
+    fc.can_cycle([_node_status(13, 2)], 2500)
+    assert fc.armed and any("no ground modes" in t for t in _texts(fc))
+    assert fc._mode_refusal(Mode.TRANSITION) is None  # the way down stays open
+    fc._enter(Mode.GROUND)  # touchdown
+    assert not fc.armed and any("GROUND: a wheel driver has failed, disarming" in t for t in _texts(fc))
 
 
 def test_a_failing_servo_disarms_in_any_mode():
@@ -246,13 +266,28 @@ def test_the_servo_monitor_lets_a_slewing_servo_be_and_names_a_stuck_one():
     assert hold == 0.25 and stuck and stuck[0][0] == pytest.approx(0.4)
     assert "Servo 0 (node 11) stuck: 0 deg" in stuck[0][1]
     assert fc.failsafe == "servo" and fc.armed and any("Failsafe: tilt servo stuck" in x for _, x in texts)
+    fc._arm(False)
+    assert fc._arm(True)[0].result == mavlink.MAV_RESULT_DENIED  # not again with a stuck servo
+    # the servo reboots: the monitor starts afresh
+    fc.can_cycle([_node_status(11, 0), dc.Received(11, dc.DTID_NODE_STATUS, 1, dc.node_status(0), 1)], 1_000_000)
+    assert not fc.can.stuck
 
 
-def test_only_the_loopback_fc_can_be_killed_and_restarted(tmp_path):
-    from hil.flight_controllers import make_target
+def test_a_stuck_servo_outranks_the_gcs_failsafe():
+    fc = _armed_fc()
+    fc.mode = Mode.AERIAL
+    fc.failsafe = "gcs"
+    fc._servo_stuck(11, 0, 0.3, 0.0, 0)
+    assert fc.failsafe == "servo"
+
+
+def test_killing_a_real_fc_or_an_unstarted_one_is_a_clear_error(tmp_path):
+    from hil.flight_controllers import FcTargetError, make_target
     serial = make_target("serial:/dev/ttyACM9,921600", tmp_path)
     with pytest.raises(NotImplementedError, match="serial /dev/ttyACM9"):
         serial.kill()
     loop = make_target("loopback", tmp_path)
-    with pytest.raises(Exception, match="not started"):
+    with pytest.raises(FcTargetError, match="not started"):
         loop.kill()
+    with pytest.raises(FcTargetError, match="after kill"):
+        loop.restart()

@@ -64,6 +64,7 @@ class MavsdkVehicle(GroundStation):
         self.named_values: dict[str, list[tuple[float, float]]] = {}
         self.log: list[tuple[str, str]] = []          # MAVSDK's own log lines: (level, text)
         self._log_flushed = 0
+        self._log_before_link: int | None = None      # log lines before the FC's first frame reached MAVSDK
         self._cv = threading.Condition()
         self._tx: list[bytes] = []                    # frames MAVSDK wants sent, not yet relayed
         self._tx_seen: list[mavlink.MAVLink_message] = []  # everything MAVSDK sent, decoded
@@ -198,14 +199,21 @@ class MavsdkVehicle(GroundStation):
     def _flush_log(self) -> None:
         """MAVSDK's log lines, into the recording from the bench's thread."""
         with self._cv:
-            lines = self.log[self._log_flushed:]
+            first, lines = self._log_flushed, self.log[self._log_flushed:]
             self._log_flushed = len(self.log)
-        for level, text in lines:
-            self._bench.event("mavsdk_log", level=level, text=text)
+        for i, (level, text) in enumerate(lines, first):
+            # Under load MAVSDK may send its own first frame in the instant between adding the
+            # raw connection and subscribing to its bytes, and log "Sending message failed". That
+            # is before any FC frame reached it: recorded, marked, not a fault of the link.
+            before = self._log_before_link is None or i < self._log_before_link
+            self._bench.event("mavsdk_log", level=level, text=text, **({"before_link": True} if before else {}))
 
     def on_frames(self, frames: list) -> None:
         if not frames:
             return
+        if self._log_before_link is None:
+            with self._cv:
+                self._log_before_link = len(self.log)
         data = b"".join(f.raw for f in frames)
         if self._subscribed:
             with self._cv:

@@ -89,7 +89,6 @@ class MavlinkEndpoint:
         self.link = link
         self.tap = tap
         self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self.mav.robust_parsing = True
         self.signing = signing
         if signing is not None:
             signing.apply(self.mav)
@@ -106,14 +105,8 @@ class MavlinkEndpoint:
         t0 = perf_counter()
         frames = [m.pack(self.mav) for m in msgs]
         data = b"".join(frames)
-        t1 = perf_counter()
-        self.link.write(data)
-        st.pack_s += t1 - t0
-        st.write_s += perf_counter() - t1
-        if self.tap is not None:
-            self.tap("tx", data)
-        st.frames_tx += len(frames)
-        st.bytes_tx += len(data)
+        st.pack_s += perf_counter() - t0
+        self._write(data, len(frames))
         return data
 
     def sync_signing_clock(self, time_us: int) -> None:
@@ -125,6 +118,9 @@ class MavlinkEndpoint:
 
     def send_raw(self, data: bytes, frames: int) -> None:
         """Write frames another codec packed (MAVSDK's, relayed by the bench), as they are."""
+        self._write(data, frames)
+
+    def _write(self, data: bytes, frames: int) -> None:
         st = self.stats
         t1 = perf_counter()
         self.link.write(data)
@@ -151,15 +147,16 @@ class MavlinkEndpoint:
         if self.signing is not None:
             st.unsigned_rejected, st.badsig_rejected = rejected_counts(self.mav)
         for msg in parsed:
+            raw = bytes(msg.get_msgbuf())
             if tap is not None:  # per frame: how a stream splits into reads is timing, not data
-                tap("rx", bytes(msg.get_msgbuf()))
-            if _is_bad(msg):
+                tap("rx", raw)
+            if msg.get_type() == "BAD_DATA":  # the framer's: resynchronised bytes, unknown ids
                 self.stats.bad_frames += 1
-                self.stats.bad_bytes += len(msg.get_msgbuf())
+                self.stats.bad_bytes += len(raw)
                 if len(self.bad) < 100:
-                    self.bad.append(bytes(msg.get_msgbuf()))
+                    self.bad.append(raw)
                 continue
-            out.append(RxFrame(msg, bytes(msg.get_msgbuf())))
+            out.append(RxFrame(msg, raw))
         if out:
             self.stats.frames_rx += len(out)
             last = out[-1].msg
@@ -221,7 +218,8 @@ class StreamFramer:
             except (mavlink.MAVError, struct.error, ValueError, IndexError, TypeError):
                 msg = None
             if msg is None or isinstance(msg, mavlink.MAVLink_unknown):
-                # no CRC to trust (an unknown id has no CRC extra): a start byte inside data
+                # no CRC to trust: an unknown id has no CRC extra, and on these links it is a
+                # corrupted id far more often than a real message; a start byte inside data
                 if bad_from < 0:
                     bad_from = i
                 i += 1
@@ -238,12 +236,6 @@ class StreamFramer:
             out.append(_bad_data(bytes(buf[:1])))
             del buf[:1]
         return out
-
-
-def _is_bad(msg: mavlink.MAVLink_message) -> bool:
-    # an unknown message id cannot be CRC-checked (no CRC extra): on these links it is a
-    # corrupted id far more often than a real message, so it counts as bad data
-    return msg.get_type() == "BAD_DATA" or isinstance(msg, mavlink.MAVLink_unknown)
 
 
 def _bad_data(raw: bytes) -> mavlink.MAVLink_message:
@@ -288,13 +280,20 @@ def wheel_distance(time_us: int, distances_m: tuple[float, float]) -> mavlink.MA
 
 def battery_status(cells: int, voltage_v: float, current_a: float, consumed_mah: float, energy_wh: float,
                    soc: float, battery_id: int = 0) -> mavlink.MAVLink_battery_status_message:
-    """The pack as a power module reports it: per-cell voltages (mV; the pack's voltage shared
-    evenly), current in cA, consumed mAh and hJ, remaining %. UINT16_MAX marks cells not there."""
+    """The pack as a power module reports it: consumed mAh and hJ, remaining %."""
+    return battery_status_counts(cells, voltage_v, current_a, round(consumed_mah), round(energy_wh * 36),
+                                 max(0, min(100, round(soc * 100))), battery_id)
+
+
+def battery_status_counts(cells: int, voltage_v: float, current_a: float, consumed_mah: int, energy_hj: int,
+                          remaining_pct: int, battery_id: int = 0) -> mavlink.MAVLink_battery_status_message:
+    """BATTERY_STATUS from values already in its units (-1: unknown): per-cell voltages (mV; the
+    pack's voltage shared evenly), current in cA. UINT16_MAX marks cells not there."""
     cell_mv = min(65534, round(voltage_v / cells * 1000))
     volts = [cell_mv] * min(cells, 10) + [65535] * (10 - min(cells, 10))
     return mavlink.MAVLink_battery_status_message(
         battery_id, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, volts,
-        round(current_a * 100), round(consumed_mah), round(energy_wh * 36), max(0, min(100, round(soc * 100))))
+        round(current_a * 100), consumed_mah, energy_hj, remaining_pct)
 
 
 def battery_voltage_v(msg: mavlink.MAVLink_battery_status_message) -> float:

@@ -7,6 +7,7 @@ received frame that is unsigned or badly signed is rejected and counted.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import time
 from dataclasses import dataclass
@@ -51,7 +52,7 @@ class SigningConfig:
         return cls(key, link_id, str(p), wall_clock)
 
     def with_clock(self, wall_clock: bool) -> "SigningConfig":
-        return SigningConfig(self.key, self.link_id, self.source, wall_clock)
+        return dataclasses.replace(self, wall_clock=wall_clock)
 
     def apply(self, mav: mavlink.MAVLink) -> None:
         """Turn signing on for one codec object: sign everything, accept only good signatures."""

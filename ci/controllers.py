@@ -57,7 +57,6 @@ class Pid:
 
     def reset(self) -> None:
         self.integral = 0.0
-        self.pitch_target_rad = 0.0
         self._prev = None
 
     def update(self, error: float, dt_s: float, error_rate: float | None = None) -> float:
@@ -117,6 +116,7 @@ class GroundController:
 
     def reset(self) -> None:
         self.integral = 0.0
+        self.pitch_target_rad = 0.0  # the speed loop's pitch set-point, reported as ATTITUDE_TARGET
 
     def update(self, s: VehicleState, pilot: PilotInput, dt_s: float, speed_accel_m_s2: float) -> Outputs:
         p = self.p

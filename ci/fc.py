@@ -11,9 +11,11 @@ sends, with no I/O of its own, so a process loop (`run`) or a test can drive it.
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import json
 import math
+import operator
 import select
 import sys
 import time
@@ -57,9 +59,7 @@ FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255   # 0.1.0, FIRMWARE_V
 SENSOR_BITS = {"imu": mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
                "mag": mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG, "baro": mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
                "range": mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION}
-_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | mavlink.MAV_SYS_STATUS_SENSOR_LASER_POSITION)
+_SENSORS = functools.reduce(operator.or_, SENSOR_BITS.values())  # present and enabled
 
 
 class FlightController:
@@ -166,11 +166,7 @@ class FlightController:
             f"Servo {aid} (node {node}) stuck: {math.degrees(pos_rad):.0f} deg, "
             f"want {math.degrees(model_rad):.0f}", mavlink.MAV_SEVERITY_CRITICAL))
         if self.armed and self.mode in (Mode.AERIAL, Mode.TRANSITION) and self.failsafe in (None, "gcs"):
-            # it outranks the GCS failsafe, which a returning GCS would end
-            self.failsafe = "servo"
-            self._failsafe_since_us = t_us
-            self._failsafe_throttle = min(self.sticks["throttle"], self.params["TRANS_T_HOVER"])
-            self._broadcast.append(_statustext("Failsafe: tilt servo stuck", mavlink.MAV_SEVERITY_CRITICAL))
+            self._begin_failsafe("servo", t_us, "tilt servo stuck")  # outranks GCS lost, which a GCS would end
 
     @property
     def wheels_failed(self) -> bool:
@@ -334,11 +330,8 @@ class FlightController:
                 why = "stuck" if stuck else "not updated"
                 self._broadcast.append(_statustext(f"Sensor lost: {name} ({why})", mavlink.MAV_SEVERITY_CRITICAL
                                                    if name == "imu" else mavlink.MAV_SEVERITY_WARNING))
-                if name == "imu" and self.armed:
-                    self.armed = False
-                    self.failsafe = None
-                    self._broadcast.append(_statustext("Failsafe: IMU lost, disarming", mavlink.MAV_SEVERITY_CRITICAL))
-                    self._broadcast.append(self.heartbeat())
+                if name == "imu":
+                    self._failsafe_disarm("IMU lost")
             elif not bad and name in self.unhealthy:
                 self.unhealthy.discard(name)
                 self._broadcast.append(_statustext(f"Sensor back: {name}", mavlink.MAV_SEVERITY_INFO))
@@ -451,7 +444,7 @@ class FlightController:
         if self.armed:
             self.ahrs.calibrated = True  # the offsets are frozen once armed
         fields = msg.fields_updated
-        imu_fresh = fields & 0x3F == 0x3F
+        imu_fresh = fields & (hil.FIELDS_ACCEL | hil.FIELDS_GYRO) == hil.FIELDS_ACCEL | hil.FIELDS_GYRO
         if imu_fresh:
             self._sensor_update("imu", t_us, gyro + (msg.xacc, msg.yacc, msg.zacc))
             self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)  # no fresh IMU: the attitude coasts
@@ -501,11 +494,7 @@ class FlightController:
             self._batt_low_since_us = None
         batt = self._batt_low_since_us is not None and t_us - self._batt_low_since_us >= p["BATT_CRT_TIME"] * 1e6
         if self.failsafe is None and self.armed and (gcs_lost or batt):
-            self.failsafe = "battery" if batt else "gcs"
-            self._failsafe_since_us = t_us
-            self._failsafe_throttle = min(self.sticks["throttle"], p["TRANS_T_HOVER"])
-            what = "battery critical" if batt else "GCS lost"
-            self._broadcast.append(_statustext(f"Failsafe: {what}", mavlink.MAV_SEVERITY_CRITICAL))
+            self._begin_failsafe("battery" if batt else "gcs", t_us, "battery critical" if batt else "GCS lost")
         elif self.failsafe == "gcs" and not gcs_lost:
             self.failsafe = None
             self._broadcast.append(_statustext("Failsafe cleared: GCS regained", mavlink.MAV_SEVERITY_INFO))
@@ -517,10 +506,21 @@ class FlightController:
 
     def hil_lost(self) -> None:
         """Real time: the sensor stream stopped. Without sensors there is nothing to fly on."""
+        self._failsafe_disarm("HIL sensors lost")
+
+    def _begin_failsafe(self, kind: str, t_us: int, what: str) -> None:
+        """Fly the failsafe pilot from now (_failsafe_pilot), from the throttle held, at most hover."""
+        self.failsafe = kind
+        self._failsafe_since_us = t_us
+        self._failsafe_throttle = min(self.sticks["throttle"], self.params["TRANS_T_HOVER"])
+        self._broadcast.append(_statustext(f"Failsafe: {what}", mavlink.MAV_SEVERITY_CRITICAL))
+
+    def _failsafe_disarm(self, what: str) -> None:
+        """Nothing left to fly on: disarm, if armed, and say why."""
         if self.armed:
             self.armed = False
             self.failsafe = None
-            self._broadcast.append(_statustext("Failsafe: HIL sensors lost, disarming", mavlink.MAV_SEVERITY_CRITICAL))
+            self._broadcast.append(_statustext(f"Failsafe: {what}, disarming", mavlink.MAV_SEVERITY_CRITICAL))
             self._broadcast.append(self.heartbeat())
 
     def _failsafe_pilot(self) -> PilotInput:
@@ -610,11 +610,7 @@ class FlightController:
             if self.battery is None:
                 return None
             v, a, remaining, used = self.battery
-            cells = self.battery_cells
-            volts = [round(v / cells * 1000)] * cells + [65535] * (10 - cells)
-            return mavlink.MAVLink_battery_status_message(0, mavlink.MAV_BATTERY_FUNCTION_ALL,
-                                                          mavlink.MAV_BATTERY_TYPE_LIPO, 32767, volts,
-                                                          round(a * 100), used, -1, remaining)
+            return hil.battery_status_counts(self.battery_cells, v, a, used, -1, remaining)
         if msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state)
         if msg_id == mavlink.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT:
@@ -771,10 +767,9 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     is_sensor = f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
                     if is_sensor:
                         last_sensor_wall = time.monotonic()
-                    if is_sensor and lockstep and signing is not None:
-                        for e in (ep, *gcss):  # signing timestamps from HIL time (bridges/signing.py)
-                            e.sync_signing_clock(f.msg.time_usec)
-                    if is_sensor:
+                        if lockstep and signing is not None:
+                            for e in (ep, *gcss):  # signing timestamps from HIL time (bridges/signing.py)
+                                e.sync_signing_clock(f.msg.time_usec)
                         # lockstep: GCS input sent before this HIL_SENSOR belongs to this cycle
                         for fd, g in by_fd.items():
                             for m in _gcs_drain(g, lockstep):

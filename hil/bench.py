@@ -51,7 +51,7 @@ def _can_bytes(m: "can.Message") -> bytes:
 
 BATTERY_STATUS_HZ = 10.0   # the power module's report to the FC, as a battery monitor samples
 TF_RATE_HZ = 100.0   # /tf, foxglove.FrameTransforms: enough for a 3-D view, a quarter of the control rate
-_PROTO_KEYS = {"actuators", "fc_state", "setpoints", "sticks"}
+_PROTO_KEYS = {"fc_state", "setpoints", "sticks"}
 
 
 def _about_y(angle_rad: float) -> tuple[float, float, float, float]:
@@ -453,11 +453,11 @@ class Bench:
         for key, t_ns, payload in pending:
             if key in _PROTO_KEYS:
                 rec.proto(key, t_ns, payload)
-            elif key in ("sensors", "power"):
+            elif key in ("sensors", "power", "actuators"):
                 rec.proto_flat(key, t_ns, payload)
             elif key == "log":
                 rec.log(t_ns, *payload)
-            elif key in ("can_stats", "realtime", "link_stats"):
+            elif key in ("can_stats", "realtime"):
                 rec.json(key, t_ns, {"time_s": t_ns * 1e-9, **payload})
             else:
                 rec.raw(key, t_ns, payload)
@@ -596,9 +596,8 @@ class Bench:
         cmd = self.actuator_faults.apply(cmd, ph.tilt_setpoint_rad)
         ph.apply(cmd)
         if rec is not None:
-            self._pending.append(("actuators", t_ns, {
-                "time_s": t_us * 1e-6, "thrust_n": cmd.thrust_n, "tilt_rad": cmd.tilt_rad,
-                "wheel_voltage_v": cmd.wheel_voltage_v, "controls": hil_controls[:6]}))
+            self._pending.append(("actuators", t_ns, [t_us * 1e-6, *cmd.thrust_n, *cmd.tilt_rad,  # ACTUATORS_LAYOUT
+                                                      *cmd.wheel_voltage_v, *hil_controls[:6]]))
         t5 = pc()
         ph.step()
         ps = self.power.step(t_us * 1e-6, *ph.power_inputs(), ph.control_period_s)

@@ -17,10 +17,10 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from .bench import Bench, BenchConfig
-from .scenario import PhaseResult, Scenario, ScenarioRunner, check_expectations, endurance_min, load_scenario
+from .scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
 
 FIELDS = ["name", "label", "mode", "t_start_s", "duration_s", "mean_power_w", "peak_power_w", "energy_wh",
           "charge_mah", "min_voltage_v"]
@@ -208,8 +208,8 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
             s = bench.power.sample
             t.append(ts), pw.append(s.total_w), vv.append(s.voltage_v), ee.append(s.energy_wh), qq.append(s.consumed_mah)
             modes.append(bench.vehicle.mode)  # type: ignore[attr-defined]
-            trace.append((ts, s.total_w, bench.physics.ground_truth().position_m[2],
-                          math.degrees(bench.physics.pitch_rad()), s.voltage_v))
+            truth = bench.physics.ground_truth()
+            trace.append((ts, s.total_w, truth.position_m[2], math.degrees(truth.pitch_rad), s.voltage_v))
     dt = bench.physics.control_period_s
     mode_at = lambda ti: (modes[min(len(modes) - 1, int(round(ti / dt)))] or Mode.IDLE).name if modes else "?"
     results = phase_stats(t, pw, vv, ee, qq, phases, mode_at, dt)

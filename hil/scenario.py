@@ -34,7 +34,7 @@ import yaml
 from bridges.mavlink_hil import Mode
 from sim_server.vehicle import ConfigError
 
-from .pilot import AltitudePilot
+from .pilot import GYRO_CAL_S, AltitudePilot
 
 STICKS = ("roll", "pitch", "throttle", "yaw")
 
@@ -61,7 +61,7 @@ class Scenario:
     source: Path
     phases: list[Phase]
     start_pitch_deg: float = 0.0
-    start_hold_s: float = 1.2
+    start_hold_s: float = GYRO_CAL_S
     start_held: bool = False           # held by a hand until the first arming (upright starts)
     expect_mean_w: dict[str, tuple[float, float]] = field(default_factory=dict)
     expect_order: list[str] = field(default_factory=list)
@@ -174,7 +174,7 @@ def load_scenario(path: Path | str) -> Scenario:
     expect = raw.get("expect") or {}
     sc = Scenario(name=str(raw.get("name", path.stem)), source=path, phases=phases,
                   start_pitch_deg=_num(path, "start.pitch_deg", start.get("pitch_deg", 0.0)),
-                  start_hold_s=_num(path, "start.hold_s", start.get("hold_s", 1.2)),
+                  start_hold_s=_num(path, "start.hold_s", start.get("hold_s", GYRO_CAL_S)),
                   start_held=bool(start.get("held", False)), description=str(raw.get("description", "")))
     for k, band in (expect.get("mean_power_w") or {}).items():
         if k not in names:
@@ -243,16 +243,16 @@ class ScenarioRunner:
             ps = b.power.sample
             powers.append(ps.total_w)
             volts.append(ps.voltage_v)
-            gt = b.physics
-            self.trace.append((gt.time_s, ps.total_w, gt.ground_truth().position_m[2],
-                               math.degrees(gt.pitch_rad()), ps.voltage_v))
+            now_s, truth = b.physics.time_s, b.physics.ground_truth()
+            pitch_deg = math.degrees(truth.pitch_rad)
+            self.trace.append((now_s, ps.total_w, truth.position_m[2], pitch_deg, ps.voltage_v))
             if ph.until_mode is not None and v.mode == ph.until_mode:
                 break
             if ph.until_pitch_deg is not None:
                 lo, hi = ph.until_pitch_deg
-                if lo <= math.degrees(gt.pitch_rad()) <= hi:
-                    in_band_since = gt.time_s if in_band_since is None else in_band_since
-                    if gt.time_s - in_band_since >= ph.until_for_s:
+                if lo <= pitch_deg <= hi:
+                    in_band_since = now_s if in_band_since is None else in_band_since
+                    if now_s - in_band_since >= ph.until_for_s:
                         break
                 else:
                     in_band_since = None

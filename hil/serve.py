@@ -12,13 +12,14 @@ The run is recorded; Ctrl-C closes the recording cleanly.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Callable
+from typing import Callable, Iterator
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -49,6 +50,21 @@ class ServeConfig:
 
 class _Stop(Exception):
     pass
+
+
+@contextlib.contextmanager
+def _until_stopped() -> Iterator[None]:
+    """Ctrl-C or SIGTERM ends the block quietly; the old SIGTERM handler comes back after it."""
+    def on_sigterm(signum: int, frame: FrameType | None) -> None:
+        raise _Stop()
+
+    old = signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    except (KeyboardInterrupt, _Stop):
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 @register_client("router")
@@ -96,26 +112,20 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
     if isinstance(bench.vehicle, GcsRouter):
         bench.vehicle.open([cfg.gcs_url, cfg.api_url])
 
-    def on_sigterm(signum: int, frame: FrameType | None) -> None:
-        raise _Stop()
-
-    old = signal.signal(signal.SIGTERM, on_sigterm)
     wall0 = time.monotonic()
     try:
-        bench.start()
-        bench.place_at_pitch(math.radians(cfg.pitch_deg))
-        say(f"hil serve: {bench.target.describe()}, real time, "
-            f"{bench.params.physics.control_rate_hz:g} Hz sensors")
-        say(f"  ground station (QGroundControl, MAVProxy): {cfg.gcs_url}  -> mavproxy.py --master "
-            f"{_listen_url(cfg.gcs_url, 'udpin:')}")
-        say(f"  API (MAVSDK): {cfg.api_url}  -> add_any_connection(\"{_listen_url(cfg.api_url, 'udpin://')}\")")
-        say(f"  recording: {bench.mcap_path}   (Ctrl-C to stop)")
-        while bench.physics.time_s < cfg.seconds:
-            bench.step()
-    except (KeyboardInterrupt, _Stop):
-        pass
+        with _until_stopped():
+            bench.start()
+            bench.place_at_pitch(math.radians(cfg.pitch_deg))
+            say(f"hil serve: {bench.target.describe()}, real time, "
+                f"{bench.params.physics.control_rate_hz:g} Hz sensors")
+            say(f"  ground station (QGroundControl, MAVProxy): {cfg.gcs_url}  -> mavproxy.py --master "
+                f"{_listen_url(cfg.gcs_url, 'udpin:')}")
+            say(f"  API (MAVSDK): {cfg.api_url}  -> add_any_connection(\"{_listen_url(cfg.api_url, 'udpin://')}\")")
+            say(f"  recording: {bench.mcap_path}   (Ctrl-C to stop)")
+            while bench.physics.time_s < cfg.seconds:
+                bench.step()
     finally:
-        signal.signal(signal.SIGTERM, old)
         bench.close()
     clock = bench.clock
     errs = sorted(abs(e) for e in getattr(clock, "errors_s", []))
@@ -142,19 +152,13 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     srv = SitlJsonServer(ph, SensorSuite(ph, cfg.seed), ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP),
                          host=host, port=int(port or 9002), initial_pitch_rad=math.radians(cfg.pitch_deg))
 
-    def on_sigterm(signum: int, frame: FrameType | None) -> None:
-        raise _Stop()
-
-    old = signal.signal(signal.SIGTERM, on_sigterm)
     say(f"hil serve: JSON SITL physics on udp {host}:{srv.port}; run: sim_vehicle.py -v ArduCopter "
         f"--model JSON:{host}  (its MAVLink: MAVProxy on 127.0.0.1:14550; Ctrl-C to stop)")
     try:
-        while ph.time_s < cfg.seconds:
-            srv.serve_once(1.0)
-    except (KeyboardInterrupt, _Stop):
-        pass
+        with _until_stopped():
+            while ph.time_s < cfg.seconds:
+                srv.serve_once(1.0)
     finally:
-        signal.signal(signal.SIGTERM, old)
         srv.close()
     st = srv.stats
     say(f"hil serve: frames {st.frames}, duplicates {st.duplicates}, lost {st.lost}, resets {st.resets}, "

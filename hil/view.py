@@ -55,7 +55,7 @@ def robot_geometry(run: RunData) -> tuple[list[dict], dict[str, tuple[float, flo
     return ph.geoms(), ph.child_frames()
 
 
-def _log_geometry(rr: Any, rec: Any, geoms: list[dict], frames: dict) -> None:
+def _log_geometry(rr: Any, rec: Any, geoms: list[dict]) -> None:
     for g in geoms:
         path = "world/robot" if g["body"] == "chassis" else f"world/robot/{g['body']}"
         path += f"/{g['name']}"
@@ -141,7 +141,7 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
     t = gt.get("time_s", np.empty(0))
     if len(t):
         geoms, frames = robot_geometry(run)
-        _log_geometry(rr, rec, geoms, frames)
+        _log_geometry(rr, rec, geoms)
         rec.send_columns("world/robot", indexes=[rr.TimeColumn(TIMELINE, duration=t)],
                          columns=rr.Transform3D.columns(translation=gt["position_m"],
                                                         quaternion=_quat_xyzw(gt["quat_wxyz"])))

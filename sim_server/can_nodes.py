@@ -58,7 +58,6 @@ class ActuatorNodes:
     """The emulated nodes; a node named in `real` is not emulated: the bench listens to the real
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
 
-    _now_us = 0
     echo = True  # the bus echoes our frames (the loopback hub's `+echo` channel); see publish()
     lockstep = True  # in real time nobody waits: no echo wait, commands taken as they come
 
@@ -69,6 +68,7 @@ class ActuatorNodes:
         self.status_period_us = round(1e6 / physics.params.can.status_rate_hz)
         self.physics = physics
         self.bus = bus
+        self._now_us = 0  # sim time of the latest period the nodes were told of
         self.bus_kwargs: dict = {}  # how the bench opened the bus (for tools that join it)
         self.fc_node_id = fc_node_id
         self.timeout_s = timeout_s
@@ -144,9 +144,13 @@ class ActuatorNodes:
         self.bus_off_until_us = t_us + round(down_s * 1e6)
         self._now_us = t_us
 
+    def _up(self, n: "_Node") -> bool:
+        """Powered and booted."""
+        return not n.silent and self._now_us >= n.down_until_us
+
     def _talks(self, n: "_Node") -> bool:
-        """On the bus: powered, booted, and not bus-off."""
-        return not n.silent and self._now_us >= n.down_until_us and self._now_us >= self.bus_off_until_us
+        """On the bus: up, and not bus-off."""
+        return self._up(n) and self._now_us >= self.bus_off_until_us
 
     def _live(self, kind: str, index: int) -> bool:
         """Takes commands from the bus and acts on them."""
@@ -154,9 +158,9 @@ class ActuatorNodes:
                    for n in self.nodes)
 
     def _drives(self, index: int) -> bool:
-        """The wheel driver's power stage is on: powered, booted, no latched fault (bus-off or not)."""
-        return any(n.spec.kind == "esc" and n.spec.index == index and not n.silent and not n.error
-                   and self._now_us >= n.down_until_us for n in self.nodes)
+        """The wheel driver's power stage is on: up, no latched fault (bus-off or not)."""
+        return any(n.spec.kind == "esc" and n.spec.index == index and self._up(n) and not n.error
+                   for n in self.nodes)
 
     # --- node -> bus ---------------------------------------------------------------------------
     def publish(self, t_us: int) -> None:

@@ -109,6 +109,9 @@ class ActuatorFaults:
     _held_tilt: list[float | None] = dataclasses.field(default_factory=lambda: [None, None])
 
     def apply(self, cmd: ActuatorCommand, last_tilt_rad: tuple[float, float]) -> ActuatorCommand:
+        if not any(self.servo_stuck) and self.thrust_scale == (1.0, 1.0):  # no fault: every period
+            self._held_tilt = [None, None]
+            return cmd
         tilt = list(cmd.tilt_rad)
         for i in range(2):
             if self.servo_stuck[i]:

@@ -19,7 +19,7 @@ times the pack voltage.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -59,7 +59,7 @@ class Battery:
     consumed_ah: float = 0.0
     energy_wh: float = 0.0
     current_a: float = 0.0
-    voltage_v: float = field(default=0.0)
+    voltage_v: float = 0.0
 
     def __post_init__(self) -> None:
         self.voltage_v = self.ocv_v()
@@ -96,8 +96,7 @@ class PowerModel:
         self._eta_gear = p.wheel_gearbox_efficiency
         self.battery = Battery(b.cells, b.capacity_mah / 1000.0, b.internal_resistance_ohm, np.array(b.ocv_soc),
                                np.array(b.ocv_cell_v), soc=b.soc_initial)
-        self.battery.voltage_v = self.battery.ocv_v()
-        self.sample = PowerSample(voltage_v=self.battery.voltage_v, soc=self.battery.soc)
+        self.reset()
 
     def reset(self) -> None:
         b = self.params.battery

@@ -301,7 +301,7 @@ def _check(path: Path, p: VehicleParams) -> None:
             raise ConfigError(path, f"power.{name}", f"{eff} outside (0, 1]")
     for sname in ("rangefinder", "wheel_encoders"):
         rate = getattr(p.sensors, sname).rate_hz
-        div = p.physics.control_rate_hz / rate if rate > 0 else 0.5
+        div = p.physics.control_rate_hz / rate  # rate > 0: checked above
         if abs(div - round(div)) > 1e-9 or round(div) < 1:
             raise ConfigError(path, f"sensors.{sname}.rate_hz",
                               f"{rate} Hz does not divide the control rate {p.physics.control_rate_hz} Hz")

@@ -1,6 +1,5 @@
 """MAVLink 2 signing on the HIL and GCS links: key files, signed frames, rejected frames counted."""
 import hashlib
-import json
 
 import pytest
 from mcap.reader import make_reader

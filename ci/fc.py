@@ -748,8 +748,11 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
 
             if not ready:
                 now = time.monotonic()
-                if fc.last_time_us is None and not ep.stats.frames_rx and now - announced >= 1.0:
-                    announced = now  # announce once a second until the bench is heard
+                # real time: announce once a second until the bench is heard. Not in lockstep: the
+                # bench listens before it starts the FC, and a wall-timed repeat would land in its
+                # recording only when start-up is slow (a run would then not replay)
+                if not lockstep and fc.last_time_us is None and not ep.stats.frames_rx and now - announced >= 1.0:
+                    announced = now
                     ep.send([fc.heartbeat()])
                     for g in gcss:
                         _gcs_send(g, [fc.heartbeat()], lockstep)

@@ -236,7 +236,8 @@ class Bench:
         self.close()
 
     def _await_heartbeat(self, after_restart: bool = False) -> None:
-        """The FC's first HEARTBEAT (after a restart: on the GCS link too, so replies find it)."""
+        """The FC's first HEARTBEAT on the HIL link and on the GCS link: both heard before the
+        first period, so how the two arrive in wall time leaves no trace in the recording."""
         deadline = time.monotonic() + self.config.connect_timeout_s
         assert self.endpoint is not None
         heard_hil = heard_gcs = False
@@ -252,12 +253,14 @@ class Bench:
             self._hear(gcs_frames)
             heard_hil = heard_hil or any(f.msg.get_type() == "HEARTBEAT" for f in frames)
             heard_gcs = heard_gcs or any(f.msg.get_type() == "HEARTBEAT" for f in gcs_frames)
-            if (heard_hil and heard_gcs) or (not after_restart and (heard_hil or heard_gcs)):
+            if heard_hil and heard_gcs:
                 return
             reason = self.target.health()
             if reason:
                 raise FcLinkError(f"{self.target.describe()}: {reason} before its first HEARTBEAT")
-        raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT within {self.config.connect_timeout_s} s")
+        silent = " and ".join(n for n, heard in (("HIL", heard_hil), ("GCS", heard_gcs)) if not heard)
+        raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT on the {silent} link within "
+                          f"{self.config.connect_timeout_s} s")
 
     # --- task-level actions (the world, not the FC) -------------------------------------------
     def place_at_pitch(self, pitch_rad: float) -> None:

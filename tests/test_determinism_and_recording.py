@@ -1,5 +1,6 @@
 """Same seed and same inputs give the same recording; the MCAP holds what docs/recording.md says."""
 import hashlib
+import time
 
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
@@ -27,7 +28,10 @@ def _first_difference(a, b):
         x, y = [m for m in a if m[0] == topic], [m for m in b if m[0] == topic]
         for i, (p, q) in enumerate(zip(x, y)):
             if p != q:
-                return f"{topic} message {i}: {p[1:3]} {p[3][:60]!r} vs {q[1:3]} {q[3][:60]!r}"
+                at = next((k for k, (u, v) in enumerate(zip(p[3], q[3])) if u != v), min(len(p[3]), len(q[3])))
+                lo = max(0, at - 20)
+                return (f"{topic} message {i}, byte {at}: {p[1:3]} ...{p[3][lo:at + 40]!r} vs "
+                        f"{q[1:3]} ...{q[3][lo:at + 40]!r}")
         if len(x) != len(y):
             return f"{topic}: {len(x)} vs {len(y)} messages"
     return "no difference found"
@@ -97,6 +101,8 @@ def test_an_fc_restart_loses_no_period_and_replays_the_same(make_bench):
     runs = {}
     for name in ("a", "b"):
         b = make_bench(name, seed=3)
+        if name == "b":
+            time.sleep(1.2)  # a slow start (a loaded CI machine) must leave no trace in the recording
         b.hold_at_pitch(0.0)
         b.run_for(0.5)
         pid = b.target.proc.pid

@@ -707,7 +707,7 @@ def _gcs_drain(g: hil.MavlinkEndpoint, lockstep: bool) -> list:
 
 
 def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path | None, lockstep: bool,
-        can_spec: str | None = None, signing: SigningConfig | None = None) -> int:
+        can_spec: str | None = None, signing: SigningConfig | None = None, clock_us: int = 0) -> int:
     """Serve the FC on its links until the bench goes away.
 
     Every GCS link (a ground station, an API link such as MAVSDK's) gets the broadcast and the
@@ -728,6 +728,9 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
     last_sensor_wall = 0.0
     announced = time.monotonic()  # the hello below
     fds = [link.fileno()] + list(by_fd)
+    if clock_us:  # a reboot within a run: lockstep signing timestamps go on from the clock at
+        for e in (ep, *gcss):  # boot (MAVLink spec: a rebooted node's timestamps must not go back)
+            e.sync_signing_clock(clock_us)
     hello = [fc.heartbeat()]
     ep.send(hello)
     for g in gcss:
@@ -855,6 +858,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realtime", action="store_true", help="no lockstep flag in HIL_ACTUATOR_CONTROLS")
     ap.add_argument("--signing-key", type=Path, help="MAVLink 2 signing on every link, with this key file "
                                                        "(docs/wire.md, signing); unsigned frames are rejected")
+    ap.add_argument("--clock-us", type=int, default=0, metavar="T",
+                    help="lockstep: HIL time at boot (a restart within a run); signing timestamps start from it")
     args = ap.parse_args(argv)
     # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it
     # then waits for the rest, which is normal on a stream. Keep real errors only.
@@ -873,4 +878,4 @@ def main(argv: list[str] | None = None) -> int:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
     return run(args.link, gcs_urls, params, args.stats, lockstep=not args.realtime, can_spec=args.can,
-               signing=signing)
+               signing=signing, clock_us=args.clock_us)

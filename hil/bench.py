@@ -258,9 +258,12 @@ class Bench:
             reason = self.target.health()
             if reason:
                 raise FcLinkError(f"{self.target.describe()}: {reason} before its first HEARTBEAT")
-        silent = " and ".join(n for n, heard in (("HIL", heard_hil), ("GCS", heard_gcs)) if not heard)
-        raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT on the {silent} link within "
-                          f"{self.config.connect_timeout_s} s")
+        silent = [n for n, heard in (("HIL", heard_hil), ("GCS", heard_gcs)) if not heard]
+        rejected = sum(st.unsigned_rejected + st.badsig_rejected
+                       for st in (ep.stats for ep in (self.endpoint, self.gcs) if ep is not None))
+        why = f" ({rejected} frames rejected by signing: another key, or old timestamps?)" if rejected else ""
+        raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT on the {' and '.join(silent)} "
+                          f"link{'s' if len(silent) > 1 else ''} within {self.config.connect_timeout_s} s{why}")
 
     # --- task-level actions (the world, not the FC) -------------------------------------------
     def place_at_pitch(self, pitch_rad: float) -> None:
@@ -328,12 +331,11 @@ class Bench:
         steps on alone: no HIL frames, propellers unpowered, servos holding, wheel drivers
         stopping after their command watchdog; ground-station frames go nowhere. In lockstep the
         bench waits (wall time) for the new FC's HEARTBEAT; in real time the sim runs on while
-        the new process starts, as it would while real firmware boots. Not with signing (a
-        rebooted FC's first frames carry an old timestamp)."""
+        the new process starts, as it would while real firmware boots. With signing the new FC
+        signs from its clock at boot (HIL time in lockstep, the wall clock in real time), past
+        every timestamp its previous life used, so its first frames are accepted."""
         if kind != "restart":
             raise ValueError(f"FC fault: unknown kind {kind!r} (restart)")
-        if self.signing is not None:
-            raise ValueError("FC restart: not with MAVLink signing")
         if not down_s > 0:
             raise ValueError(f"FC restart: down_s must be > 0, got {down_s!r}")
         self.target.kill()
@@ -347,7 +349,7 @@ class Bench:
 
     def _restart_fc(self) -> None:
         try:
-            self.target.restart()
+            self.target.restart(round(self.physics.time_s * 1e6))
         except (OSError, FcTargetError) as exc:
             raise FcLinkError(f"{self.target.describe()}: could not restart the FC: {exc}") from exc
         if self.clock.lockstep:

@@ -66,8 +66,9 @@ class FcTarget(ABC):
         raise NotImplementedError(f"{self.describe()}: the bench cannot kill this flight controller "
                                   f"(power-cycle real hardware yourself)")
 
-    def restart(self) -> None:
-        """Start the FC again after kill(), on the same links."""
+    def restart(self, clock_us: int) -> None:
+        """Start the FC again after kill(), on the same links; clock_us is HIL time now (its
+        clock at boot, which lockstep signing timestamps start from)."""
         raise NotImplementedError(f"{self.describe()}: the bench cannot restart this flight controller")
 
     @abstractmethod
@@ -210,12 +211,12 @@ class LoopbackFc(FcTarget):
         self._log.write(f"--- bench: FC process {self.proc.pid} killed (fault injection)\n".encode())
         self._log.flush()
 
-    def restart(self) -> None:
+    def restart(self, clock_us: int) -> None:
         """The same command on the same pty path, UDP port and CAN hub: a reboot. The pty's
         master stays open on the bench's side, so the new process opens the same slave."""
         if self.proc is None or self.proc.poll() is None:
             raise FcTargetError("emulated FC: restart() after kill() only")
-        self.proc = subprocess.Popen(self._cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen([*self._cmd, "--clock-us", str(clock_us)], stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
 
     def link_up(self) -> None:
         assert self.link is not None

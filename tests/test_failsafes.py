@@ -290,4 +290,4 @@ def test_killing_a_real_fc_or_an_unstarted_one_is_a_clear_error(tmp_path):
     with pytest.raises(FcTargetError, match="not started"):
         loop.kill()
     with pytest.raises(FcTargetError, match="after kill"):
-        loop.restart()
+        loop.restart(0)

@@ -68,7 +68,7 @@ def test_bench_rejects_an_fc_with_another_key(make_bench, tmp_path):
     b = Bench(BenchConfig(out_dir=tmp_path / "r", signing_key=mine, connect_timeout_s=2.0))
     b.target.options = TargetOptions(signing_key=theirs)  # the FC was provisioned with another key
     try:
-        with pytest.raises(FcLinkError, match="no HEARTBEAT"):
+        with pytest.raises(FcLinkError, match="no HEARTBEAT on the HIL and GCS links.*2 frames rejected by signing"):
             b.start()
         assert b.endpoint.stats.badsig_rejected >= 1
     finally:
@@ -86,3 +86,38 @@ def test_signed_lockstep_run_replays_byte_for_byte(make_bench, tmp_path):
         b.close()
         runs.append(_raw(b.mcap_path, "/hil/mavlink/tx") + _raw(b.mcap_path, "/hil/mavlink/rx"))
     assert runs[0] == runs[1]
+
+
+def _signed_restart(make_bench, key, name, **kw):
+    b = make_bench(name, signing_key=key, seed=4, **kw)
+    start_ground_recovery(b)
+    b.run_for(0.3)
+    b.inject_fc_fault("restart", 0.2)
+    b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
+    assert b.vehicle.mode == Mode.IDLE and not b.vehicle.armed  # a new life: booted disarmed
+    start_ground_recovery(b)  # commands over the signed GCS link reach the new FC and are answered
+    b.run_for(0.3)
+    assert b.vehicle.mode == Mode.GROUND and b.vehicle.armed
+    b.close()
+    # nothing either side rejected: the new FC's timestamps went on past its previous life's
+    assert b.endpoint.stats.unsigned_rejected == 0 and b.endpoint.stats.badsig_rejected == 0
+    assert b.gcs.stats.unsigned_rejected == 0 and b.gcs.stats.badsig_rejected == 0
+    assert b.fc_stats["unsigned_rejected"] == 0 and b.fc_stats["badsig_rejected"] == 0
+    return b
+
+
+def test_a_restarted_fc_signs_on_and_a_signed_run_still_replays(make_bench, tmp_path):
+    key = tmp_path / "bench.key"
+    key.write_text("correct horse battery staple")
+    runs = []
+    for name in ("a", "b"):
+        b = _signed_restart(make_bench, key, name)
+        runs.append({t: _raw(b.mcap_path, t) for t in ("/hil/mavlink/tx", "/hil/mavlink/rx", "/gcs/mavlink/rx")})
+        assert all(f[0] == 0xFD and f[2] & SIGNED for frames in runs[-1].values() for f in frames)
+    assert runs[0] == runs[1]
+
+
+def test_a_restarted_fc_signs_on_in_real_time(make_bench, tmp_path):
+    key = tmp_path / "bench.key"
+    key.write_text("correct horse battery staple")
+    _signed_restart(make_bench, key, "rt", fc="loopback:realtime")

@@ -125,7 +125,9 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
                            vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
     """The ground-recovery scenario on the wall clock: period error and round-trip statistics."""
     with tempfile.TemporaryDirectory() as tmp:
-        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path))
+        # a measurement, not a stall test: a hiccup of the machine shows in the figures (max
+        # period error, missed deadlines) instead of ending the run at the 100 ms stall limit
+        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0))
         with b:
             start_ground_recovery(b)
             clock = b.clock

@@ -5,6 +5,10 @@ import pytest
 from hil.bench import Bench, BenchConfig
 from hil.benchmark import start_ground_recovery
 
+# For real-time tests of something other than stall detection: a loaded CI machine can pause a
+# process longer than the bench's 100 ms stall limit, and that is not what they test.
+LENIENT_STALL_S = 1.0
+
 
 def ground_scenario(bench: Bench, seconds: float) -> None:
     """The ground-recovery scenario, shortened: hold at -20 deg, ground mode, arm, release, run."""

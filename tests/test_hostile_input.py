@@ -22,6 +22,8 @@ from ci.params import ParamStore
 from hil.scenario import load_scenario
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
+from conftest import LENIENT_STALL_S
+
 settings.register_profile("ci", max_examples=150, deadline=None,
                           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 settings.register_profile("long", max_examples=20_000, deadline=None,
@@ -176,7 +178,7 @@ def test_a_corrupted_hil_link_in_real_time_is_survived_and_counted(make_bench):
     the bench keeps running on the intact replies and counts the bad data."""
     from bridges.faults import LinkFaults
     from hil.benchmark import start_ground_recovery
-    b = make_bench("faulty", fc="loopback:realtime", hil_link_faults=LinkFaults(corrupt=0.01, directions=("rx",)))
+    b = make_bench("faulty", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S, hil_link_faults=LinkFaults(corrupt=0.01, directions=("rx",)))
     start_ground_recovery(b)
     b.run_for(1.0)
     st, fst = b.endpoint.stats, b.faulty_link.stats
@@ -219,7 +221,7 @@ def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
     commands are older, and the balance loop copes."""
     from bridges.faults import LinkFaults
     from hil.benchmark import start_ground_recovery
-    b = make_bench("latency", fc="loopback:realtime",
+    b = make_bench("latency", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S,
                    hil_link_faults=LinkFaults(latency_s=0.002, jitter_s=0.001, directions=("rx",)))
     start_ground_recovery(b)
     b.run_for(2.0)

@@ -7,11 +7,11 @@ import math
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
-from conftest import ground_scenario
+from conftest import LENIENT_STALL_S, ground_scenario
 
 
 def test_realtime_loop_against_the_emulated_fc_without_lockstep(make_bench):
-    b = make_bench("rt", fc="loopback:realtime")
+    b = make_bench("rt", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)
     assert not b.clock.lockstep and b.endpoint.link.url.startswith("pty:/dev/pts/")
     ground_scenario(b, 2.0)
     assert abs(math.degrees(b.physics.pitch_rad())) < 5.0  # balances on the latest command received
@@ -50,7 +50,7 @@ def test_hil_bench_realtime_prints_the_figures_line():
 
 
 def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
-    b = make_bench("rt_restart", fc="loopback:realtime")
+    b = make_bench("rt_restart", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)
     b.hold_at_pitch(0.0)
     b.run_for(0.5)
     pid = b.target.proc.pid

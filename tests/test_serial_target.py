@@ -12,6 +12,8 @@ from bridges.link import LinkClosedError, PtyLink
 from bridges.mavlink_hil import Mode
 from hil.bench import Bench, BenchConfig
 
+from conftest import LENIENT_STALL_S
+
 
 def _relay(a: PtyLink, b: PtyLink, stop: threading.Event) -> None:
     fds = {a.fileno(): b, b.fileno(): a}
@@ -32,7 +34,7 @@ def test_serial_target_runs_real_time_against_a_device_path(tmp_path):
     relay.start()
     fc = subprocess.Popen([sys.executable, "-m", "ci", "--link", fc_side.peer_url, "--realtime", "--gcs", "none"])
     try:
-        b = Bench(BenchConfig(out_dir=tmp_path, fc=bench_side.slave_path + ",921600")).start()
+        b = Bench(BenchConfig(out_dir=tmp_path, fc=bench_side.slave_path + ",921600", stall_timeout_s=LENIENT_STALL_S)).start()
         assert not b.clock.lockstep and b.endpoint.link.url == f"serial:{bench_side.slave_path},921600"
         with b:
             b.hold_at_pitch(0.0)

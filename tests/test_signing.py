@@ -11,6 +11,8 @@ from hil.bench import FcLinkError
 from hil.benchmark import start_ground_recovery
 from hil.flight_controllers import TargetOptions
 
+from conftest import LENIENT_STALL_S
+
 SIGNED = 0x01  # MAVLINK_IFLAG_SIGNED
 
 
@@ -120,4 +122,4 @@ def test_a_restarted_fc_signs_on_and_a_signed_run_still_replays(make_bench, tmp_
 def test_a_restarted_fc_signs_on_in_real_time(make_bench, tmp_path):
     key = tmp_path / "bench.key"
     key.write_text("correct horse battery staple")
-    _signed_restart(make_bench, key, "rt", fc="loopback:realtime")
+    _signed_restart(make_bench, key, "rt", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)

@@ -216,7 +216,8 @@ class LoopbackFc(FcTarget):
         master stays open on the bench's side, so the new process opens the same slave."""
         if self.proc is None or self.proc.poll() is None:
             raise FcTargetError("emulated FC: restart() after kill() only")
-        self.proc = subprocess.Popen([*self._cmd, "--clock-us", str(clock_us)], stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen([*self._cmd, "--clock-us", str(clock_us)], stdin=subprocess.DEVNULL,
+                                     stdout=self._log, stderr=subprocess.STDOUT)
 
     def link_up(self) -> None:
         assert self.link is not None

@@ -16,6 +16,14 @@ from conftest import LENIENT_STALL_S
 SIGNED = 0x01  # MAVLINK_IFLAG_SIGNED
 
 
+@pytest.fixture
+def key(tmp_path):
+    """A passphrase key file, as MAVProxy's `signing setup PASSPHRASE` takes it."""
+    path = tmp_path / "bench.key"
+    path.write_text("correct horse battery staple")
+    return path
+
+
 def test_key_file_forms(tmp_path):
     hexkey = tmp_path / "hex.key"
     hexkey.write_text("00" * 31 + "ff\n")
@@ -36,9 +44,7 @@ def _raw(path, topic):
         return [m.data for _, _, m in make_reader(f).iter_messages(topics=[topic])]
 
 
-def test_signed_links_work_and_unsigned_or_badly_signed_frames_are_rejected_and_counted(make_bench, tmp_path):
-    key = tmp_path / "bench.key"
-    key.write_text("correct horse battery staple")
+def test_signed_links_work_and_unsigned_or_badly_signed_frames_are_rejected_and_counted(make_bench, key):
     b = make_bench(signing_key=key)
     start_ground_recovery(b)  # arms and sets a mode over the signed GCS link: accepted
     b.run_for(0.5)
@@ -77,9 +83,7 @@ def test_bench_rejects_an_fc_with_another_key(make_bench, tmp_path):
         b.close()
 
 
-def test_signed_lockstep_run_replays_byte_for_byte(make_bench, tmp_path):
-    key = tmp_path / "k"
-    key.write_text("replay")
+def test_signed_lockstep_run_replays_byte_for_byte(make_bench, key):
     runs = []
     for name in ("a", "b"):
         b = make_bench(name, signing_key=key)
@@ -108,9 +112,7 @@ def _signed_restart(make_bench, key, name, **kw):
     return b
 
 
-def test_a_restarted_fc_signs_on_and_a_signed_run_still_replays(make_bench, tmp_path):
-    key = tmp_path / "bench.key"
-    key.write_text("correct horse battery staple")
+def test_a_restarted_fc_signs_on_and_a_signed_run_still_replays(make_bench, key):
     runs = []
     for name in ("a", "b"):
         b = _signed_restart(make_bench, key, name)
@@ -119,7 +121,5 @@ def test_a_restarted_fc_signs_on_and_a_signed_run_still_replays(make_bench, tmp_
     assert runs[0] == runs[1]
 
 
-def test_a_restarted_fc_signs_on_in_real_time(make_bench, tmp_path):
-    key = tmp_path / "bench.key"
-    key.write_text("correct horse battery staple")
+def test_a_restarted_fc_signs_on_in_real_time(make_bench, key):
     _signed_restart(make_bench, key, "rt", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)

@@ -7,6 +7,7 @@
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import subprocess
 import sys
@@ -16,6 +17,8 @@ ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 STAMP = VENV / ".installed"
+NATIVE = ROOT / "native"            # the Rust core (hil_core), built with maturin from crates.io
+NATIVE_STAMP = VENV / ".native-hash"
 # a test peer, installed without its map/video dependencies (hundreds of MB the console never imports)
 MAVPROXY = ["MAVProxy==1.8.75", "defusedxml>=0.7.1", "pynmeagps"]
 
@@ -39,6 +42,20 @@ def setup() -> None:
         sh(BIN / "python", "-m", "pip", "install", "-e", ROOT)
         sh(BIN / "python", "-m", "pip", "install", "--no-deps", *MAVPROXY)
         STAMP.touch()
+    native = native_hash()
+    if not NATIVE_STAMP.exists() or NATIVE_STAMP.read_text() != native:
+        # pip builds it with maturin (from PyPI) and cargo (crates from crates.io, Cargo.lock)
+        sh(BIN / "python", "-m", "pip", "install", "--force-reinstall", "--no-deps", NATIVE)
+        NATIVE_STAMP.write_text(native)
+
+
+def native_hash() -> str:
+    """The native sources' digest: the core is rebuilt when any of them changes."""
+    h = hashlib.sha256()
+    for f in sorted([*NATIVE.glob("src/**/*.rs"), *(NATIVE / n for n in ("Cargo.toml", "Cargo.lock", "pyproject.toml"))]):
+        if f.exists():
+            h.update(f.relative_to(NATIVE).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
 
 
 def main(argv: list[str]) -> int:

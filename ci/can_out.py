@@ -42,9 +42,6 @@ class CanActuatorOutput:
         self._servo_node: dict[int, int] = {}     # actuator id -> the node that reports it
         self._new_stuck: list[tuple[int, int, float, float]] = []  # node, actuator id, model, reported (rad)
         self.names: dict[int, str] = {}           # from GetNodeInfo
-        # built once and updated in place: building dronecan objects costs ~150 us an ArrayCommand
-        self._array = dc.array_command({0: 0.0, 1: 0.0})
-        self._raw = dc.raw_command([0.0, 0.0])
         self._info_requests: list[int] = []       # nodes to ask, as ArduPilot asks new nodes
 
     def outputs(self, t_us: int, controls: list[float]) -> list[Any]:
@@ -62,14 +59,10 @@ class CanActuatorOutput:
             out.append(dc.node_status(t_us // 1_000_000))
         if t_us >= self._next_srv_us:
             self._next_srv_us = t_us + round(1e6 / self.p["CAN_SRV_RT"])
-            for i in (0, 1):
-                self._array.commands[i].command_value = controls[hil.CH_TILT[i]]
-            out.append(self._array)
+            out.append(dc.array_command({i: controls[hil.CH_TILT[i]] for i in (0, 1)}))
         if t_us >= self._next_esc_us:
             self._next_esc_us = t_us + round(1e6 / self.p["CAN_ESC_RT"])
-            for i in (0, 1):
-                self._raw.cmd[i] = max(-8191, min(8191, round(controls[hil.CH_WHEEL[i]] * 8191)))
-            out.append(self._raw)
+            out.append(dc.raw_command([controls[ch] for ch in hil.CH_WHEEL]))
         return out
 
     def on_transfer(self, r: dc.Received, t_us: int) -> str | None:

@@ -26,7 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges.can import dronecan_codec as dc
-from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
+from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec, send_frames
 from bridges.link import LinkClosedError, LinkError, PeerUnreachable, open_link
 from bridges.mavlink_hil import Mode
 from bridges.signing import SigningConfig, SigningError
@@ -802,12 +802,10 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     _gcs_send(g, out, lockstep)  # before the HIL reply: the bench reads it after that reply
             tc = time.perf_counter()
             if can_bus is not None:
-                for node in fc.can.take_info_requests():  # GetNodeInfo to each new node
-                    for frame in can_codec.encode_service(dc.uavcan.protocol.GetNodeInfo.Request(), node, request=True):
-                        can_bus.send(frame)
-            for payload in can_out:  # before the HIL reply: the bench reads CAN after that reply
-                for frame in can_codec.encode(payload):
-                    can_bus.send(frame)
+                frames = [f for node in fc.can.take_info_requests()  # GetNodeInfo to each new node
+                          for f in can_codec.encode_service(dc.uavcan.protocol.GetNodeInfo.Request(), node, request=True)]
+                frames += [f for payload in can_out for f in can_codec.encode(payload)]
+                send_frames(can_bus, frames)  # before the HIL reply: the bench reads CAN after that reply
             can_s += time.perf_counter() - tc
             t1 = time.perf_counter()
             if (hil_out or common) and not sent_early:
@@ -836,7 +834,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                 "hil_parse_s": ep.stats.parse_s, "hil_pack_s": ep.stats.pack_s, "hil_write_s": ep.stats.write_s,
                 "gcs_parse_s": first.parse_s if first else 0.0, "gcs_read_s": first.read_s if first else 0.0,
                 "gcs_pack_s": first.pack_s if first else 0.0, "gcs_write_s": first.write_s if first else 0.0,
-                "bad_frames": ep.stats.bad_frames, "can": vars(can_codec.stats),
+                "bad_frames": ep.stats.bad_frames, "can": can_codec.stats.as_dict(),
                 "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx,
                 # MAVLink signing: frames rejected, all links, and [unsigned, badly signed] per GCS link
                 "unsigned_rejected": ep.stats.unsigned_rejected + sum(g.stats.unsigned_rejected for g in gcss),

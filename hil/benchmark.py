@@ -4,7 +4,10 @@ Figures come from one run on this machine, as ratios, never as a pass/fail test:
 - rtf_physics: the same MuJoCo model stepped alone (mj_step, no Python per step);
 - rtf_full: the whole loopback stack in lockstep (FC process, pty link, recording on),
   running the ground-recovery scenario;
-- a per-period breakdown of the full stack.
+- a per-period breakdown of the full stack;
+- rtf_floor: this machine's native lockstep floor in the same run (hil/floor.py): mj_step on
+  the same model plus a frame round trip over a pty to a native echo process, no Python.
+`--realtime` prints the native real-time floor (an empty 400 Hz loop) beside its figures.
 """
 from __future__ import annotations
 
@@ -20,6 +23,9 @@ from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .bench import Bench, BenchConfig
+from .floor import lockstep_floor, realtime_floor
+
+FLOOR_PERIODS = 4000
 
 
 def physics_rtf(vehicle_path: Path, sim_s: float) -> float:
@@ -61,6 +67,8 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         quiet = full_stack(vehicle_path, sim_s, out / "no_recording", fc, record=False)
         from .view import convert
         view = convert(b.mcap_path, out / "run.rrd")
+        # after the bench's runs, not during them: on the same model, from a copy of its final state
+        floor = lockstep_floor(b.physics, FLOOR_PERIODS)
     tm, ls = b.timing, b.endpoint.stats
     n = tm.cycles
     per = lambda s: s / n * 1e6
@@ -80,6 +88,10 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         "period_norec_us": quiet.timing.wall_s / max(1, quiet.timing.cycles) * 1e6,
         "rtf_norec": quiet.real_time_factor,
         "view_s": view["seconds"], "view_rows": sum(view["rows"].values()),
+        "rtf_floor": floor["rtf"], "floor_ratio": b.real_time_factor / floor["rtf"],
+        "floor_periods": floor["periods"], "floor_period_us": floor["period_us_mean"],
+        "floor_period_p50_us": floor["period_us_p50"], "floor_period_p99_us": floor["period_us_p99"],
+        "floor_physics_us": floor["physics_us_mean"], "floor_link_us": floor["link_us_mean"],
     }
 
 
@@ -108,8 +120,13 @@ def format_report(r: dict) -> str:
         f"(rtf {r['rtf_norec']:.2f}): recording costs {100 * (r['period_us'] / r['period_norec_us'] - 1):+.1f} % a period",
         f"  hil view of it: {r['view_rows']} rows in {r['view_s']:.2f} s "
         f"({r['sim_s'] / r['view_s']:.0f} s of sim per second of conversion)",
-        f"recording_overhead_pct={100 * (r['period_us'] / r['period_norec_us'] - 1):.1f}",
-        f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
+        f"  native floor of this machine, same model, same run ({r['floor_periods']} periods, no Python): "
+        f"{r['floor_period_us']:.1f} us a period (p50 {r['floor_period_p50_us']:.1f}, p99 {r['floor_period_p99_us']:.1f}): "
+        f"physics {r['floor_physics_us']:.1f} us + pty round trip to an echo process {r['floor_link_us']:.1f} us",
+        f"recording_overhead_pct={100 * (r['period_us'] / r['period_norec_us'] - 1):.1f} "
+        f"ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
+        f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} rtf_floor={r['rtf_floor']:.1f} "
+        f"floor_ratio={r['floor_ratio']:.4f}",
     ]
     return "\n".join(lines)
 
@@ -134,6 +151,8 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
             n0, r0 = len(clock.errors_s), len(b.rtt_s)  # type: ignore[attr-defined]
             missed0 = clock.missed_deadlines  # type: ignore[attr-defined]
             b.run_for(sim_s)
+    # after the bench's run, in the same process, for as long
+    floor = realtime_floor(1.0 / b.physics.control_period_s, sim_s)
     errors = clock.errors_s[n0:]  # type: ignore[attr-defined]
     rtt = b.rtt_s[r0:]
     return {"periods": len(errors), "replies": len(rtt), "pitch_deg": math.degrees(b.physics.pitch_rad()),
@@ -141,7 +160,10 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
             "period_err_max_ms": max(errors) * 1e3 if errors else math.nan,
             "rtt_p50_ms": _quantile_ms(rtt, 0.5), "rtt_p99_ms": _quantile_ms(rtt, 0.99),
             "missed_deadlines": clock.missed_deadlines - missed0,  # type: ignore[attr-defined]
-            "rate_hz": 1.0 / b.physics.control_period_s}
+            "rate_hz": 1.0 / b.physics.control_period_s,
+            "floor_periods": floor["periods"], "floor_p50_ms": floor["err_p50_ms"], "floor_p99_ms": floor["err_p99_ms"],
+            "floor_max_ms": floor["err_max_ms"], "floor_missed": floor["missed"], "floor_late_1ms": floor["late_1ms"],
+            "floor_policy": floor["policy"], "floor_spin_ms": floor["spin_s"] * 1e3}
 
 
 def format_realtime_report(r: dict) -> str:
@@ -151,5 +173,11 @@ def format_realtime_report(r: dict) -> str:
         f"  period error p50 {r['period_err_p50_ms']:.3f} ms, p99 {r['period_err_p99_ms']:.3f} ms, max {r['period_err_max_ms']:.3f} ms",
         f"  round trip (HIL_SENSOR written -> its HIL_ACTUATOR_CONTROLS read) p50 {r['rtt_p50_ms']:.3f} ms, p99 {r['rtt_p99_ms']:.3f} ms",
         f"  pitch at the end {r['pitch_deg']:.2f} deg (balancing on the latest command received)",
-        f"period_err_p99_ms={r['period_err_p99_ms']:.3f} rtt_p50_ms={r['rtt_p50_ms']:.3f} rtt_p99_ms={r['rtt_p99_ms']:.3f}",
+        f"  native floor of this machine, same run after it: an empty {r['rate_hz']:.0f} Hz loop "
+        f"({r['floor_policy']}, sleep then spin {r['floor_spin_ms']:.1f} ms), {r['floor_periods']} periods: "
+        f"error p50 {r['floor_p50_ms']:.3f} ms, p99 {r['floor_p99_ms']:.3f} ms, max {r['floor_max_ms']:.3f} ms, "
+        f"{r['floor_late_1ms']} over 1 ms late, {r['floor_missed']} missed (late by over a period, plus the skipped)",
+        f"period_err_p99_ms={r['period_err_p99_ms']:.3f} floor_p99_ms={r['floor_p99_ms']:.3f} "
+        f"missed={r['missed_deadlines']} floor_missed={r['floor_missed']} "
+        f"rtt_p50_ms={r['rtt_p50_ms']:.3f} rtt_p99_ms={r['rtt_p99_ms']:.3f}",
     ])

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import can
 
 from bridges.can import dronecan_codec as dc
+from bridges.can.bus import send_frames
 
 from .physics import DoubleBeePhysics
 
@@ -172,8 +173,6 @@ class ActuatorNodes:
         self._now_us = t_us
         sent: list[can.Message] = list(self._queued) if t_us >= self.bus_off_until_us else []
         self._queued.clear()
-        for frame in sent:
-            self.bus.send(frame)
         gt = None
         for n in self.nodes:
             if not self._talks(n):
@@ -181,7 +180,7 @@ class ActuatorNodes:
             payloads = []
             if t_us >= n.next_node_status_us:
                 n.next_node_status_us = t_us + 1_000_000
-                health = dc.uavcan.protocol.NodeStatus().HEALTH_ERROR if n.error else 0
+                health = dc.NodeStatus.HEALTH_ERROR if n.error else 0
                 payloads.append(dc.node_status((t_us - n.boot_us) // 1_000_000, health=health))
             if t_us >= n.next_status_us:
                 n.next_status_us = t_us + self.status_period_us
@@ -190,9 +189,8 @@ class ActuatorNodes:
                     n.error_count += 1
                 payloads.append(self._status(n, gt))
             for p in payloads:
-                for frame in n.codec.encode(p):
-                    self.bus.send(frame)
-                    sent.append(frame)
+                sent += n.codec.encode(p)
+        send_frames(self.bus, sent)
         self.frames_tx.extend(sent)
         if sent and self.echo and self.lockstep:
             self._await_echo(sent[-1], t_us)
@@ -211,27 +209,16 @@ class ActuatorNodes:
             elif (msg.arbitration_id & 0x7F) not in self._own_ids:
                 self._pending_rx.append(msg)
 
-    def _status(self, n: "_Node", gt) -> object:
-        spec = n.spec
-        i = spec.index
-        if spec.kind == "servo":
-            s = dc.uavcan.equipment.actuator.Status()
-            s.actuator_id = i
-            s.position = gt.tilt_rad[i]
-            s.force = 0.0
-            s.speed = 0.0
-            s.power_rating_pct = min(100, round(100 * abs(self.tilt_units[i])))
-            return s
-        s = dc.uavcan.equipment.esc.Status()
-        s.esc_index = i
-        s.rpm = round(gt.wheel_speed_rad_s[i] * 60 / (2 * math.pi) * self.physics.params.wheel_motor.gear_ratio)
+    def _status(self, n: "_Node", gt) -> dc.ActuatorStatus | dc.EscStatus:
+        i = n.spec.index
+        if n.spec.kind == "servo":
+            return dc.ActuatorStatus(actuator_id=i, position=gt.tilt_rad[i], force=0.0, speed=0.0,
+                                     power_rating_pct=min(100, round(100 * abs(self.tilt_units[i]))))
         wm = self.physics.params.wheel_motor
-        s.current = abs(gt.wheel_torque_nm[i]) / (wm.kt_nm_per_a * wm.gear_ratio)
-        s.voltage = self._volt
-        s.temperature = 298.15
-        s.error_count = n.error_count
-        s.power_rating_pct = min(100, round(100 * abs(self.wheel_duty[i])))
-        return s
+        return dc.EscStatus(error_count=n.error_count, voltage=self._volt,
+                            current=abs(gt.wheel_torque_nm[i]) / (wm.kt_nm_per_a * wm.gear_ratio),
+                            temperature=298.15, rpm=round(gt.wheel_speed_rad_s[i] * 60 / (2 * math.pi) * wm.gear_ratio),
+                            power_rating_pct=min(100, round(100 * abs(self.wheel_duty[i]))), esc_index=i)
 
     def _answer_node_info(self, r: dc.Received, t_us: int) -> None:
         for n in self.nodes:

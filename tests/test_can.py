@@ -9,7 +9,7 @@ import pytest
 
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
-from bridges.can.hub import CanHub, HubControl, ScaleCommand
+from bridges.can.hub import CanHub, HubControl
 
 
 def _roundtrip(payload, node_id=10):
@@ -33,7 +33,7 @@ def test_raw_command_is_one_frame_with_int14_values():
 
 
 def test_esc_status_is_three_frames():
-    s = dc.uavcan.equipment.esc.Status(error_count=3, voltage=22.2, current=1.5, temperature=300.0, rpm=1200,
+    s = dc.EscStatus(error_count=3, voltage=22.2, current=1.5, temperature=300.0, rpm=1200,
                                        power_rating_pct=10, esc_index=1)
     frames, got, _ = _roundtrip(s)
     assert len(frames) == 3 and got.payload.rpm == 1200 and got.payload.esc_index == 1
@@ -92,9 +92,8 @@ def test_hub_carries_frames_between_processes():
         hub.stop()
 
 
-def test_hub_transform_can_scale_a_command_in_flight():
-    halve = ScaleCommand(dc.DTID_RAW_COMMAND, 0.5)
-    hub = CanHub(transform=halve).start()
+def test_hub_scale_can_scale_a_command_in_flight():
+    hub = CanHub(scale=(dc.DTID_RAW_COMMAND, 0.5)).start()
     try:
         tx, rx = _bus(hub.port), _bus(hub.port)
         enc, dec = dc.DroneCanCodec(10), dc.DroneCanCodec(1)

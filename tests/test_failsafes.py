@@ -85,7 +85,8 @@ def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
     took = b.run_until(lambda: not b.vehicle.armed, 1.5, "the FC disarming")
     assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])
     timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time; in real time sim time follows it
-    assert timeout <= took <= timeout + 0.2, took
+    # the FC's timer runs from the last HIL_SENSOR it got, written a period before the blackout
+    assert timeout - b.physics.control_period_s <= took <= timeout + 0.2, took
 
 
 def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():
@@ -156,8 +157,7 @@ def test_sensor_faults_off_stuck_noise_bias():
 
 
 def _esc_status(node, errors, t_us):
-    st = dc.uavcan.equipment.esc.Status()
-    st.esc_index, st.error_count = 0, errors
+    st = dc.EscStatus(esc_index=0, error_count=errors)
     return dc.Received(node, dc.DTID_ESC_STATUS, 0, st, 3)
 
 
@@ -216,7 +216,7 @@ def test_a_wheel_driver_failing_on_the_way_down_disarms_at_touchdown():
 def test_a_failing_servo_disarms_in_any_mode():
     fc = _armed_fc()
     fc.mode = Mode.AERIAL
-    st = dc.uavcan.equipment.actuator.Status()
+    st = dc.ActuatorStatus()
     fc.can_cycle([dc.Received(11, dc.DTID_ACTUATOR_STATUS, 0, st, 2), _node_status(11, 3)], 0)
     assert not fc.armed and any("CAN node 11 health CRITICAL: disarming" in str(t) for t in _texts(fc))
 
@@ -234,8 +234,7 @@ def test_error_frames_are_reported_at_most_once_a_second_with_their_count():
 
 
 def _servo_status(node, aid, position_rad):
-    st = dc.uavcan.equipment.actuator.Status()
-    st.actuator_id, st.position = aid, position_rad
+    st = dc.ActuatorStatus(actuator_id=aid, position=position_rad)
     return dc.Received(node, dc.DTID_ACTUATOR_STATUS, 0, st, 2)
 
 

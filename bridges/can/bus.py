@@ -9,9 +9,10 @@ the same way.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import can
+from can.interfaces.socketcand.socketcand import SocketCanDaemonBus, convert_can_message_to_ascii_message
 
 
 class CanConfigError(ValueError):
@@ -43,3 +44,24 @@ def parse_bus_spec(spec: str) -> dict[str, Any]:
             v = value.lower() == "true"
         out[key.strip()] = v
     return out
+
+
+def _socketcand_batch(bus: SocketCanDaemonBus, frames: Sequence[can.Message]) -> None:
+    # socketcand's ASCII lines concatenate; its send() is one frame a sendall
+    bus._tcp_send("".join(convert_can_message_to_ascii_message(m) for m in frames))
+
+
+# buses that can take several frames in one write: on loopback TCP each write costs ~40 us
+_BATCH_SENDERS: dict[type, Callable[[Any, Sequence[can.Message]], None]] = {SocketCanDaemonBus: _socketcand_batch}
+
+
+def send_frames(bus: can.BusABC, frames: Sequence[can.Message]) -> None:
+    """Send frames in order, in one write where the bus allows it (socketcand), else one by one."""
+    if not frames:
+        return
+    batch = _BATCH_SENDERS.get(type(bus))
+    if batch is not None:
+        batch(bus, frames)
+        return
+    for m in frames:
+        bus.send(m)

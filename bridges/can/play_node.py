@@ -40,9 +40,7 @@ def main(argv: list[str] | None = None) -> int:
             last = now
             if now >= next_status:
                 next_status = now + 0.01
-                s = dc.uavcan.equipment.actuator.Status()
-                s.actuator_id, s.position = args.actuator_id, position + args.offset_rad
-                for f in codec.encode(s):
+                for f in codec.encode(dc.ActuatorStatus(args.actuator_id, position + args.offset_rad)):
                     bus.send(f)
             if now >= next_node:
                 next_node = now + 1.0

@@ -1,0 +1,17 @@
+//! hil_core: the native parts of the bench's control period.
+use pyo3::prelude::*;
+
+mod dronecan;
+mod floor;
+mod hub;
+mod pacer;
+
+#[pymodule]
+fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    dronecan::register(m)?;
+    floor::register(m)?;
+    hub::register(m)?;
+    pacer::register(m)?;
+    Ok(())
+}

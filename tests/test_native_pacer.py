@@ -1,0 +1,97 @@
+"""The native deadline writer of real-time pacing (native/src/pacer.rs) on a real pty: frames
+leave at their absolute deadlines, never before, in order; late submissions are counted; a
+dead peer is an error naming the link, not a hang. No test asserts how fast anything is."""
+import os
+import select
+import time
+
+import hil_core
+import pytest
+
+from bridges.link import PtyLink
+
+PERIOD_S = 0.0025
+
+
+def _read_all(fd: int, n: int, timeout_s: float = 5.0) -> bytes:
+    out = b""
+    end = time.monotonic() + timeout_s
+    while len(out) < n and time.monotonic() < end:
+        if select.select([fd], [], [], 0.1)[0]:
+            out += os.read(fd, 4096)
+    return out
+
+
+@pytest.fixture
+def pty():
+    link = PtyLink()
+    peer = os.open(link.slave_path, os.O_RDWR | os.O_NOCTTY)  # raw already (PtyLink)
+    yield link, peer
+    os.close(peer)
+    link.close()
+
+
+def test_frames_go_out_at_their_deadlines_in_order_never_early(pty):
+    link, peer = pty
+    w = hil_core.DeadlineWriter(link.fileno(), PERIOD_S, name=link.url)
+    try:
+        t0 = hil_core.monotonic_ns() + 20_000_000
+        seqs = [w.submit(bytes([k]) * 10, t0 + k * round(PERIOD_S * 1e9)) for k in range(40)]
+        got = [w.wait(s, 5.0) for s in seqs]
+        assert _read_all(peer, 400) == b"".join(bytes([k]) * 10 for k in range(40))
+        assert all(written >= deadline for deadline, written in got)
+        assert [d for d, _ in got] == [t0 + k * round(PERIOD_S * 1e9) for k in range(40)]
+        errors = w.take_errors()
+        assert len(errors) == 40 and all(e >= 0 for e in errors) and w.take_errors() == []
+        periods, late, missed = w.counts
+        assert periods == 40 and 0 <= missed <= late <= 40
+        assert w.policy.startswith("SCHED_")
+    finally:
+        w.close()
+        w.close()  # twice is fine
+
+
+def test_a_late_submission_is_written_at_once_and_counted_missed(pty):
+    link, peer = pty
+    w = hil_core.DeadlineWriter(link.fileno(), PERIOD_S, name=link.url)
+    try:
+        past = hil_core.monotonic_ns() - 10 * round(PERIOD_S * 1e9)  # ten periods ago
+        deadline, written = w.wait(w.submit(b"late", past), 5.0)
+        assert deadline == past and written - past >= 10 * PERIOD_S * 1e9
+        assert w.counts == (1, 1, 1) and _read_all(peer, 4) == b"late"
+        assert w.wait(w.submit(b"now"), 5.0)[0] == 0 and w.counts[0] == 1  # 0: not a period
+    finally:
+        w.close()
+
+
+def test_a_closed_peer_is_an_error_naming_the_link_and_later_waits_say_so_too():
+    r, wfd = os.pipe()
+    os.set_blocking(wfd, False)
+    os.close(r)  # EPIPE on the first write (Python ignores SIGPIPE)
+    w = hil_core.DeadlineWriter(wfd, PERIOD_S, name="pipe:test")
+    try:
+        with pytest.raises(OSError, match="link pipe:test: write failed"):
+            w.wait(w.submit(b"x"), 5.0)
+        with pytest.raises(OSError, match="pipe:test"):
+            w.wait(w.submit(b"y"), 5.0)
+    finally:
+        w.close()
+        os.close(wfd)
+
+
+def test_a_peer_that_stops_reading_fails_the_wait_within_its_timeout(pty):
+    link, peer = pty
+    w = hil_core.DeadlineWriter(link.fileno(), PERIOD_S, name=link.url)
+    try:
+        with pytest.raises((OSError, TimeoutError), match=link.url):
+            for _ in range(10_000):  # fills the pty until the writer gives up (2 s) or the wait does
+                w.wait(w.submit(b"z" * 4096), 4.0)
+    finally:
+        w.close()
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError, match="period_s > 0"):
+        hil_core.DeadlineWriter(1, 0.0)
+    with pytest.raises(ValueError, match="fd >= 0"):
+        hil_core.DeadlineWriter(-1, PERIOD_S)

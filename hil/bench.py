@@ -35,8 +35,8 @@ from sim_server.power import PowerModel, PowerSample
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
-from .clock import Clock, LockstepClock, RealtimeClock
 from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
+from .pacing import Pacing, make_pacing
 from .provenance import git_revision, package_versions, vehicle_metadata
 from .recorder import McapRecorder, RecordingError
 from .telemetry import TelemetryDecoder
@@ -127,11 +127,7 @@ class Bench:
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
             signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
-        self.clock: Clock = (LockstepClock() if self.target.lockstep
-                             else RealtimeClock(self.physics.control_period_s))
-        self.rtt_s: list[float] = []               # real time: HIL_SENSOR written -> its reply read
-        self._sent_at: dict[int, float] = {}
-        self._last_reply_wall = 0.0
+        self.pacing: Pacing = make_pacing(self, self.target.lockstep)  # hil/pacing.py: lockstep or real time
         self.vehicle: GcsPeer = make_client(config.gcs_client, self)
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
@@ -141,13 +137,10 @@ class Bench:
         self._pending: list[tuple[str, int, Any]] = []  # records kept for the next overlap window
         self._traces: list[tuple[Callable[["Bench"], Any], list]] = []
         self._next_can_stats_us = 1_000_000
-        self._next_rt_stats_us = 1_000_000
         self._next_link_stats_us = 0
         self._decoder = TelemetryDecoder()
         self._tf_div = max(1, round(self.params.physics.control_rate_hz / TF_RATE_HZ))
         self._child_frames = self.physics.child_frames()
-        self._rt_marks = (0, 0, 0, 0)   # errors, round trips, missed deadlines, stale commands at the last stats
-        self.stale_commands = 0         # real time: periods that went on with an older period's command
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
@@ -163,7 +156,6 @@ class Bench:
         self._enc_div = round(c / self.params.sensors.wheel_encoders.rate_hz)
         self._batt_div = max(1, round(c / BATTERY_STATUS_HZ))
         self._next_heartbeat_us = 0
-        self._last_controls: list[float] = [0.0] * 16
         self._fc_down_until_s: float | None = None  # the FC was killed; restarted at this sim time
         self._fc_booting_since: float | None = None # real time: restarted at this wall time, not heard yet
         self._boot_heard = [False, False]           # its HEARTBEAT heard on the HIL link, the GCS link
@@ -176,8 +168,19 @@ class Bench:
         return self.config.out_dir / "run.mcap"
 
     def start(self) -> "Bench":
+        """Open the recording, the FC and its links. A start that fails closes what it opened:
+        no FC or CAN hub process is left, and the recording is finished."""
         if self._started:
             return self
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+        self._started = True
+        return self
+
+    def _open(self) -> None:
         if self.config.record:
             self.recorder = McapRecorder(self.mcap_path, {
                 "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,
@@ -190,9 +193,10 @@ class Bench:
             self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
-        signing = self.signing.with_clock(not self.clock.lockstep) if self.signing else None
+        signing = self.signing.with_clock(not self.pacing.lockstep) if self.signing else None
         self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
                                             signing=signing)
+        self.pacing.attach()  # before any link fault: faults act on what the pacing writes
         if self.config.hil_link_faults is not None:
             self.inject_link_fault("hil", self.config.hil_link_faults)
         if links.gcs is not None:
@@ -202,32 +206,39 @@ class Bench:
             self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s,
                                            real=self.config.real_can_nodes)
             self.can_nodes.bus_kwargs = {**links.can, "channel": links.can["channel"].removesuffix("+echo")}
-            self.can_nodes.lockstep = self.clock.lockstep
+            self.can_nodes.lockstep = self.pacing.lockstep
         self._can_hub = links.can_hub
         self._await_heartbeat()
         self.target.link_up()
         self.vehicle.connect()
-        self._started = True
-        return self
 
     def close(self) -> None:
-        """Stop the FC and finish the recording; safe to call twice and after a failure."""
-        try:
-            self.vehicle.close()
-            if self.can_nodes is not None:
-                self.can_nodes.bus.shutdown()
-            if self._hub_control is not None:
-                self._hub_control.close()
-            self.fc_stats = self.target.close()
-        finally:
-            if self.recorder is not None:
-                try:
-                    self._flush_pending()
-                except RecordingError:
-                    pass  # already reported by the step that met it
-                self.recorder.close()
+        """Stop the FC and finish the recording; safe to call twice and after a failure. Every
+        part is closed whatever failed before it (callbacks run last-in, first-out)."""
+        with contextlib.ExitStack() as stack:
             if self.tlog is not None:
-                self.tlog.close()
+                stack.callback(self.tlog.close)
+            if self.recorder is not None:
+                stack.callback(self._close_recording)
+            stack.callback(self._close_target)
+            if self._hub_control is not None:
+                stack.callback(self._hub_control.close)
+            if self.can_nodes is not None:
+                stack.callback(self.can_nodes.bus.shutdown)
+            stack.callback(self.pacing.close)
+            stack.callback(self.vehicle.close)
+
+    def _close_target(self) -> None:
+        self.fc_stats = self.target.close()
+
+    def _close_recording(self) -> None:
+        assert self.recorder is not None
+        try:
+            self._flush_pending()
+        except RecordingError:
+            pass  # already reported by the step that met it
+        finally:
+            self.recorder.close()
 
     def __enter__(self) -> "Bench":
         return self.start()
@@ -352,7 +363,7 @@ class Bench:
             self.target.restart(round(self.physics.time_s * 1e6))
         except (OSError, FcTargetError) as exc:
             raise FcLinkError(f"{self.target.describe()}: could not restart the FC: {exc}") from exc
-        if self.clock.lockstep:
+        if self.pacing.lockstep:
             self._await_heartbeat(after_restart=True)
             self._fc_down_until_s = None
             self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down)
@@ -375,8 +386,7 @@ class Bench:
         boot_s = time.monotonic() - self._fc_booting_since
         if all(self._boot_heard):
             self._fc_booting_since = None
-            self._last_reply_wall = 0.0  # stall detection starts again with the first reply
-            self._sent_at.clear()
+            self.pacing.reset_replies()
             self.event("fc_restarted", dropped_gcs_frames=self.dropped_while_fc_down, boot_wall_s=round(boot_s, 3))
             return
         reason = self.target.health()
@@ -490,7 +500,7 @@ class Bench:
         tm = self.timing
         t0 = pc()
         ph = self.physics
-        self.clock.wait_until(ph.time_s, None if self.clock.lockstep else self._idle_realtime)
+        self.pacing.begin(ph.time_s)
         if self._fc_down_until_s is not None and ph.time_s >= self._fc_down_until_s - 1e-9:
             self._restart_fc()
         if self._fc_booting_since is not None:
@@ -508,7 +518,7 @@ class Bench:
             tc = pc()
             self.can_nodes.publish(t_us)
             tm.can_tx_s += pc() - tc
-        if self.signing is not None and self.clock.lockstep:
+        if self.signing is not None and self.pacing.lockstep:
             for ep in (self.endpoint, self.gcs):
                 if ep is not None:
                     ep.sync_signing_clock(t_us)
@@ -564,20 +574,14 @@ class Bench:
                 self._next_link_stats_us = t_us + 1_000_000
                 rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
         t3 = pc()
-        if not fc_up:
-            controls = hil_controls = [0.0] * 16  # no FC: no PWM, the propellers' ESCs stop
-        elif self.clock.lockstep:
-            controls = hil_controls = self._await_actuators(t_us)
-        else:
-            self._sent_at.setdefault(t_us, t2)
-            controls = hil_controls = self._latest_actuators(t_us, t2 + self.config.reply_window_s)
+        controls = hil_controls = self.pacing.controls(t_us, fc_up)
         if self.gcs is not None and fc_up:  # the FC sent this cycle's GCS traffic before its HIL reply
             self._hear(self.gcs.drain())
         nodes = self.can_nodes
         if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
             tc = pc()
             try:
-                nodes.take_commands(t_us, block=self.clock.lockstep and fc_up)
+                nodes.take_commands(t_us, block=self.pacing.lockstep and fc_up)
             except (CanTimeout, OSError, can.CanError) as exc:
                 raise self._fc_error(t_us, str(exc)) from exc
             tm.can_rx_s += pc() - tc
@@ -622,89 +626,6 @@ class Bench:
         tm.wall_s += t6 - t0
         tm.sim_s += ph.control_period_s
 
-    def _await_actuators(self, t_us: int) -> list[float]:
-        """Frames until HIL_ACTUATOR_CONTROLS for this period; its controls."""
-        assert self.endpoint is not None
-        deadline = time.perf_counter() + self.config.fc_timeout_s
-        while True:
-            now = time.perf_counter()
-            try:
-                frames = self.endpoint.receive(min(0.1, max(0.0, deadline - now)))
-            except LinkClosedError as exc:
-                raise self._fc_error(t_us, str(exc)) from exc
-            if frames:
-                found = None
-                for f in frames:
-                    msg = f.msg
-                    if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
-                        if msg.time_usec == t_us:
-                            found = msg.controls
-                    elif self.gcs is None:  # with a GCS link the pilot listens there only
-                        self._hear([f])
-                if found is not None:
-                    self._last_controls = list(found)
-                    return self._last_controls
-            elif time.perf_counter() >= deadline:
-                raise self._fc_error(t_us, f"no reply within {self.config.fc_timeout_s} s (wall)")
-            else:
-                reason = self.target.health()
-                if reason:
-                    raise self._fc_error(t_us, reason)
-
-    def _idle_realtime(self, timeout_s: float) -> None:
-        """Real time, between periods: read replies as they arrive, so round trips are true."""
-        assert self.endpoint is not None
-        if not self.fc_up:
-            time.sleep(timeout_s)  # nobody to read from yet
-            return
-        try:
-            frames = self.endpoint.receive(timeout_s)
-        except LinkClosedError as exc:
-            raise self._fc_error(-1, str(exc)) from exc
-        self._take_replies(frames)
-
-    def _take_replies(self, frames: list) -> None:
-        now = time.perf_counter()
-        for f in frames:
-            msg = f.msg
-            if msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
-                sent = self._sent_at.pop(msg.time_usec, None)
-                if sent is not None:
-                    self.rtt_s.append(time.perf_counter() - sent)
-                self._last_controls = list(msg.controls)
-                self._last_reply_wall = now
-            elif self.gcs is None:
-                self._hear([f])
-
-    def _latest_actuators(self, t_us: int, until: float) -> list[float]:
-        """Real time: the latest reply in hand. Wait for this period's reply until `until` (wall),
-        as a firmware's fast loop answers within its period; late, the previous command stands."""
-        assert self.endpoint is not None
-        try:
-            self._take_replies(self.endpoint.drain())
-            while t_us in self._sent_at and (left := until - time.perf_counter()) > 0:
-                self._take_replies(self.endpoint.receive(left))
-        except LinkClosedError as exc:
-            raise self._fc_error(t_us, str(exc)) from exc
-        now = time.perf_counter()
-        if t_us in self._sent_at:
-            self.stale_commands += 1
-        if t_us >= self._next_rt_stats_us:
-            self._next_rt_stats_us = t_us + 1_000_000
-            self._pending.append(("realtime", t_us * 1000, self._realtime_stats()))
-        if len(self._sent_at) > 1000:  # replies that never came: keep the map bounded
-            for k in sorted(self._sent_at)[:-1000]:
-                del self._sent_at[k]
-        if self._last_reply_wall and now - self._last_reply_wall > self.config.stall_timeout_s:
-            raise self._fc_error(t_us, f"stalled: no reply for {now - self._last_reply_wall:.3f} s "
-                                       f"(limit {self.config.stall_timeout_s} s, real time)")
-        if not self._last_reply_wall:
-            self._last_reply_wall = now
-        reason = self.target.health()
-        if reason:
-            raise self._fc_error(t_us, reason)
-        return self._last_controls
-
     def _link_stats(self) -> dict:
         out = {}
         for name, ep in (("hil", self.endpoint), ("gcs", self.gcs)):
@@ -723,21 +644,6 @@ class Bench:
         for name, angle in zip(("wheel_left", "wheel_right"), gt.wheel_angle_rad):
             out.append(("base_link", name, self._child_frames[name], _about_y(angle)))
         return out
-
-    def _realtime_stats(self) -> dict:
-        """Jitter since the last call: period error (start minus deadline), sensor-to-actuator
-        latency (HIL_SENSOR written to its reply read), missed deadlines, stale commands."""
-        clock = self.clock
-        e0, r0, m0, s0 = self._rt_marks
-        errs = sorted(getattr(clock, "errors_s", [])[e0:])
-        rtts = sorted(self.rtt_s[r0:])
-        missed = getattr(clock, "missed_deadlines", 0)
-        self._rt_marks = (e0 + len(errs), r0 + len(rtts), missed, self.stale_commands)
-        q = lambda xs, p: xs[round(p * (len(xs) - 1))] * 1e3 if xs else math.nan
-        return {"periods": len(errs), "period_err_p50_ms": q(errs, 0.5), "period_err_p99_ms": q(errs, 0.99),
-                "period_err_max_ms": errs[-1] * 1e3 if errs else math.nan, "latency_p50_ms": q(rtts, 0.5),
-                "latency_p99_ms": q(rtts, 0.99), "latency_max_ms": rtts[-1] * 1e3 if rtts else math.nan,
-                "missed_deadlines": missed - m0, "stale_commands": self.stale_commands - s0}
 
     def _fc_error(self, t_us: int, why: str) -> FcLinkError:
         assert self.endpoint is not None

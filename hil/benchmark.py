@@ -23,6 +23,7 @@ from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .bench import Bench, BenchConfig
+from .pacing import RealtimePacing
 from .floor import lockstep_floor, realtime_floor
 
 FLOOR_PERIODS = 4000
@@ -147,19 +148,20 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
         b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0))
         with b:
             start_ground_recovery(b)
-            clock = b.clock
-            n0, r0 = len(clock.errors_s), len(b.rtt_s)  # type: ignore[attr-defined]
-            missed0 = clock.missed_deadlines  # type: ignore[attr-defined]
+            pacing = b.pacing
+            assert isinstance(pacing, RealtimePacing), f"{fc}: not a real-time target"
+            n0, r0 = len(pacing.errors_s), len(pacing.rtt_s)
+            missed0 = pacing.missed_deadlines
             b.run_for(sim_s)
     # after the bench's run, in the same process, for as long
     floor = realtime_floor(1.0 / b.physics.control_period_s, sim_s)
-    errors = clock.errors_s[n0:]  # type: ignore[attr-defined]
-    rtt = b.rtt_s[r0:]
+    errors = pacing.errors_s[n0:]
+    rtt = pacing.rtt_s[r0:]
     return {"periods": len(errors), "replies": len(rtt), "pitch_deg": math.degrees(b.physics.pitch_rad()),
             "period_err_p50_ms": _quantile_ms(errors, 0.5), "period_err_p99_ms": _quantile_ms(errors, 0.99),
             "period_err_max_ms": max(errors) * 1e3 if errors else math.nan,
             "rtt_p50_ms": _quantile_ms(rtt, 0.5), "rtt_p99_ms": _quantile_ms(rtt, 0.99),
-            "missed_deadlines": clock.missed_deadlines - missed0,  # type: ignore[attr-defined]
+            "missed_deadlines": pacing.missed_deadlines - missed0, "policy": pacing.policy,
             "rate_hz": 1.0 / b.physics.control_period_s,
             "floor_periods": floor["periods"], "floor_p50_ms": floor["err_p50_ms"], "floor_p99_ms": floor["err_p99_ms"],
             "floor_max_ms": floor["err_max_ms"], "floor_missed": floor["missed"], "floor_late_1ms": floor["late_1ms"],

@@ -127,11 +127,11 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
                 bench.step()
     finally:
         bench.close()
-    clock = bench.clock
-    errs = sorted(abs(e) for e in getattr(clock, "errors_s", []))
+    pacing = bench.pacing
+    errs = sorted(abs(e) for e in getattr(pacing, "errors_s", []))
     p99 = errs[int(0.99 * (len(errs) - 1))] * 1e3 if errs else math.nan
     say(f"hil serve: stopped after {bench.physics.time_s:.1f} s sim ({time.monotonic() - wall0:.1f} s wall); "
-        f"period error p99 {p99:.3f} ms; missed deadlines {getattr(clock, 'missed_deadlines', 0)}; "
+        f"period error p99 {p99:.3f} ms; missed deadlines {getattr(pacing, 'missed_deadlines', 0)}; "
         f"recording closed: {bench.mcap_path}")
     return 0
 

@@ -85,8 +85,9 @@ def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
     took = b.run_until(lambda: not b.vehicle.armed, 1.5, "the FC disarming")
     assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])
     timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time; in real time sim time follows it
-    # the FC's timer runs from the last HIL_SENSOR it got, written a period before the blackout
-    assert timeout - b.physics.control_period_s <= took <= timeout + 0.2, took
+    # the FC's timer runs from the last HIL_SENSOR it got, written a period before the blackout,
+    # and the bench prepares each period up to a period ahead of its deadline
+    assert timeout - 2 * b.physics.control_period_s <= took <= timeout + 0.2, took
 
 
 def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():

@@ -3,6 +3,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -116,7 +117,6 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
                             capture_output=True, text=True, timeout=120, env=_rerun_env(tmp_path))
     assert verify.returncode == 0, verify.stderr
     # and nothing of the bench is left running: the FC sees its pty close, the CAN hub its parent go
-    import time
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline:
         left = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True).stdout.split()
@@ -126,11 +126,22 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
     assert not left, f"processes left behind: {left}"
 
 
-def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_bench):
+def _machine_pause(b, pause_s: float) -> None:
+    """Bench and FC both stop for pause_s, as when the VM is descheduled."""
+    os.kill(b.target.proc.pid, signal.SIGSTOP)
+    time.sleep(pause_s)  # the bench steps nothing meanwhile
+    os.kill(b.target.proc.pid, signal.SIGCONT)
+
+
+@pytest.mark.parametrize("pause_s", [0.0, 0.2])
+def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_bench, pause_s):
     """SIGSTOP the emulated FC mid-run on the wall clock: the bench fails within its stall
-    limit, naming the link and the last frame, and the recording closes."""
-    b = make_bench("stall", fc="loopback:realtime")
+    limit, naming the link and the last frame, and the recording closes. A machine pause just
+    before (pause_s) changes nothing: the bench does not catch up with a burst of periods."""
+    b = make_bench(f"stall{pause_s}", fc="loopback:realtime")
     ground_scenario(b, 0.5)
+    if pause_s:
+        _machine_pause(b, pause_s)
     t_stop = b.physics.time_s
     os.kill(b.target.proc.pid, signal.SIGSTOP)
     try:
@@ -142,6 +153,19 @@ def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_be
     print(f"\nstall detected {detected_s * 1e3:.1f} ms of sim time after the FC stopped")
     assert detected_s <= 0.1 + 0.01, str(e.value)
     assert b.endpoint.link.url in str(e.value)
+
+
+def test_a_machine_pause_longer_than_the_stall_limit_is_not_a_stall(make_bench):
+    """The bench and the FC paused together for 0.3 s (the stall limit is 0.1 s): the FC
+    answered everything the bench wrote, so the run goes on, and the deadlines the pause
+    passed by are counted as missed."""
+    b = make_bench("pause", fc="loopback:realtime")
+    ground_scenario(b, 0.5)
+    missed = b.pacing.missed_deadlines
+    _machine_pause(b, 0.3)
+    b.run_for(0.5)
+    assert b.vehicle.armed
+    assert b.pacing.missed_deadlines - missed >= round(0.3 / b.physics.control_period_s) - 2
 
 
 class _DiskFillsUp:
@@ -186,3 +210,17 @@ def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed
     t_last = run.series("ground_truth", "time_s")[-1]
     assert t_last >= t_fail - 1.0 - 0.01, f"kept {t_last:.2f} s of {t_fail:.2f} s"
     assert "readable up to its last complete chunk" in str(e.value)
+
+
+def test_a_start_that_fails_leaves_no_process_and_a_finished_recording(tmp_path):
+    """The FC refuses its parameters and exits: start() raises naming it, and what start()
+    had opened is closed: no CAN hub or FC process is left, and run.mcap is readable."""
+    from hil.bench import Bench, BenchConfig
+    out = tmp_path / "bad_start"
+    b = Bench(BenchConfig(out_dir=out, fc="loopback:NO_SUCH_PARAM=1"))
+    with pytest.raises(FcLinkError, match="before its first HEARTBEAT"):
+        b.start()
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
+    assert not left, f"processes left behind: {left}"
+    with open(out / "run.mcap", "rb") as f:
+        assert make_reader(f).get_summary() is not None  # closed properly: it has its summary

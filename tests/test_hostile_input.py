@@ -225,7 +225,7 @@ def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
                    hil_link_faults=LinkFaults(latency_s=0.002, jitter_s=0.001, directions=("rx",)))
     start_ground_recovery(b)
     b.run_for(2.0)
-    rtt = sorted(b.rtt_s)
+    rtt = sorted(b.pacing.rtt_s)
     assert b.faulty_link.stats.chunks_delayed > 100
     assert rtt[len(rtt) // 2] >= 0.002  # the delay is in the round trip
     assert abs(math.degrees(b.physics.pitch_rad())) < 10

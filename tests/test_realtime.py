@@ -12,12 +12,12 @@ from conftest import LENIENT_STALL_S, ground_scenario
 
 def test_realtime_loop_against_the_emulated_fc_without_lockstep(make_bench):
     b = make_bench("rt", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)
-    assert not b.clock.lockstep and b.endpoint.link.url.startswith("pty:/dev/pts/")
+    assert not b.pacing.lockstep and b.endpoint.link.url.startswith("pty:/dev/pts/")
     ground_scenario(b, 2.0)
     assert abs(math.degrees(b.physics.pitch_rad())) < 5.0  # balances on the latest command received
     periods = b.timing.cycles
-    assert len(b.clock.errors_s) >= periods - 1 and len(b.rtt_s) > 0.9 * periods
-    assert all(r > 0 for r in b.rtt_s)
+    assert len(b.pacing.errors_s) >= periods - 1 and len(b.pacing.rtt_s) > 0.9 * periods
+    assert all(r > 0 for r in b.pacing.rtt_s)
     b.close()
     mav = mavlink.MAVLink(None, 1, 1)
     mav.robust_parsing = True
@@ -59,9 +59,9 @@ def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
     b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
     boot_s = b.physics.time_s - t0  # sim time is wall time: the kill, 0.2 s, and the new process's start-up
     assert 0.2 <= boot_s < 8.0 and b.target.proc.pid != pid and b.target.health() is None
-    replies = len(b.rtt_s)
+    replies = len(b.pacing.rtt_s)
     b.run_for(0.5)
-    assert len(b.rtt_s) - replies > 0.8 * 200  # the new FC answers (no stall, no lost link)
+    assert len(b.pacing.rtt_s) - replies > 0.8 * 200  # the new FC answers (no stall, no lost link)
     assert b.vehicle.mode == 0 and not b.vehicle.armed  # booted in IDLE, disarmed
     b.close()
     from hil.runfile import read_run

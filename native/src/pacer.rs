@@ -25,11 +25,12 @@ struct Item {
     data: Vec<u8>,
 }
 
+const KEEP_RESULTS: usize = 256; // results kept for `wait` of items not waited for at once
+
 #[derive(Default)]
 struct Done {
     seq: u64,             // the last item written (or failed)
-    deadline_ns: i64,
-    written_ns: i64,
+    results: VecDeque<(u64, i64, i64)>, // (seq, deadline_ns, written_ns) of the latest items
     error: Option<String>, // the first write failure: every later wait reports it
     errors_ns: Vec<i64>,   // written - deadline per period, until taken
     periods: u64,
@@ -99,8 +100,10 @@ fn run(shared: Arc<Shared>, fd: i32, period_ns: i64, spin_ns: i64) {
         let result = if failed { Ok(()) } else { write_all(fd, &item.data) };
         let mut d = shared.done.lock().unwrap();
         d.seq = item.seq;
-        d.deadline_ns = item.deadline_ns;
-        d.written_ns = written_ns;
+        if d.results.len() == KEEP_RESULTS {
+            d.results.pop_front();
+        }
+        d.results.push_back((item.seq, item.deadline_ns, written_ns));
         if let Err(e) = result {
             d.error.get_or_insert(e);
         }
@@ -197,7 +200,10 @@ impl DeadlineWriter {
                     return Err(e.clone());
                 }
                 if d.seq >= seq {
-                    return Ok(Some((d.deadline_ns, d.written_ns)));
+                    return match d.results.iter().find(|r| r.0 == seq) {
+                        Some(&(_, deadline, written)) => Ok(Some((deadline, written))),
+                        None => Err(format!("item {seq} was written too long ago to report (last {KEEP_RESULTS} kept)")),
+                    };
                 }
                 let left = until - now_ns();
                 if left <= 0 {

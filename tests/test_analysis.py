@@ -1,10 +1,7 @@
 import math
-import time
-
 import pytest
 
 from hil.analysis import overshoot, rms, settle_time_s, window
-from hil.clock import LockstepClock, RealtimeClock
 
 
 def test_settle_time_is_when_it_enters_the_band_for_good():
@@ -22,16 +19,3 @@ def test_overshoot_and_rms():
     assert overshoot([20, 3, -2.5, 0], initial=20) == 2.5
     assert rms([3, -3, 3, -3]) == 3 and math.isnan(rms([]))
     assert window([0, 1, 2, 3], [9, 8, 7, 6], 2) == [7, 6]
-
-
-def test_realtime_clock_paces_and_lockstep_does_not():
-    rt = RealtimeClock()
-    t0 = time.perf_counter()
-    for k in range(6):
-        rt.wait_until(k * 0.01)
-    assert time.perf_counter() - t0 >= 0.045
-    t0 = time.perf_counter()
-    ls = LockstepClock()
-    for k in range(1000):
-        ls.wait_until(k * 1.0)
-    assert time.perf_counter() - t0 < 0.5

@@ -1,0 +1,286 @@
+"""How a control period meets the flight controller: lockstep or real time, two classes.
+
+- `LockstepPacing`: sim time advances only when the FC has answered. The bench writes the
+  period's frames at once and waits for HIL_ACTUATOR_CONTROLS(time_usec) of this period.
+- `RealtimePacing`: sim time follows the wall clock, as real hardware runs. A native thread
+  (`hil_core.DeadlineWriter`, native/src/pacer.rs) writes each period's frames at the
+  period's absolute deadline, without the GIL: the bench prepares them ahead (sensors, frames,
+  recording), so a pause of the Python process shorter than that slack leaves no trace on
+  the wire. The bench then waits up to `reply_window_s` after the write for this period's
+  reply and otherwise goes on with the latest command, as firmware that does not wait would.
+  A period found more than a period late before it starts (the machine paused the bench)
+  is not caught up with a burst of old frames: the schedule moves on to the next deadline
+  and sim time goes on from where it was, so a pause costs real-time factor, never a burst
+  to the FC. Each deadline passed that way counts as missed, as the native floor counts.
+
+Both are used by `Bench.step` the same way: `begin(sim_time_s)` before the period's frames,
+`controls(t_us, fc_up)` after them.
+"""
+from __future__ import annotations
+
+import math
+import time
+from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING, ClassVar
+
+import hil_core
+from pymavlink.dialects.v20 import common as mavlink
+
+from bridges.link import Link, LinkClosedError, LinkError
+
+if TYPE_CHECKING:
+    from .bench import Bench
+
+_HIL_ACTUATOR_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
+NO_CONTROLS = [0.0] * 16  # no FC: no PWM, the propellers' ESCs stop
+
+
+class Pacing(ABC):
+    lockstep: ClassVar[bool]
+
+    def __init__(self, bench: "Bench") -> None:
+        self.bench = bench
+        self.last_controls: list[float] = list(NO_CONTROLS)
+
+    def attach(self) -> None:
+        """The HIL link is open: take what the pacing needs of it."""
+
+    @abstractmethod
+    def begin(self, sim_time_s: float) -> None:
+        """Before the period's frames are written."""
+
+    @abstractmethod
+    def controls(self, t_us: int, fc_up: bool) -> list[float]:
+        """After the period's frames are written: the HIL controls this period applies."""
+
+    def reset_replies(self) -> None:
+        """A restarted FC: forget the replies awaited from its previous life."""
+
+    def close(self) -> None:
+        pass
+
+
+class LockstepPacing(Pacing):
+    """One FC cycle per period: wait (wall time, fc_timeout_s) for this period's reply."""
+
+    lockstep = True
+
+    def begin(self, sim_time_s: float) -> None:
+        return None
+
+    def controls(self, t_us: int, fc_up: bool) -> list[float]:
+        if not fc_up:
+            return list(NO_CONTROLS)
+        b = self.bench
+        assert b.endpoint is not None
+        deadline = time.perf_counter() + b.config.fc_timeout_s
+        while True:
+            now = time.perf_counter()
+            try:
+                frames = b.endpoint.receive(min(0.1, max(0.0, deadline - now)))
+            except LinkClosedError as exc:
+                raise b._fc_error(t_us, str(exc)) from exc
+            if frames:
+                found = None
+                for f in frames:
+                    msg = f.msg
+                    if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
+                        if msg.time_usec == t_us:
+                            found = msg.controls
+                    elif b.gcs is None:  # with a GCS link the pilot listens there only
+                        b._hear([f])
+                if found is not None:
+                    self.last_controls = list(found)
+                    return self.last_controls
+            elif time.perf_counter() >= deadline:
+                raise b._fc_error(t_us, f"no reply within {b.config.fc_timeout_s} s (wall)")
+            else:
+                reason = b.target.health()
+                if reason:
+                    raise b._fc_error(t_us, reason)
+
+
+class DeadlineLink(Link):
+    """A link whose writes go out from the native deadline thread at the current period's
+    deadline (or at once, before the clock starts); reads are the inner link's."""
+
+    def __init__(self, inner: Link, writer: "hil_core.DeadlineWriter") -> None:
+        self.inner = inner
+        self.url = inner.url
+        self.writer = writer
+        self.deadline_ns = 0
+        self.last_seq: int | None = None  # the last write of this period, if any
+
+    def fileno(self) -> int:
+        return self.inner.fileno()
+
+    def _read_ready(self) -> bytes:
+        return self.inner._read_ready()
+
+    def write(self, data: bytes) -> None:
+        self.last_seq = self.writer.submit(data, self.deadline_ns)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class RealtimePacing(Pacing):
+    """The wall clock; frames written at absolute deadlines by a native thread."""
+
+    lockstep = False
+    IDLE_SPIN_S = 0.0003   # stop reading replies this long before the deadline: the write needs no Python
+    WRITE_TIMEOUT_S = 2.0  # the deadline thread must have written by then, or the link is stuck
+
+    def __init__(self, bench: "Bench") -> None:
+        super().__init__(bench)
+        self.period_s = bench.physics.control_period_s
+        self.writer: hil_core.DeadlineWriter | None = None
+        self.link: DeadlineLink | None = None
+        self._anchor: tuple[int, float] | None = None   # (wall ns, sim s) of the first period
+        self._deadline_ns = 0
+        self.errors_s: list[float] = []   # write time minus deadline, per period
+        self.missed_deadlines = 0         # written a whole period or more late, or passed by (below)
+        self.passed_deadlines = 0         # deadlines the schedule moved past after a pause
+        self.rtt_s: list[float] = []      # HIL_SENSOR written -> its reply read
+        self.stale_commands = 0           # periods that went on with an older period's command
+        self._sent_at: dict[int, float] = {}
+        # stall detection: since when the FC has left frames unanswered. It starts at the first
+        # write after the last reply, so a pause of the bench itself (nothing written) is no stall
+        self._unanswered_since: float | None = None
+        self._next_stats_us = 1_000_000
+        self._marks = (0, 0, 0, 0)        # errors, round trips, missed, stale at the last stats
+
+    @property
+    def policy(self) -> str:
+        return self.writer.policy if self.writer is not None else "not started"
+
+    def attach(self) -> None:
+        b = self.bench
+        assert b.endpoint is not None
+        inner = b.endpoint.link
+        try:
+            fd = inner.fileno()
+        except (OSError, ValueError) as exc:
+            raise LinkError(f"link {inner.url}: real time needs a file descriptor to write at deadlines ({exc})") from exc
+        self.writer = hil_core.DeadlineWriter(fd, self.period_s, name=inner.url)
+        self.link = DeadlineLink(inner, self.writer)
+        b.endpoint.link = self.link
+
+    def begin(self, sim_time_s: float) -> None:
+        assert self.link is not None
+        if self._anchor is None:
+            self._anchor = (hil_core.monotonic_ns(), sim_time_s)
+        wall0, sim0 = self._anchor
+        deadline = wall0 + round((sim_time_s - sim0) * 1e9)
+        late_ns = hil_core.monotonic_ns() - deadline
+        period_ns = round(self.period_s * 1e9)
+        if late_ns > period_ns:  # paused: move on to the next deadline, phase kept
+            passed = late_ns // period_ns + 1
+            self.passed_deadlines += passed
+            self._anchor = (wall0 + passed * period_ns, sim0)
+            deadline += passed * period_ns
+        self._deadline_ns = deadline
+        self.link.deadline_ns = self._deadline_ns
+        self.link.last_seq = None
+
+    def controls(self, t_us: int, fc_up: bool) -> list[float]:
+        b = self.bench
+        link, writer = self.link, self.writer
+        assert link is not None and writer is not None
+        seq = link.last_seq if link.last_seq is not None else writer.submit(b"", self._deadline_ns)  # pace alone
+        # until the write, read what arrives (late replies of earlier periods): round trips stay true
+        while fc_up and (left := (self._deadline_ns - hil_core.monotonic_ns()) * 1e-9) > self.IDLE_SPIN_S:
+            self._read_replies(left - self.IDLE_SPIN_S, t_us)
+        if not fc_up and (left := (self._deadline_ns - hil_core.monotonic_ns()) * 1e-9) > 0:
+            time.sleep(left)  # nobody to read from
+        try:
+            _, written_ns = writer.wait(seq, self.WRITE_TIMEOUT_S)
+        except (OSError, TimeoutError) as exc:
+            raise b._fc_error(t_us, str(exc)) from exc
+        self.errors_s += writer.take_errors()
+        self.missed_deadlines = writer.counts[2] + self.passed_deadlines
+        link.deadline_ns = 0  # writes outside a period (a restart's hello) go at once
+        if not fc_up:
+            return list(NO_CONTROLS)
+        sent = written_ns * 1e-9
+        self._sent_at.setdefault(t_us, sent)
+        if self._unanswered_since is None:
+            self._unanswered_since = sent
+        return self._latest(t_us, sent + b.config.reply_window_s)
+
+    def _read_replies(self, timeout_s: float, t_us: int) -> None:
+        b = self.bench
+        assert b.endpoint is not None
+        try:
+            frames = b.endpoint.receive(timeout_s)
+        except LinkClosedError as exc:
+            raise b._fc_error(t_us, str(exc)) from exc
+        self._take(frames)
+
+    def _take(self, frames: list) -> None:
+        now = time.monotonic()
+        b = self.bench
+        for f in frames:
+            msg = f.msg
+            if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
+                sent = self._sent_at.pop(msg.time_usec, None)
+                if sent is not None:
+                    self.rtt_s.append(now - sent)
+                self.last_controls = list(msg.controls)
+                self._unanswered_since = None
+            elif b.gcs is None:
+                b._hear([f])
+
+    def _latest(self, t_us: int, until: float) -> list[float]:
+        """The latest reply in hand: this period's if it comes by `until` (wall), as a
+        firmware's fast loop answers within its period; late, the previous command stands."""
+        b = self.bench
+        assert b.endpoint is not None
+        try:
+            self._take(b.endpoint.drain())
+            while t_us in self._sent_at and (left := until - time.monotonic()) > 0:
+                self._take(b.endpoint.receive(left))
+        except LinkClosedError as exc:
+            raise b._fc_error(t_us, str(exc)) from exc
+        now = time.monotonic()
+        if t_us in self._sent_at:
+            self.stale_commands += 1
+        if t_us >= self._next_stats_us:
+            self._next_stats_us = t_us + 1_000_000
+            b._pending.append(("realtime", t_us * 1000, self.stats()))
+        if len(self._sent_at) > 1000:  # replies that never came: keep the map bounded
+            for k in sorted(self._sent_at)[:-1000]:
+                del self._sent_at[k]
+        since = self._unanswered_since
+        if since is not None and now - since > b.config.stall_timeout_s:
+            raise b._fc_error(t_us, f"stalled: no reply for {now - since:.3f} s of frames written "
+                                    f"(limit {b.config.stall_timeout_s} s, real time)")
+        reason = b.target.health()
+        if reason:
+            raise b._fc_error(t_us, reason)
+        return self.last_controls
+
+    def stats(self) -> dict:
+        """Jitter since the last call: period error (write minus deadline), sensor-to-actuator
+        latency (HIL_SENSOR written to its reply read), missed deadlines, stale commands."""
+        e0, r0, m0, s0 = self._marks
+        errs = sorted(self.errors_s[e0:])
+        rtts = sorted(self.rtt_s[r0:])
+        self._marks = (e0 + len(errs), r0 + len(rtts), self.missed_deadlines, self.stale_commands)
+        q = lambda xs, p: xs[round(p * (len(xs) - 1))] * 1e3 if xs else math.nan
+        return {"periods": len(errs), "period_err_p50_ms": q(errs, 0.5), "period_err_p99_ms": q(errs, 0.99),
+                "period_err_max_ms": errs[-1] * 1e3 if errs else math.nan, "latency_p50_ms": q(rtts, 0.5),
+                "latency_p99_ms": q(rtts, 0.99), "latency_max_ms": rtts[-1] * 1e3 if rtts else math.nan,
+                "missed_deadlines": self.missed_deadlines - m0, "stale_commands": self.stale_commands - s0}
+
+    def reset_replies(self) -> None:
+        self._unanswered_since = None  # stall detection starts again with the next write
+        self._sent_at.clear()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def make_pacing(bench: "Bench", lockstep: bool) -> Pacing:
+    return (LockstepPacing if lockstep else RealtimePacing)(bench)

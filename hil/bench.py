@@ -14,7 +14,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -112,6 +112,7 @@ class Timing:
     physics_s: float = 0.0     # mj_step x substeps
     wall_s: float = 0.0
     sim_s: float = 0.0
+    cpu_s: list[float] = field(default_factory=list)  # the bench thread's CPU per period (waits cost none)
 
 
 class Bench:
@@ -498,6 +499,7 @@ class Bench:
         assert self._started and self.endpoint is not None, "Bench.start() first"
         pc = time.perf_counter
         tm = self.timing
+        c0 = time.thread_time()
         t0 = pc()
         ph = self.physics
         self.pacing.begin(ph.time_s)
@@ -624,6 +626,7 @@ class Bench:
         tm.apply_s += t5 - t4
         tm.physics_s += t6 - t5
         tm.wall_s += t6 - t0
+        tm.cpu_s.append(time.thread_time() - c0)
         tm.sim_s += ph.control_period_s
 
     def _link_stats(self) -> dict:

@@ -12,7 +12,12 @@ Figures come from one run on this machine, as ratios, never as a pass/fail test:
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 import tempfile
+import termios
+import tty
 import time
 from pathlib import Path
 
@@ -166,6 +171,61 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
             "floor_periods": floor["periods"], "floor_p50_ms": floor["err_p50_ms"], "floor_p99_ms": floor["err_p99_ms"],
             "floor_max_ms": floor["err_max_ms"], "floor_missed": floor["missed"], "floor_late_1ms": floor["late_1ms"],
             "floor_policy": floor["policy"], "floor_spin_ms": floor["spin_s"] * 1e3}
+
+
+def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
+    """The bench alone in real time, as with real hardware: its serial target on a pty whose far
+    end is a peer that only echoes (hil/echo_peer.py); the robot held still. The bench's own CPU
+    per period (sensors to actuators, recording included) and its period error, beside the floor."""
+    master, slave = os.openpty()
+    tty.setraw(slave, termios.TCSANOW)
+    slave_path = os.ttyname(slave)
+    peer = subprocess.Popen([sys.executable, "-m", "hil.echo_peer", "--fd", str(master)], pass_fds=(master,),
+                            stdin=subprocess.DEVNULL)
+    os.close(master)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            b = Bench(BenchConfig(out_dir=Path(tmp), fc=f"serial:{slave_path},921600", vehicle_path=vehicle_path,
+                                  stall_timeout_s=1.0))
+            with b:
+                os.close(slave)  # the bench has its own: the peer sees the bench close
+                slave = -1
+                b.hold_at_pitch(0.0)
+                b.run_for(0.5)  # start-up out of the figures
+                b.reset_timing()
+                pacing = b.pacing
+                assert isinstance(pacing, RealtimePacing)
+                n0 = len(pacing.errors_s)
+                missed0 = pacing.missed_deadlines
+                b.run_for(sim_s)
+                cpu = sorted(b.timing.cpu_s)
+    finally:
+        if slave >= 0:
+            os.close(slave)
+        try:
+            peer.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            peer.kill()
+            peer.wait()
+    floor = realtime_floor(1.0 / b.physics.control_period_s, sim_s)
+    errors = pacing.errors_s[n0:]
+    return {"periods": len(errors), "bench_cpu_us": cpu[len(cpu) // 2] * 1e6 if cpu else math.nan,
+            "bench_cpu_p99_us": cpu[min(len(cpu) - 1, int(0.99 * len(cpu)))] * 1e6 if cpu else math.nan,
+            "period_err_p50_ms": _quantile_ms(errors, 0.5), "period_err_p99_ms": _quantile_ms(errors, 0.99),
+            "missed_deadlines": pacing.missed_deadlines - missed0, "rate_hz": 1.0 / b.physics.control_period_s,
+            "floor_p99_ms": floor["err_p99_ms"], "floor_missed": floor["missed"], "floor_policy": floor["policy"]}
+
+
+def format_realtime_alone_report(r: dict) -> str:
+    return "\n".join([
+        f"the bench alone in real time, {r['rate_hz']:.0f} Hz, against a peer that only echoes (serial target, pty):",
+        f"  {r['periods']} periods, {r['missed_deadlines']} missed deadlines; the bench's own CPU a period "
+        f"(sensors to actuators, recording included) p50 {r['bench_cpu_us']:.0f} us, p99 {r['bench_cpu_p99_us']:.0f} us",
+        f"  period error p50 {r['period_err_p50_ms']:.3f} ms, p99 {r['period_err_p99_ms']:.3f} ms; native floor "
+        f"({r['floor_policy']}) p99 {r['floor_p99_ms']:.3f} ms, {r['floor_missed']} missed",
+        f"bench_cpu_us={r['bench_cpu_us']:.0f} period_err_p99_ms={r['period_err_p99_ms']:.3f} "
+        f"floor_p99_ms={r['floor_p99_ms']:.3f}",
+    ])
 
 
 def format_realtime_report(r: dict) -> str:

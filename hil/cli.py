@@ -59,11 +59,18 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .benchmark import format_realtime_report, format_report, run_benchmark, run_realtime_benchmark
     kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
+    if args.no_fc and not args.realtime:
+        print("hil bench: --no-fc measures the bench alone in real time; add --realtime", file=sys.stderr)
+        return 2
+    if args.no_fc:
+        from .benchmark import format_realtime_alone_report, run_realtime_alone
+        print(format_realtime_alone_report(run_realtime_alone(sim_s=args.seconds or 60.0, **kw)))
+        return 0
     if args.realtime:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
-        print(format_realtime_report(run_realtime_benchmark(sim_s=min(args.seconds, 10.0), fc=fc, **kw)))
+        print(format_realtime_report(run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
         return 0
-    r = run_benchmark(sim_s=args.seconds, fc=args.fc, **kw)
+    r = run_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)
     print(format_report(r))
     return 0
 
@@ -145,11 +152,13 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--signing-key", help="MAVLink 2 signing on the HIL and GCS links, with this key file")
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="benchmark the bench: real-time factors and a per-period breakdown")
-    b.add_argument("--seconds", type=float, default=20.0, help="sim seconds of the full-stack run")
+    b.add_argument("--seconds", type=float, help="sim seconds of the run (default 20 lockstep, 60 real time)")
     b.add_argument("--fc", default="loopback")
     b.add_argument("--vehicle", help="vehicle parameter file (its [physics] sets the rates)")
     b.add_argument("--realtime", action="store_true",
                    help="wall-clock mode, as with real hardware: period error and round-trip statistics")
+    b.add_argument("--no-fc", action="store_true",
+                   help="with --realtime: the bench alone, against a peer that only echoes (its own CPU a period)")
     b.set_defaults(func=cmd_bench)
     s = sub.add_parser("serve", help="the sim and a flight controller in real time until Ctrl-C, for QGroundControl, "
                                      "MAVProxy or MAVSDK")

@@ -49,6 +49,25 @@ def test_hil_bench_realtime_prints_the_figures_line():
     assert all(float(kv.split("=")[1]) >= 0 for kv in last.split())
 
 
+def test_hil_bench_realtime_no_fc_measures_the_bench_alone_and_leaves_no_peer():
+    import subprocess
+    import sys
+    from pathlib import Path
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "--realtime", "--no-fc", "--seconds", "1"],
+                       cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.strip().splitlines()
+    keys = [kv.split("=")[0] for kv in lines[-1].split()]
+    assert keys == ["bench_cpu_us", "period_err_p99_ms", "floor_p99_ms"]
+    assert float(lines[-1].split()[0].split("=")[1]) > 0  # the bench did work in its periods
+    assert "400 periods" in r.stdout  # 1 s at 400 Hz, each one answered by the peer
+    left = subprocess.run(["pgrep", "-f", "hil.echo_peer"], capture_output=True, text=True).stdout.split()
+    assert not left, f"echo peers left behind: {left}"
+    bad = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "--no-fc"], capture_output=True, text=True,
+                         timeout=60, cwd=Path(__file__).resolve().parent.parent)
+    assert bad.returncode == 2 and "--no-fc measures the bench alone in real time" in bad.stderr
+
+
 def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
     b = make_bench("rt_restart", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)
     b.hold_at_pitch(0.0)

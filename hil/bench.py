@@ -495,31 +495,61 @@ class Bench:
         self._pending += [(k, t_ns, v) for k, v in rows]
 
     def step(self) -> None:
-        """One control period."""
+        """One control period, read as dm_control's: before the step (the FC's life, sense,
+        send, record), the exchange with the FC as the pacing paces it, the physics steps,
+        after the step. Each part is one method below, in this order."""
         assert self._started and self.endpoint is not None, "Bench.start() first"
-        pc = time.perf_counter
-        tm = self.timing
-        c0 = time.thread_time()
-        t0 = pc()
+        tm, pc = self.timing, time.perf_counter
+        c0, t0 = time.thread_time(), pc()
+        self.pacing.begin(self.physics.time_s)
+        fc_up = self._fc_life()
+        s, fields_updated, send_range = self.sensor_faults.apply(self.sensors.sample())
+        t1 = pc()
+        self._send(s, fields_updated, send_range, fc_up)
+        t2 = pc()
+        self._record(s)
+        t3 = pc()
+        hil_controls = self.pacing.controls(s.time_us, fc_up)
+        controls = self._exchange(s.time_us, fc_up, hil_controls)
+        t4 = pc()
+        self._apply(s.time_us, controls, hil_controls)
+        t5 = pc()
+        self._physics_step(s.time_us)
+        t6 = pc()
+        self._after_step()
+        tm.cycles += 1
+        tm.sensors_s += t1 - t0
+        tm.send_s += t2 - t1
+        tm.record_s += t3 - t2
+        tm.reply_s += t4 - t2
+        tm.apply_s += t5 - t4
+        tm.physics_s += t6 - t5
+        tm.wall_s += t6 - t0
+        tm.cpu_s.append(time.thread_time() - c0)
+        tm.sim_s += self.physics.control_period_s
+
+    def _fc_life(self) -> bool:
+        """An injected FC kill: restart it when due, hear it boot; whether it is up now."""
         ph = self.physics
-        self.pacing.begin(ph.time_s)
         if self._fc_down_until_s is not None and ph.time_s >= self._fc_down_until_s - 1e-9:
             self._restart_fc()
         if self._fc_booting_since is not None:
             self._poll_boot()
-        fc_up = self.fc_up
         for faulty in (self.faulty_link, self._faulty_gcs):
             if faulty is not None:
                 faulty.now_s = ph.time_s
-        s, fields_updated, send_range = self.sensor_faults.apply(self.sensors.sample())
-        t_us = s.time_us
-        t_ns = t_us * 1000
-        t1 = pc()
+        return self.fc_up
+
+    def _send(self, s: Any, fields_updated: int, send_range: bool, fc_up: bool) -> None:
+        """Everything the FC takes into this cycle, HIL_SENSOR last: the ground station's
+        queue, the CAN nodes' statuses (echoed by the hub before HIL_SENSOR is written), and
+        the HIL link's frames of this period."""
+        t_us, tm = s.time_us, self.timing
         self.vehicle.on_period(t_us)
         if self.can_nodes is not None:
-            tc = pc()
+            tc = time.perf_counter()
             self.can_nodes.publish(t_us)
-            tm.can_tx_s += pc() - tc
+            tm.can_tx_s += time.perf_counter() - tc
         if self.signing is not None and self.pacing.lockstep:
             for ep in (self.endpoint, self.gcs):
                 if ep is not None:
@@ -537,11 +567,22 @@ class Bench:
             data = b"".join(d for d, _ in raw)
             (self.gcs or self.endpoint).send_raw(data, sum(n for _, n in raw))
             self._said(raw=data)
-        msgs = self._queue
-        self._queue = []
+        msgs, self._queue = self._queue, []
         if msgs:
             self._said(msgs)
-        cyc = self._cycle
+        msgs += self._period_messages(s, fields_updated, send_range)
+        assert self.endpoint is not None
+        try:
+            if fc_up:
+                self.endpoint.send(msgs)
+        except LinkClosedError as exc:
+            raise self._fc_error(t_us, str(exc)) from exc
+
+    def _period_messages(self, s: Any, fields_updated: int, send_range: bool) -> list:
+        """The HIL link's schedule: HEARTBEAT at 1 Hz, the rangefinder, the wheel encoders and
+        the power module at their rates, and HIL_SENSOR every period, last."""
+        t_us, cyc = s.time_us, self._cycle
+        msgs: list = []
         if t_us >= self._next_heartbeat_us:
             self._next_heartbeat_us = t_us + 1_000_000
             msgs.append(hil.heartbeat(mavlink.MAV_TYPE_GENERIC, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
@@ -556,78 +597,80 @@ class Bench:
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
         msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
                                    s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c, fields_updated))
-        try:
-            if fc_up:
-                self.endpoint.send(msgs)
-        except LinkClosedError as exc:
-            raise self._fc_error(t_us, str(exc)) from exc
-        t2 = pc()
-        # While the FC computes its cycle, record what is pending (frames sent and received,
-        # last period's applied actuators) and the ground truth the sensors saw.
+        return msgs
+
+    def _record(self, s: Any) -> None:
+        """While the FC computes its cycle: what is pending (frames sent and received, last
+        period's actuators), the sensors, and the ground truth they saw."""
         rec = self.recorder
-        if rec is not None:
-            self._pending.append(("sensors", t_ns, _sensor_values(s)))
-            self._flush_pending()
-            gt_flat = ph.ground_truth_vector()
-            rec.proto_flat("ground_truth", t_ns, gt_flat)
-            if cyc % self._tf_div == 0:
-                rec.frame_transforms(t_ns, self._transforms(ground_truth_from_vector(gt_flat)))
-            if t_us >= self._next_link_stats_us:
-                self._next_link_stats_us = t_us + 1_000_000
-                rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
-        t3 = pc()
-        controls = hil_controls = self.pacing.controls(t_us, fc_up)
+        if rec is None:
+            return
+        t_us = s.time_us
+        t_ns = t_us * 1000
+        self._pending.append(("sensors", t_ns, _sensor_values(s)))
+        self._flush_pending()
+        gt_flat = self.physics.ground_truth_vector()
+        rec.proto_flat("ground_truth", t_ns, gt_flat)
+        if self._cycle % self._tf_div == 0:
+            rec.frame_transforms(t_ns, self._transforms(ground_truth_from_vector(gt_flat)))
+        if t_us >= self._next_link_stats_us:
+            self._next_link_stats_us = t_us + 1_000_000
+            rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
+
+    def _exchange(self, t_us: int, fc_up: bool, hil_controls: list[float]) -> list[float]:
+        """After the FC's HIL reply: its GCS traffic of this cycle, and the servo and wheel
+        commands, which come from the CAN bus when there is one, not from HIL."""
         if self.gcs is not None and fc_up:  # the FC sent this cycle's GCS traffic before its HIL reply
             self._hear(self.gcs.drain())
         nodes = self.can_nodes
-        if nodes is not None:  # servo and wheel commands come from the CAN bus, not from HIL
-            tc = pc()
-            try:
-                nodes.take_commands(t_us, block=self.pacing.lockstep and fc_up)
-            except (CanTimeout, OSError, can.CanError) as exc:
-                raise self._fc_error(t_us, str(exc)) from exc
-            tm.can_rx_s += pc() - tc
-            controls = list(controls)
-            tilt_range = self.params.servo.range_rad
-            for i in range(2):
-                # a real servo's measured angle replaces the modelled servo's command
-                measured = nodes.measured_tilt_rad.get(i)
-                controls[hil.CH_TILT[i]] = nodes.tilt_units[i] if measured is None else measured / tilt_range
-                controls[hil.CH_WHEEL[i]] = nodes.wheel_duty[i]
-            if self.recorder is not None:
-                self._pending += [("can_rx", t_ns, _can_bytes(m)) for m in nodes.frames_rx]
-                self._pending += [("can_tx", t_ns, _can_bytes(m)) for m in nodes.frames_tx]
-            nodes.frames_rx.clear()
-            nodes.frames_tx.clear()
-            if t_us >= self._next_can_stats_us and self.recorder is not None:
-                self._next_can_stats_us = t_us + 1_000_000
-                self._pending.append(("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate)))
-        t4 = pc()
-        cmd = self.actuator_map.command(controls, self.power.voltage_v)  # a sagging pack gives less thrust
+        if nodes is None:
+            return hil_controls
+        tc = time.perf_counter()
+        try:
+            nodes.take_commands(t_us, block=self.pacing.lockstep and fc_up)
+        except (CanTimeout, OSError, can.CanError) as exc:
+            raise self._fc_error(t_us, str(exc)) from exc
+        self.timing.can_rx_s += time.perf_counter() - tc
+        controls = list(hil_controls)
+        tilt_range = self.params.servo.range_rad
+        for i in range(2):
+            # a real servo's measured angle replaces the modelled servo's command
+            measured = nodes.measured_tilt_rad.get(i)
+            controls[hil.CH_TILT[i]] = nodes.tilt_units[i] if measured is None else measured / tilt_range
+            controls[hil.CH_WHEEL[i]] = nodes.wheel_duty[i]
+        t_ns = t_us * 1000
+        if self.recorder is not None:
+            self._pending += [("can_rx", t_ns, _can_bytes(m)) for m in nodes.frames_rx]
+            self._pending += [("can_tx", t_ns, _can_bytes(m)) for m in nodes.frames_tx]
+        nodes.frames_rx.clear()
+        nodes.frames_tx.clear()
+        if t_us >= self._next_can_stats_us and self.recorder is not None:
+            self._next_can_stats_us = t_us + 1_000_000
+            self._pending.append(("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate)))
+        return controls
+
+    def _apply(self, t_us: int, controls: list[float], hil_controls: list[float]) -> None:
+        """Controls -> actuator set-points: a sagging pack gives less thrust; actuator faults."""
+        ph = self.physics
+        cmd = self.actuator_map.command(controls, self.power.voltage_v)
         cmd = self.actuator_faults.apply(cmd, ph.tilt_setpoint_rad)
         ph.apply(cmd)
-        if rec is not None:
-            self._pending.append(("actuators", t_ns, [t_us * 1e-6, *cmd.thrust_n, *cmd.tilt_rad,  # ACTUATORS_LAYOUT
-                                                      *cmd.wheel_voltage_v, *hil_controls[:6]]))
-        t5 = pc()
+        if self.recorder is not None:
+            self._pending.append(("actuators", t_us * 1000, [t_us * 1e-6, *cmd.thrust_n, *cmd.tilt_rad,  # ACTUATORS_LAYOUT
+                                                             *cmd.wheel_voltage_v, *hil_controls[:6]]))
+
+    def _physics_step(self, t_us: int) -> None:
+        """One control period of physics (substeps in one call), then the power model over it."""
+        ph = self.physics
         ph.step()
         ps = self.power.step(t_us * 1e-6, *ph.power_inputs(), ph.control_period_s)
-        if rec is not None:
-            self._pending.append(("power", t_ns, _power_values(ps)))
-        t6 = pc()
-        self._cycle = cyc + 1
+        if self.recorder is not None:
+            self._pending.append(("power", t_us * 1000, _power_values(ps)))
+
+    def _after_step(self) -> None:
+        self._cycle += 1
         for fn, out in self._traces:
-            out.append((ph.time_s, fn(self)))
-        tm.cycles += 1
-        tm.sensors_s += t1 - t0
-        tm.send_s += t2 - t1
-        tm.record_s += t3 - t2
-        tm.reply_s += t4 - t2
-        tm.apply_s += t5 - t4
-        tm.physics_s += t6 - t5
-        tm.wall_s += t6 - t0
-        tm.cpu_s.append(time.thread_time() - c0)
-        tm.sim_s += ph.control_period_s
+            out.append((self.physics.time_s, fn(self)))
 
     def _link_stats(self) -> dict:
         out = {}

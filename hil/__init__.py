@@ -1,0 +1,34 @@
+"""DoubleBee HIL bench. `from hil import ...` is the plan API (hil/plan.py): what test plans
+import, and all they import besides the standard library and pytest.
+
+`import hil` stays cheap (the CLI and every `hil.*` module pass through here): the plan API's
+names are loaded from hil.plan on first use (PEP 562), not when the package is imported.
+"""
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (type checkers read it as such)
+
+# the same list as hil.plan.__all__ (tests/test_plan_api.py checks it)
+__all__ = [
+    "Mode", "MavResult", "MavCmd", "LinkFaults",
+    "time_s", "period_s", "truth", "pitch_deg",
+    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg",
+    "settle_time_s", "rms", "overshoot", "window", "step_response",
+]
+
+
+def __getattr__(name: str) -> object:
+    if name in __all__:
+        from . import plan
+        value = getattr(plan, name)
+        globals()[name] = value  # once: later look-ups are plain attributes
+        return value
+    raise AttributeError(f"module 'hil' has no attribute {name!r}")
+
+
+def __dir__() -> list:
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
+    from .plan import (GYRO_CAL_S, AltitudePilot, LinkFaults, MavCmd, MavResult, Mode, overshoot, period_s,
+                       pitch_deg, rms, roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s,
+                       truth, window)

@@ -11,23 +11,38 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from bridges.mavlink_hil import Mode
-from sim_server.physics import GroundTruth
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # for annotations only: importing the pilot (and hil.plan) loads no MuJoCo
+    from sim_server.physics import GroundTruth
+
     from .bench import Bench
     from .vehicle import GroundStation
 
 GYRO_CAL_S = 1.2  # held still this long after boot, the FC's gyro calibration is done
 
 
-def stand_up_and_arm(bench: "Bench", vehicle: "GroundStation", mode: Mode = Mode.GROUND) -> None:
-    """What a person does first: hold the robot upright and still while the FC calibrates
-    its gyro, select the mode, arm, let go."""
-    bench.hold_at_pitch(0.0)
+def stand_up_and_arm(bench: "Bench", vehicle: "GroundStation | None" = None, mode: Mode = Mode.GROUND, *,
+                     pitch_deg: float = 0.0, held: bool = True, throttle: float | None = None) -> None:
+    """What a person does first: put the robot on its wheels at `pitch_deg` and keep it still
+    while the FC calibrates its gyro (GYRO_CAL_S), select the mode, arm, let go.
+
+    held=True: a hand holds it there (any pitch; upright by default) and lets go once armed.
+    held=False: it is laid there and rests on its own (lying flat, at +-90 deg), nothing to
+    let go. throttle: put the throttle stick there before selecting the mode (decoupled mode
+    reads it as the pitch set-point: 0.0 is -90 deg); None leaves the sticks alone.
+    vehicle: the plan's `vehicle` (default: the bench's own, the same object)."""
+    vehicle = bench.vehicle if vehicle is None else vehicle
+    if held:
+        bench.hold_at_pitch(math.radians(pitch_deg))
+    else:
+        bench.place_at_pitch(math.radians(pitch_deg))
     bench.run_for(GYRO_CAL_S)
+    if throttle is not None:
+        vehicle.set_sticks(throttle=throttle)
     vehicle.set_mode(mode)
     vehicle.arm()
-    bench.release()
+    if held:
+        bench.release()
 
 
 @dataclass

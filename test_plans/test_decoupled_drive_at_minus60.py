@@ -5,12 +5,9 @@ returns within 2.5 s and stays within 3 deg while moving; after stopping it osci
 and settles in under 2 s. The pilot holds the pitch with the throttle stick (set-point) and
 drives with the pitch stick (speed). Measured from sim ground truth.
 """
-import math
-
 import pytest
 
-from bridges.mavlink_hil import Mode
-from hil.analysis import settle_time_s
+from hil import Mode, pitch_deg, settle_time_s, stand_up_and_arm, time_s, truth
 
 pytestmark = pytest.mark.hil
 
@@ -24,21 +21,18 @@ SETTLE_BAND_DEG = 1.0
 
 def test_decoupled_drive_at_minus60(bench, vehicle, measure):
     throttle = (HOLD_DEG / 90.0 + 1.0) / 2.0
-    bench.place_at_pitch(math.radians(-90.0))
-    bench.run_for(1.2)  # lying still: gyro calibration
-    vehicle.set_sticks(throttle=0.0)
-    vehicle.set_mode(Mode.DECOUPLED)
-    vehicle.arm()
+    # lying still on its back while the FC calibrates its gyro; throttle stick at -90 deg, armed
+    stand_up_and_arm(bench, vehicle, Mode.DECOUPLED, pitch_deg=-90.0, held=False, throttle=0.0)
     vehicle.set_sticks(throttle=throttle)
-    pitch_err = lambda: math.degrees(bench.physics.pitch_rad()) - HOLD_DEG
+    pitch_err = lambda: pitch_deg(bench) - HOLD_DEG
     bench.wait_and_maintain(pitch_err, 0.0, 1.0, 2.0, 8.0, "holding -60 deg before driving")
-    x0 = bench.physics.ground_truth().position_m[0]
+    x0 = truth(bench).position_m[0]
 
     vehicle.set_sticks(throttle=throttle, pitch=DRIVE_STICK)
-    t_start = bench.physics.time_s
-    drive = bench.run_for(DRIVE_S, probe=lambda b: (pitch_err(), b.physics.ground_truth().velocity_m_s[0]))
+    t_start = time_s(bench)
+    drive = bench.run_for(DRIVE_S, probe=lambda b: (pitch_err(), truth(b).velocity_m_s[0]))
     vehicle.set_sticks(throttle=throttle, pitch=0.0)
-    t_stop = bench.physics.time_s
+    t_stop = time_s(bench)
     after = bench.run_for(AFTER_S, probe=lambda b: pitch_err())
 
     t = [ti for ti, _ in drive]
@@ -48,7 +42,7 @@ def test_decoupled_drive_at_minus60(bench, vehicle, measure):
     ret = settle_time_s(t, err, RETURN_BAND_DEG, t0=t_start)
     measure("return_time_s", ret, "s", high=2.5)
     measure("pitch_error_while_moving_deg", max(abs(e) for ti, e in zip(t, err) if ti - t_start >= ret), "deg", high=3.0)
-    measure("distance_driven_m", bench.physics.ground_truth().position_m[0] - x0, "m", low=0.5)
+    measure("distance_driven_m", truth(bench).position_m[0] - x0, "m", low=0.5)
     measure("speed_while_moving_m_s", sum(v for _, (_, v) in drive[len(drive) // 2:]) / (len(drive) - len(drive) // 2),
             "m/s", low=0.1)
     ta = [ti for ti, _ in after]

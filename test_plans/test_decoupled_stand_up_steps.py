@@ -5,12 +5,9 @@ overshoot, descending (towards lying flat) is faster with overshoot; near uprigh
 oscillates by +-3 deg. The pilot commands the pitch with the throttle stick, which decoupled
 mode reads as the pitch set-point (docs/wire.md). Measured from sim ground truth.
 """
-import math
-
 import pytest
 
-from bridges.mavlink_hil import Mode
-from hil.analysis import step_response
+from hil import Mode, pitch_deg, stand_up_and_arm, step_response, time_s
 
 pytestmark = pytest.mark.hil
 
@@ -27,21 +24,19 @@ def throttle_for(pitch_deg: float) -> float:
 
 
 def test_decoupled_stand_up_steps(bench, vehicle, measure):
-    bench.place_at_pitch(math.radians(START_DEG))
-    bench.run_for(1.2)  # lying still: gyro calibration
-    vehicle.set_sticks(throttle=throttle_for(START_DEG))
-    vehicle.set_mode(Mode.DECOUPLED)
-    vehicle.arm()
-    pitch_deg = lambda: math.degrees(bench.physics.pitch_rad())
+    # lying still while the FC calibrates its gyro; throttle stick at the start pitch, armed
+    stand_up_and_arm(bench, vehicle, Mode.DECOUPLED, pitch_deg=START_DEG, held=False,
+                     throttle=throttle_for(START_DEG))
+    pitch = lambda: pitch_deg(bench)
     prev = START_DEG
     rising, descending = [], []
     for target in STEPS_DEG:
         vehicle.set_sticks(throttle=throttle_for(target))
-        t0 = bench.physics.time_s
-        with bench.trace(lambda b: pitch_deg()) as trace:
-            reached = bench.wait_and_maintain(pitch_deg, target, BAND_DEG, HOLD_S, STEP_S + 2.0,
+        t0 = time_s(bench)
+        with bench.trace(pitch_deg) as trace:
+            reached = bench.wait_and_maintain(pitch, target, BAND_DEG, HOLD_S, STEP_S + 2.0,
                                               f"pitch step to {target:+.0f} deg")
-            bench.run_for(max(0.0, t0 + STEP_S - bench.physics.time_s))
+            bench.run_for(max(0.0, t0 + STEP_S - time_s(bench)))
         t = [ti for ti, _ in trace]
         x = [xi for _, xi in trace]
         r = step_response(t, x, prev, target)

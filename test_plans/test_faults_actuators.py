@@ -12,8 +12,7 @@
 
 import pytest
 
-from bridges.mavlink_hil import Mode
-from hil.pilot import AltitudePilot, roll_pitch_deg, stand_up_and_arm
+from hil import AltitudePilot, Mode, roll_pitch_deg, stand_up_and_arm, time_s, truth
 
 pytestmark = pytest.mark.hil
 
@@ -21,11 +20,10 @@ HOVER_M = 1.0
 
 
 def _hover(bench, vehicle, pilot, seconds):
-    truth = lambda: bench.physics.ground_truth()
-    with bench.trace(lambda b: (roll_pitch_deg(b.physics.ground_truth()), b.physics.ground_truth().position_m[2])) as tr:
-        t0 = bench.physics.time_s
-        while bench.physics.time_s - t0 < seconds:
-            vehicle.set_sticks(throttle=pilot.throttle(truth(), HOVER_M), **pilot.stop_drift(truth()))
+    with bench.trace(lambda b: (roll_pitch_deg(truth(b)), truth(b).position_m[2])) as tr:
+        t0 = time_s(bench)
+        while time_s(bench) - t0 < seconds:
+            vehicle.set_sticks(throttle=pilot.throttle(truth(bench), HOVER_M), **pilot.stop_drift(truth(bench)))
             bench.step()
     return tr
 
@@ -36,9 +34,9 @@ def test_faults_actuators(bench, vehicle, measure):
     pilot = AltitudePilot(hover_throttle=vehicle.get_param("TRANS_T_HOVER"),
                           angle_max_rad=vehicle.get_param("PILOT_ANGLE_MAX"))
     vehicle.set_mode(Mode.AERIAL)
-    t0 = bench.physics.time_s
-    while bench.physics.time_s - t0 < 3.0:  # the takeoff ramp through the transition
-        vehicle.set_sticks(throttle=0.8 * (bench.physics.time_s - t0) / 3.0)
+    t0 = time_s(bench)
+    while time_s(bench) - t0 < 3.0:  # the takeoff ramp through the transition
+        vehicle.set_sticks(throttle=0.8 * (time_s(bench) - t0) / 3.0)
         bench.step()
     _hover(bench, vehicle, pilot, 4.0)
     assert vehicle.mode == Mode.AERIAL
@@ -56,14 +54,14 @@ def test_faults_actuators(bench, vehicle, measure):
     _hover(bench, vehicle, pilot, 1.0)
     measure("servo_false_alarms", sum("stuck" in t for t in vehicle.status_texts), "count", high=0)
     n = len(vehicle.status_texts)
-    t0 = bench.physics.time_s
+    t0 = time_s(bench)
     bench.inject_actuator_fault(servo_stuck=(True, False))
     node = bench.params.can.tilt_left_node
     stuck = lambda: any(f"Servo 0 (node {node}) stuck" in t for t in vehicle.status_texts[n:])
-    while not stuck() and bench.physics.time_s - t0 < 2.0:
+    while not stuck() and time_s(bench) - t0 < 2.0:
         _hover(bench, vehicle, pilot, 0.0025)
-    measure("stuck_servo_named_after_s", bench.physics.time_s - t0, "s",
+    measure("stuck_servo_named_after_s", time_s(bench) - t0, "s",
             low=vehicle.get_param("SRV_MON_TIME"), high=1.0)
-    measure("attitude_at_detection_deg", max(abs(a) for a in roll_pitch_deg(bench.physics.ground_truth())), "deg")
+    measure("attitude_at_detection_deg", max(abs(a) for a in roll_pitch_deg(truth(bench))), "deg")
     bench.run_until(lambda: any("Failsafe: tilt servo stuck" in t for t in vehicle.status_texts[n:]), 0.01,
                     "the landing failsafe")

@@ -8,11 +8,10 @@ import re
 
 import pytest
 
-from hil.pilot import stand_up_and_arm
+from hil import period_s, pitch_deg, stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
-PERIOD_S = 0.0025
 BURST = 8
 BUS_OFF_S = 0.5
 
@@ -30,11 +29,12 @@ def _reports(vehicle, since: int) -> list[tuple[int, int]]:
 def test_faults_can_bus(bench, vehicle, measure):
     stand_up_and_arm(bench, vehicle)
     bench.run_for(2.0)
+    period = period_s(bench)
 
     n = len(vehicle.status_texts)
     bench.inject_can_bus_fault("error_frames", count=BURST)
     took = bench.run_until(lambda: _reports(vehicle, n), 0.5, "the FC reporting the error frames")
-    measure("error_frames_reported_after_s", took, "s", high=2 * PERIOD_S)
+    measure("error_frames_reported_after_s", took, "s", high=2 * period)
     measure("error_frames_reported", _reports(vehicle, n)[0][0], "frames", low=BURST, high=BURST)
     bench.run_for(1.5)  # the FC reports at most once a second
 
@@ -43,19 +43,19 @@ def test_faults_can_bus(bench, vehicle, measure):
     n = len(vehicle.status_texts)
     seen_before = bench.can_nodes.rx.stats.error_frames
     bench.inject_can_bus_fault("bus_off", down_s=BUS_OFF_S)
-    with bench.trace(lambda b: (abs(math.degrees(b.physics.pitch_rad())), list(b.can_nodes.wheel_duty))) as tr:
+    with bench.trace(lambda b: (abs(pitch_deg(b)), list(b.can_nodes.wheel_duty))) as tr:
         took = bench.run_until(lambda: _reports(vehicle, n), 0.5, "the FC reporting the bus-off's error frames")
         bench.run_for(BUS_OFF_S + 2.5)
-    measure("bus_off_errors_reported_after_s", took, "s", high=2 * PERIOD_S)
+    measure("bus_off_errors_reported_after_s", took, "s", high=2 * period)
     measure("bus_off_errors_reported", _reports(vehicle, n)[0][0], "frames", low=bench.BUS_OFF_ERRORS,
             high=bench.BUS_OFF_ERRORS)
     measure("error_frames_seen_by_the_nodes", bench.can_nodes.rx.stats.error_frames - seen_before, "frames",
             low=bench.BUS_OFF_ERRORS, high=bench.BUS_OFF_ERRORS)
     # the wheel drivers' watchdog: driving until command_timeout_s, then stopped until the bus is back
-    t_fault = tr[0][0] - PERIOD_S
+    t_fault = tr[0][0] - period
     stopped = [t - t_fault for t, (_, duty) in tr if duty == [0.0, 0.0] and t - t_fault < BUS_OFF_S]
     wd = bench.params.can.command_timeout_s
-    measure("wheels_stopped_after_s", stopped[0] if stopped else math.inf, "s", low=wd, high=wd + 2 * PERIOD_S)
+    measure("wheels_stopped_after_s", stopped[0] if stopped else math.inf, "s", low=wd, high=wd + 2 * period)
     # 0.3 s with the wheels stopped: it leans, and must stay inside the 20 deg the balance
     # controller is shown to recover from (plan ground_recovery, the paper's ground test)
     measure("max_pitch_through_bus_off_deg", max(p for _, (p, _) in tr), "deg", high=20.0)

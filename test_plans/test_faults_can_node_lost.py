@@ -6,7 +6,7 @@ lost node by STATUSTEXT on the GCS link within its CAN_NODE_TIMEOUT of the last 
 """
 import pytest
 
-from hil.pilot import stand_up_and_arm
+from hil import stand_up_and_arm, time_s
 
 pytestmark = pytest.mark.hil
 
@@ -16,10 +16,10 @@ def test_faults_can_node_lost(bench, vehicle, measure):
     bench.run_for(1.0)
     timeout_s = vehicle.get_param("CAN_NODE_TIMEOUT")
     bench.inject_can_fault("wheel_left", "silent")
-    t0 = bench.physics.time_s
+    t0 = time_s(bench)
     node = bench.params.can.wheel_left_node
     bench.run_until(lambda: any(f"CAN node {node} lost" in t for t in vehicle.status_texts), timeout_s + 2.0,
                     "STATUSTEXT reporting the lost node")
-    measure("node_loss_report_s", bench.physics.time_s - t0, "s", low=timeout_s - 1.0, high=timeout_s + 1.0)
+    measure("node_loss_report_s", time_s(bench) - t0, "s", low=timeout_s - 1.0, high=timeout_s + 1.0)
     bench.run_until(lambda: not vehicle.armed, 0.1, "disarm after the node loss")
-    measure("disarm_after_report_s", bench.physics.time_s - t0, "s", high=timeout_s + 1.1)
+    measure("disarm_after_report_s", time_s(bench) - t0, "s", high=timeout_s + 1.1)

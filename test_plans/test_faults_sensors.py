@@ -2,15 +2,11 @@
 must report a silent or stuck sensor within its documented time, disarm when its IMU is
 lost, and keep balancing through the faults it can live with. Detection times come from
 the FC's own STATUSTEXT; the robot's state from sim ground truth."""
-import math
-
 import pytest
 
-from hil.pilot import stand_up_and_arm
+from hil import period_s, pitch_deg, stand_up_and_arm
 
 pytestmark = pytest.mark.hil
-
-PERIOD_S = 0.0025
 
 
 def _detect(bench, vehicle, text, timeout_s):
@@ -21,19 +17,20 @@ def _detect(bench, vehicle, text, timeout_s):
 def test_faults_sensors(bench, vehicle, measure):
     stand_up_and_arm(bench, vehicle)
     bench.run_for(2.0)
+    period = period_s(bench)
     timeout_s = vehicle.get_param("FS_SENS_TIMEOUT")
     stuck_n = vehicle.get_param("FS_STUCK_SAMPLES")
-    pitch = lambda b: abs(math.degrees(b.physics.pitch_rad()))
+    pitch = lambda b: abs(pitch_deg(b))
 
     bench.inject_sensor_fault("range", "off")
     t = _detect(bench, vehicle, "Sensor lost: range", timeout_s + 0.5)
-    measure("range_off_detected_s", t, "s", low=timeout_s - 0.02, high=timeout_s + 0.02 + 2 * PERIOD_S)
+    measure("range_off_detected_s", t, "s", low=timeout_s - 0.02, high=timeout_s + 0.02 + 2 * period)
     bench.inject_sensor_fault("range", None)
     measure("range_back_detected_s", _detect(bench, vehicle, "Sensor back: range", 0.5), "s", high=0.05)
 
     bench.inject_sensor_fault("baro", "stuck")
     measure("baro_stuck_detected_s", _detect(bench, vehicle, "Sensor lost: baro", 1.0), "s",
-            high=(stuck_n + 1) * PERIOD_S)
+            high=(stuck_n + 1) * period)
     bench.inject_sensor_fault("baro", None)
     _detect(bench, vehicle, "Sensor back: baro", 0.5)
 
@@ -48,6 +45,6 @@ def test_faults_sensors(bench, vehicle, measure):
 
     bench.inject_sensor_fault("imu", "stuck")
     t = _detect(bench, vehicle, "IMU lost, disarming", 1.0)
-    measure("imu_stuck_disarm_s", t, "s", high=(stuck_n + 1) * PERIOD_S)
+    measure("imu_stuck_disarm_s", t, "s", high=(stuck_n + 1) * period)
     bench.run_for(0.1)
     measure("armed_after_imu_lost", float(vehicle.armed), "1", high=0.0)

@@ -4,12 +4,9 @@ The robot is held on its wheels at about -20 deg pitch, the controller is starte
 mode, and the robot is let go. The paper: the pitch overshoots once, then stays near 0 deg.
 All figures are measured from sim ground truth, not from what the FC believes.
 """
-import math
-
 import pytest
 
-from bridges.mavlink_hil import Mode
-from hil.analysis import overshoot, rms, settle_time_s, window
+from hil import Mode, overshoot, pitch_deg, rms, settle_time_s, stand_up_and_arm, time_s, window
 
 pytestmark = pytest.mark.hil
 
@@ -22,13 +19,10 @@ STEADY_WINDOW_S = 5.0
 
 
 def test_ground_recovery(bench, vehicle, measure):
-    bench.hold_at_pitch(math.radians(RELEASE_PITCH_DEG))
-    bench.run_for(1.2)  # the FC calibrates its gyros and settles its attitude on a still robot
-    vehicle.set_mode(Mode.GROUND)
-    vehicle.arm()
-    bench.release()
-    t_release = bench.physics.time_s
-    trace = bench.run_for(RUN_S, probe=lambda b: math.degrees(b.physics.pitch_rad()))
+    # held still at -20 deg while the FC calibrates its gyros and settles its attitude, armed, let go
+    stand_up_and_arm(bench, vehicle, Mode.GROUND, pitch_deg=RELEASE_PITCH_DEG)
+    t_release = time_s(bench)
+    trace = bench.run_for(RUN_S, probe=pitch_deg)
     t = [ti for ti, _ in trace]
     pitch = [p for _, p in trace]
 

@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
+from hil import stand_up_and_arm
 from hil.bench import Bench, BenchConfig
-from hil.benchmark import start_ground_recovery
 
 # For real-time tests of something other than stall detection: a loaded CI machine can pause a
 # process longer than the bench's 100 ms stall limit, and that is not what they test.
@@ -12,7 +12,7 @@ LENIENT_STALL_S = 1.0
 
 def ground_scenario(bench: Bench, seconds: float) -> None:
     """The ground-recovery scenario, shortened: hold at -20 deg, ground mode, arm, release, run."""
-    start_ground_recovery(bench)
+    stand_up_and_arm(bench, pitch_deg=-20.0)  # the plans' helper: the same steps as ground_recovery's start
     bench.run_for(seconds)
 
 

@@ -28,7 +28,7 @@ from bridges.signing import SigningConfig
 from bridges.can.bus import open_bus
 from bridges.can.hub import HubControl
 from sim_server.actuators import ActuatorMap
-from sim_server.can_nodes import ActuatorNodes, CanTimeout
+from devices.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
 from sim_server.faults import ActuatorFaults, SensorFaults
 from sim_server.power import PowerModel, PowerSample
@@ -318,7 +318,7 @@ class Bench:
     def inject_can_bus_fault(self, kind: str, count: int = 1, down_s: float = 0.1) -> None:
         """The CAN bus itself: `error_frames` puts `count` error frames on it (everyone sees
         them); `bus_off` is what a run of errors does to the actuator nodes' side: 32 error
-        frames, then down_s with those nodes off the bus (sim_server/can_nodes.py)."""
+        frames, then down_s with those nodes off the bus (devices/can_nodes.py)."""
         if self.can_nodes is None:
             raise ValueError(f"no CAN bus on {self.target.describe()}")
         if kind not in ("error_frames", "bus_off"):

@@ -263,7 +263,7 @@ class LoopbackFc(FcTarget):
 
 @register_target("sitl-json")
 class SitlJsonFc(FcTarget):
-    """ArduPilot SITL over its JSON backend (`sitl-json:HOST[:PORT]`, sim_server/sitl_json.py).
+    """ArduPilot SITL over its JSON backend (`sitl-json:HOST[:PORT]`, hil/sitl_json.py).
 
     SITL is the FC and paces the physics itself, one step per servo frame, so it is served by
     `hil serve --fc sitl-json`, not stepped by a Bench; its MAVLink ports are its own."""

@@ -143,7 +143,7 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     servo frame, so there is no clock here."""
     from sim_server.physics import DoubleBeePhysics
     from sim_server.sensors import SensorSuite
-    from sim_server.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
+    from hil.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
     from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")

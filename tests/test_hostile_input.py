@@ -122,7 +122,7 @@ def test_dronecan_reassembly_survives_any_frames(frames):
 def sitl_server():
     from sim_server.physics import DoubleBeePhysics
     from sim_server.sensors import SensorSuite
-    from sim_server.sitl_json import ServoMap, SitlJsonServer
+    from hil.sitl_json import ServoMap, SitlJsonServer
     ph = DoubleBeePhysics(load_vehicle(DEFAULT_VEHICLE))
     srv = SitlJsonServer(ph, SensorSuite(ph, 1), ServoMap.load(), port=0)
     yield srv

@@ -11,7 +11,7 @@ import pytest
 
 from sim_server.physics import DoubleBeePhysics
 from sim_server.sensors import SensorSuite
-from sim_server.sitl_json import MAGIC_16, MAGIC_32, ServoMap, SitlJsonServer, quaternion_is_unit
+from hil.sitl_json import MAGIC_16, MAGIC_32, ServoMap, SitlJsonServer, quaternion_is_unit
 from sim_server.vehicle import ConfigError, load_vehicle
 
 

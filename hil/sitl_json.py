@@ -22,11 +22,11 @@ from pathlib import Path
 
 from bridges import mavlink_hil as hil
 
-from .actuators import ActuatorMap
-from .power import PowerModel
-from .physics import DoubleBeePhysics
-from .sensors import SensorSuite
-from .vehicle import ConfigError
+from sim_server.actuators import ActuatorMap
+from sim_server.power import PowerModel
+from sim_server.physics import DoubleBeePhysics
+from sim_server.sensors import SensorSuite
+from sim_server.vehicle import ConfigError
 
 MAGIC_16, MAGIC_32 = 18458, 29569
 _PKT_16 = struct.Struct("<HHI16H")

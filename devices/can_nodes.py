@@ -21,7 +21,7 @@ import can
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import send_frames
 
-from .physics import DoubleBeePhysics
+from sim_server.physics import DoubleBeePhysics
 
 @dataclass
 class NodeSpec:

@@ -35,6 +35,7 @@ from sim_server.power import PowerModel, PowerSample
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
+from .fault_injector import Fault, FaultInjector, LinkFault
 from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
 from .pacing import Pacing, make_pacing
 from .provenance import git_revision, package_versions, vehicle_metadata
@@ -125,6 +126,7 @@ class Bench:
         self.power = PowerModel(self.params)
         self.sensor_faults = SensorFaults(config.seed)   # sim_server/faults.py: none until injected
         self.actuator_faults = ActuatorFaults()
+        self.faults = FaultInjector(self)   # hil/fault_injector.py: every fault, one protocol
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
             signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
@@ -199,7 +201,7 @@ class Bench:
                                             signing=signing)
         self.pacing.attach()  # before any link fault: faults act on what the pacing writes
         if self.config.hil_link_faults is not None:
-            self.inject_link_fault("hil", self.config.hil_link_faults)
+            self.inject(LinkFault("hil", self.config.hil_link_faults))
         if links.gcs is not None:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
                                            tap=lambda d, data: self._tap("gcs_" + d, data), signing=signing)
@@ -293,66 +295,22 @@ class Bench:
         self.physics.hold(False)
         self.event("release")
 
-    def inject_sensor_fault(self, sensor: str, kind: str | None, value: float = 0.0) -> None:
-        """From the next period: `imu`, `mag`, `baro` or `range` `off`, `stuck`, with extra
-        `noise` or a `bias` of `value`; kind None ends it (sim_server/faults.py)."""
-        self.sensor_faults.set(sensor, kind, value)
-        self._fault_record("sensor", sensor=sensor, kind=kind or "cleared", value=value)
+    def inject(self, fault: Fault, at_s: float | None = None, for_s: float | None = None) -> Fault:
+        """Inject a fault (hil/fault_injector.py: SensorFault, ActuatorFault, CanNodeFault,
+        CanBusFault, FcRestart, LinkFault): now, or at `at_s` of sim time; until ended, or for
+        `for_s`. Checked at once: a fault this bench cannot take is a ValueError naming it.
 
-    def inject_can_fault(self, node: str, kind: str, down_s: float = 0.2) -> None:
-        """An emulated CAN node (tilt_left, tilt_right, wheel_left, wheel_right) `reset`s (silent
-        and inert for down_s, then back with its uptime from zero), goes `silent` for good, or
-        reports an `error` (health ERROR, error_count rising) and drives nothing."""
-        if self.can_nodes is None:
-            raise ValueError(f"no CAN bus on {self.target.describe()}")
-        t_us = round(self.physics.time_s * 1e6)
-        actions = {"reset": lambda: self.can_nodes.reset(node, t_us, down_s),
-                   "silent": lambda: self.can_nodes.silence(node), "error": lambda: self.can_nodes.fail(node)}
-        if kind not in actions:
-            raise ValueError(f"CAN fault: unknown kind {kind!r} ({', '.join(actions)})")
-        actions[kind]()
-        self._fault_record("can", node=node, kind=kind, down_s=down_s)
+        While an FC restart's process is gone the bench steps on alone: no HIL frames,
+        propellers unpowered, servos holding, wheel drivers stopping after their command
+        watchdog; ground-station frames go nowhere. In lockstep the bench waits (wall time) for
+        the new FC's HEARTBEAT; in real time the sim runs on while the new process starts. With
+        signing the new FC signs from its clock at boot, past every timestamp its previous life
+        used, so its first frames are accepted."""
+        return self.faults.inject(fault, at_s=at_s, for_s=for_s)
 
-    BUS_OFF_ERRORS = 32   # a transmitter's error counter climbs by 8 per error: past 255 after 32
-
-    def inject_can_bus_fault(self, kind: str, count: int = 1, down_s: float = 0.1) -> None:
-        """The CAN bus itself: `error_frames` puts `count` error frames on it (everyone sees
-        them); `bus_off` is what a run of errors does to the actuator nodes' side: 32 error
-        frames, then down_s with those nodes off the bus (devices/can_nodes.py)."""
-        if self.can_nodes is None:
-            raise ValueError(f"no CAN bus on {self.target.describe()}")
-        if kind not in ("error_frames", "bus_off"):
-            raise ValueError(f"CAN bus fault: unknown kind {kind!r} (error_frames, bus_off)")
-        if self._can_hub is None:
-            raise ValueError(f"CAN bus faults need the loopback CAN hub; {self.target.describe()} has a real "
-                             f"bus (error frames on a real bus need a hardware disruptor)")
-        errors = self.BUS_OFF_ERRORS if kind == "bus_off" else count
-        try:
-            if self._hub_control is None:
-                self._hub_control = HubControl(*self._can_hub)
-            self._hub_control.error_frames(errors)
-        except (OSError, RuntimeError) as exc:  # the hub vanished or stalled
-            raise FcLinkError(f"CAN bus fault {kind!r}: {exc}") from exc
-        if kind == "bus_off":
-            self.can_nodes.bus_off(round(self.physics.time_s * 1e6), down_s)
-        self._fault_record("can_bus", kind=kind, error_frames=errors, down_s=down_s if kind == "bus_off" else 0.0)
-
-    def inject_fc_fault(self, kind: str, down_s: float = 1.0) -> None:
-        """`restart`: the FC process is killed now and started again down_s of sim time later
-        on the same links, as after a watchdog reset or a brown-out. While it is gone the bench
-        steps on alone: no HIL frames, propellers unpowered, servos holding, wheel drivers
-        stopping after their command watchdog; ground-station frames go nowhere. In lockstep the
-        bench waits (wall time) for the new FC's HEARTBEAT; in real time the sim runs on while
-        the new process starts, as it would while real firmware boots. With signing the new FC
-        signs from its clock at boot (HIL time in lockstep, the wall clock in real time), past
-        every timestamp its previous life used, so its first frames are accepted."""
-        if kind != "restart":
-            raise ValueError(f"FC fault: unknown kind {kind!r} (restart)")
-        if not down_s > 0:
-            raise ValueError(f"FC restart: down_s must be > 0, got {down_s!r}")
-        self.target.kill()
-        self._fc_down_until_s = self.physics.time_s + down_s
-        self._fault_record("fc", kind=kind, down_s=down_s)
+    def end_fault(self, fault: Fault) -> None:
+        """End an active fault now (a sensor back, the motor whole again, the link clean)."""
+        self.faults.end(fault)
 
     @property
     def fc_up(self) -> bool:
@@ -395,36 +353,12 @@ class Bench:
             raise FcLinkError(f"{self.target.describe()}: restarted FC not heard within {boot_s:.1f} s (wall)"
                               + (f": {reason}" if reason else ""))
 
-    def inject_actuator_fault(self, thrust_scale: tuple[float, float] = (1.0, 1.0),
-                              servo_stuck: tuple[bool, bool] = (False, False)) -> None:
-        """A propeller motor's thrust times a factor; a tilt servo stuck where it is."""
-        self.actuator_faults.thrust_scale = tuple(thrust_scale)  # type: ignore[assignment]
-        self.actuator_faults.servo_stuck = tuple(servo_stuck)  # type: ignore[assignment]
-        self._fault_record("actuator", thrust_scale=list(thrust_scale), servo_stuck=list(servo_stuck))
-
     def _fault_record(self, target: str, **fields: Any) -> None:
         """Every injected fault: on /hil/faults, and as a `fault` event (the log, the report, hil view)."""
         if self.recorder is not None and not self.recorder.closed:
             t = self.physics.time_s
             self.recorder.json("faults", round(t * 1e9), {"time_s": t, "target": target, **fields})
         self.event("fault", target=target, **fields)
-
-    def inject_link_fault(self, link: str, faults: LinkFaults) -> FaultyLink:
-        """From now on, faults between the bench and the FC on `hil` or `gcs` (bridges/faults.py);
-        recorded as a `fault` event. Times in `faults` are sim times."""
-        ep = {"hil": self.endpoint, "gcs": self.gcs}.get(link)
-        if ep is None:
-            raise ValueError(f"no {link!r} link to inject a fault into ({self.target.describe()})")
-        faulty = ep.link if isinstance(ep.link, FaultyLink) else FaultyLink(ep.link, seed=self.config.seed)
-        faulty.faults = faults
-        ep.link = faulty
-        if link == "hil":
-            self.faulty_link = faulty
-        else:
-            self._faulty_gcs = faulty
-        self._fault_record("link", link=link, **{k: (list(v) if isinstance(v, tuple) else v)
-                                                for k, v in vars(faults).items()})
-        return faulty
 
     def event(self, kind: str, /, **fields: Any) -> None:
         """A plan or bench event: on /hil/events as JSON, and as a line on /hil/log."""
@@ -502,6 +436,7 @@ class Bench:
         tm, pc = self.timing, time.perf_counter
         c0, t0 = time.thread_time(), pc()
         self.pacing.begin(self.physics.time_s)
+        self.faults.tick()
         fc_up = self._fc_life()
         s, fields_updated, send_range = self.sensor_faults.apply(self.sensors.sample())
         t1 = pc()

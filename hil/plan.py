@@ -9,7 +9,9 @@ the same whatever is behind the bench, and this module is the one place to chang
 
 - the vehicle's vocabulary: `Mode` (HEARTBEAT.custom_mode), `MavResult` (COMMAND_ACK.result),
   `MavCmd` (the COMMAND_LONG ids plans send with `vehicle.try_command`);
-- faults: `LinkFaults` (what `bench.inject_link_fault(link, faults)` applies);
+- faults, for `bench.inject(fault, at_s=None, for_s=None)` and `bench.end_fault(fault)`
+  (hil/fault_injector.py): `SensorFault`, `ActuatorFault`, `CanNodeFault`, `CanBusFault`,
+  `FcRestart`, `LinkFault` (with `LinkFaults`, what a link fault applies);
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
 - the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`;
 - signal measures on sim-time traces: `settle_time_s`, `rms`, `overshoot`, `window`,
@@ -25,6 +27,7 @@ from bridges.faults import LinkFaults
 from bridges.mavlink_hil import Mode
 
 from .analysis import overshoot, rms, settle_time_s, step_response, window
+from .fault_injector import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
 from .pilot import GYRO_CAL_S, AltitudePilot, roll_pitch_deg, stand_up_and_arm
 
 if TYPE_CHECKING:
@@ -34,6 +37,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "Mode", "MavResult", "MavCmd", "LinkFaults",
+    "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg",
     "settle_time_s", "rms", "overshoot", "window", "step_response",

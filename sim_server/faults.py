@@ -29,14 +29,14 @@ _FIELDS = {"imu": hil.FIELDS_ACCEL | hil.FIELDS_GYRO, "mag": hil.FIELDS_MAG,
 
 
 @dataclass(frozen=True)
-class SensorFault:
+class ActiveSensorFault:
     kind: str
     value: float = 0.0
 
 
 class SensorFaults:
     def __init__(self, seed: int) -> None:
-        self.active: dict[str, SensorFault] = {}
+        self.active: dict[str, ActiveSensorFault] = {}
         self._rng = np.random.default_rng(seed + 7919)  # a stream of its own: no fault, same noise as before
         self._last: SensorSample | None = None
         self._stuck: dict[str, SensorSample] = {}
@@ -50,7 +50,7 @@ class SensorFaults:
             return
         if kind not in KINDS:
             raise ValueError(f"sensor fault: unknown kind {kind!r} (one of {', '.join(KINDS)})")
-        self.active[sensor] = SensorFault(kind, float(value))
+        self.active[sensor] = ActiveSensorFault(kind, float(value))
         if kind == "stuck" and self._last is not None:
             self._stuck[sensor] = self._last
 

@@ -12,7 +12,7 @@
 
 import pytest
 
-from hil import AltitudePilot, Mode, roll_pitch_deg, stand_up_and_arm, time_s, truth
+from hil import ActuatorFault, AltitudePilot, Mode, roll_pitch_deg, stand_up_and_arm, time_s, truth
 
 pytestmark = pytest.mark.hil
 
@@ -41,7 +41,7 @@ def test_faults_actuators(bench, vehicle, measure):
     _hover(bench, vehicle, pilot, 4.0)
     assert vehicle.mode == Mode.AERIAL
 
-    bench.inject_actuator_fault(thrust_scale=(0.85, 1.0))
+    weak = bench.inject(ActuatorFault(thrust_scale=(0.85, 1.0)))
     tr = _hover(bench, vehicle, pilot, 5.0)
     late = [x for t, x in tr if t >= tr[0][0] + 2.0]
     measure("weak_motor_max_roll_deg", max(abs(a[0]) for _, (a, _) in tr), "deg", high=15.0)
@@ -50,12 +50,12 @@ def test_faults_actuators(bench, vehicle, measure):
 
     assert vehicle.armed and vehicle.mode == Mode.AERIAL
 
-    bench.inject_actuator_fault()  # the motor is whole again
+    bench.end_fault(weak)  # the motor is whole again
     _hover(bench, vehicle, pilot, 1.0)
     measure("servo_false_alarms", sum("stuck" in t for t in vehicle.status_texts), "count", high=0)
     n = len(vehicle.status_texts)
     t0 = time_s(bench)
-    bench.inject_actuator_fault(servo_stuck=(True, False))
+    bench.inject(ActuatorFault(servo_stuck=(True, False)))
     node = bench.params.can.tilt_left_node
     stuck = lambda: any(f"Servo 0 (node {node}) stuck" in t for t in vehicle.status_texts[n:])
     while not stuck() and time_s(bench) - t0 < 2.0:

@@ -8,7 +8,7 @@ import re
 
 import pytest
 
-from hil import period_s, pitch_deg, stand_up_and_arm
+from hil import CanBusFault, period_s, pitch_deg, stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -32,7 +32,7 @@ def test_faults_can_bus(bench, vehicle, measure):
     period = period_s(bench)
 
     n = len(vehicle.status_texts)
-    bench.inject_can_bus_fault("error_frames", count=BURST)
+    bench.inject(CanBusFault("error_frames", count=BURST))
     took = bench.run_until(lambda: _reports(vehicle, n), 0.5, "the FC reporting the error frames")
     measure("error_frames_reported_after_s", took, "s", high=2 * period)
     measure("error_frames_reported", _reports(vehicle, n)[0][0], "frames", low=BURST, high=BURST)
@@ -42,15 +42,15 @@ def test_faults_can_bus(bench, vehicle, measure):
     assert BUS_OFF_S < timeout_s  # the premise: the nodes come back before the FC gives them up
     n = len(vehicle.status_texts)
     seen_before = bench.can_nodes.rx.stats.error_frames
-    bench.inject_can_bus_fault("bus_off", down_s=BUS_OFF_S)
+    bench.inject(CanBusFault("bus_off", down_s=BUS_OFF_S))
     with bench.trace(lambda b: (abs(pitch_deg(b)), list(b.can_nodes.wheel_duty))) as tr:
         took = bench.run_until(lambda: _reports(vehicle, n), 0.5, "the FC reporting the bus-off's error frames")
         bench.run_for(BUS_OFF_S + 2.5)
     measure("bus_off_errors_reported_after_s", took, "s", high=2 * period)
-    measure("bus_off_errors_reported", _reports(vehicle, n)[0][0], "frames", low=bench.BUS_OFF_ERRORS,
-            high=bench.BUS_OFF_ERRORS)
+    measure("bus_off_errors_reported", _reports(vehicle, n)[0][0], "frames", low=CanBusFault.BUS_OFF_ERRORS,
+            high=CanBusFault.BUS_OFF_ERRORS)
     measure("error_frames_seen_by_the_nodes", bench.can_nodes.rx.stats.error_frames - seen_before, "frames",
-            low=bench.BUS_OFF_ERRORS, high=bench.BUS_OFF_ERRORS)
+            low=CanBusFault.BUS_OFF_ERRORS, high=CanBusFault.BUS_OFF_ERRORS)
     # the wheel drivers' watchdog: driving until command_timeout_s, then stopped until the bus is back
     t_fault = tr[0][0] - period
     stopped = [t - t_fault for t, (_, duty) in tr if duty == [0.0, 0.0] and t - t_fault < BUS_OFF_S]

@@ -5,7 +5,7 @@ bot cannot stand on one wheel), and then refuse to arm or to enter another groun
 Measured from the FC's STATUSTEXT, HEARTBEAT and COMMAND_ACKs on the GCS link."""
 import pytest
 
-from hil import MavCmd, MavResult, Mode, period_s, stand_up_and_arm, time_s
+from hil import CanNodeFault, MavCmd, MavResult, Mode, period_s, stand_up_and_arm, time_s
 
 pytestmark = pytest.mark.hil
 
@@ -18,7 +18,7 @@ def test_faults_can_driver_error(bench, vehicle, measure):
     status_period_s = 1.0 / bench.params.can.status_rate_hz
     n = len(vehicle.status_texts)
     t0 = time_s(bench)
-    bench.inject_can_fault("wheel_left", "error")
+    bench.inject(CanNodeFault("wheel_left", "error"))
     bench.run_until(lambda: any(f"CAN node {node} reports" in t and "disarming" in t for t in vehicle.status_texts[n:]),
                     1.0, "the FC reporting the driver's error")
     measure("driver_error_reported_after_s", time_s(bench) - t0, "s", high=status_period_s + 2 * period)

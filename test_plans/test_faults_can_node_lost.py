@@ -6,7 +6,7 @@ lost node by STATUSTEXT on the GCS link within its CAN_NODE_TIMEOUT of the last 
 """
 import pytest
 
-from hil import stand_up_and_arm, time_s
+from hil import CanNodeFault, stand_up_and_arm, time_s
 
 pytestmark = pytest.mark.hil
 
@@ -15,7 +15,7 @@ def test_faults_can_node_lost(bench, vehicle, measure):
     stand_up_and_arm(bench, vehicle)
     bench.run_for(1.0)
     timeout_s = vehicle.get_param("CAN_NODE_TIMEOUT")
-    bench.inject_can_fault("wheel_left", "silent")
+    bench.inject(CanNodeFault("wheel_left", "silent"))
     t0 = time_s(bench)
     node = bench.params.can.wheel_left_node
     bench.run_until(lambda: any(f"CAN node {node} lost" in t for t in vehicle.status_texts), timeout_s + 2.0,

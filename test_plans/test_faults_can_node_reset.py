@@ -4,7 +4,7 @@ restart from the NodeStatus uptime, say so, and ask the node who it is again. Th
 ride out the 0.2 s on one wheel. Measured from the GCS link and sim ground truth."""
 import pytest
 
-from hil import period_s, pitch_deg, stand_up_and_arm
+from hil import CanNodeFault, period_s, pitch_deg, stand_up_and_arm
 
 pytestmark = pytest.mark.hil
 
@@ -17,7 +17,7 @@ def test_faults_can_node_reset(bench, vehicle, measure):
     period = period_s(bench)
     node = bench.params.can.wheel_left_node
     n = len(vehicle.status_texts)
-    bench.inject_can_fault("wheel_left", "reset", DOWN_S)
+    bench.inject(CanNodeFault("wheel_left", "reset", DOWN_S))
     with bench.trace(lambda b: abs(pitch_deg(b))) as tr:
         took = bench.run_until(lambda: any(f"CAN node {node} restarted" in t for t in vehicle.status_texts[n:]),
                                DOWN_S + 1.0, "STATUSTEXT reporting the restart")

@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from hil import Mode, period_s, pitch_deg, rms, stand_up_and_arm, time_s
+from hil import FcRestart, Mode, period_s, pitch_deg, rms, stand_up_and_arm, time_s
 
 pytestmark = pytest.mark.hil
 
@@ -23,7 +23,7 @@ def test_faults_fc_restart(bench, vehicle, measure):
     node = bench.params.can.wheel_left_node
     n = len(vehicle.status_texts)
     t0 = time_s(bench)
-    bench.inject_fc_fault("restart", DOWN_S)
+    bench.inject(FcRestart(DOWN_S))
     pitch = lambda b: abs(pitch_deg(b))
     with bench.trace(lambda b: (list(b.can_nodes.wheel_duty), pitch(b))) as tr:
         bench.run_for(CAUGHT_AFTER_S)

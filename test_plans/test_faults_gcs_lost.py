@@ -4,7 +4,7 @@ FS_GCS_TIMEOUT, stop the wheels and keep balancing, and say so; when the link re
 must say that too. Measured from sim ground truth and the FC's own STATUSTEXT."""
 import pytest
 
-from hil import LinkFaults, period_s, pitch_deg, stand_up_and_arm, time_s, truth
+from hil import LinkFault, LinkFaults, period_s, pitch_deg, stand_up_and_arm, time_s, truth
 
 pytestmark = pytest.mark.hil
 
@@ -22,8 +22,8 @@ def test_faults_gcs_lost(bench, vehicle, measure):
     measure("speed_before_fault_m_s", v0, "m/s", low=0.3)
     timeout_s = vehicle.get_param("FS_GCS_TIMEOUT")
     t0 = time_s(bench)
-    bench.inject_link_fault("gcs", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + BLACKOUT_S,
-                                              directions=("tx",)))
+    bench.inject(LinkFault("gcs", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + BLACKOUT_S,
+                                              directions=("tx",))))
     n = len(vehicle.status_texts)
     reaction = bench.run_until(lambda: any("GCS lost" in t for t in vehicle.status_texts[n:]), timeout_s + 1.0,
                                "the FC's GCS failsafe")  # sim seconds from the blackout's start

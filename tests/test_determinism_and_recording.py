@@ -5,6 +5,7 @@ import time
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
+from hil import FcRestart
 from hil.recorder import REALTIME_ONLY, TOPICS, proto_classes
 
 from conftest import ground_scenario
@@ -106,7 +107,7 @@ def test_an_fc_restart_loses_no_period_and_replays_the_same(make_bench):
         b.hold_at_pitch(0.0)
         b.run_for(0.5)
         pid = b.target.proc.pid
-        b.inject_fc_fault("restart", 0.3)
+        b.inject(FcRestart(0.3))
         b.run_for(0.6)
         assert b.target.proc.pid != pid and b.target.health() is None
         assert b.dropped_while_fc_down > 0  # the pilot's stick keep-alive went nowhere

@@ -75,12 +75,13 @@ def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
     """Real time: the bench's HIL_SENSOR stream blacked out (a link fault on the bench's side);
     the FC disarms after FS_HIL_TIMEOUT of wall time and says why on its GCS link."""
     from bridges.faults import LinkFaults
+    from hil import LinkFault
     from conftest import ground_scenario
     b = make_bench("hil_lost", fc="loopback:realtime", stall_timeout_s=5.0)
     ground_scenario(b, 0.5)
     assert b.vehicle.armed
     t0 = b.physics.time_s
-    b.inject_link_fault("hil", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + 1.5, directions=("tx",)))
+    b.inject(LinkFault("hil", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + 1.5, directions=("tx",))))
     n = len(b.vehicle.status_texts)
     took = b.run_until(lambda: not b.vehicle.armed, 1.5, "the FC disarming")
     assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])

@@ -7,6 +7,8 @@ import math
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
+from hil import FcRestart
+
 from conftest import LENIENT_STALL_S, ground_scenario
 
 
@@ -73,7 +75,7 @@ def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
     b.hold_at_pitch(0.0)
     b.run_for(0.5)
     pid = b.target.proc.pid
-    b.inject_fc_fault("restart", 0.2)
+    b.inject(FcRestart(0.2))
     t0 = b.physics.time_s
     b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
     boot_s = b.physics.time_s - t0  # sim time is wall time: the kill, 0.2 s, and the new process's start-up

@@ -7,6 +7,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.mavlink_hil import Mode
 from bridges.signing import SigningConfig, SigningError
+from hil import FcRestart
 from hil.bench import FcLinkError
 from hil.benchmark import start_ground_recovery
 from hil.flight_controllers import TargetOptions
@@ -98,7 +99,7 @@ def _signed_restart(make_bench, key, name, **kw):
     b = make_bench(name, signing_key=key, seed=4, **kw)
     start_ground_recovery(b)
     b.run_for(0.3)
-    b.inject_fc_fault("restart", 0.2)
+    b.inject(FcRestart(0.2))
     b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
     assert b.vehicle.mode == Mode.IDLE and not b.vehicle.armed  # a new life: booted disarmed
     start_ground_recovery(b)  # commands over the signed GCS link reach the new FC and are answered

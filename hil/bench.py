@@ -166,6 +166,31 @@ class Bench:
         self._started = False
 
     # --- life cycle ----------------------------------------------------------------------
+    # --- the port ground-station clients see (hil/vehicle.py BenchPort) ----------------------
+    @property
+    def time_s(self) -> float:
+        """Sim time now, s."""
+        return self.physics.time_s
+
+    @property
+    def period_s(self) -> float:
+        """One control period, s."""
+        return self.physics.control_period_s
+
+    @property
+    def has_gcs_link(self) -> bool:
+        """The FC has a ground-station link of its own (else GCS traffic shares the HIL link)."""
+        return self.gcs is not None
+
+    @property
+    def fc_description(self) -> str:
+        return self.target.describe()
+
+    def drain_gcs(self) -> list:
+        """The FC's GCS frames readable now, without stepping (a client connecting before the
+        clock starts)."""
+        return self.gcs.drain() if self.gcs is not None else []
+
     @property
     def mcap_path(self) -> Path:
         return self.config.out_dir / "run.mcap"

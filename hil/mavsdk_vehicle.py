@@ -23,17 +23,14 @@ import json
 import math
 import threading
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
-from .vehicle import STICK_PERIOD_US, Attitude, GroundStation, VehicleCommandError, register_client
-
-if TYPE_CHECKING:
-    from .bench import Bench
+from .vehicle import STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError, register_client
 
 WALL_TIMEOUT_S = 2.0   # MAVSDK's threads answer in well under a millisecond; this is for a stuck core
 MAVSDK_SYSID, MAVSDK_COMPID = 245, 190  # MAVSDK's own ground-station ids (MAV_COMP_ID_MISSIONPLANNER)
@@ -47,7 +44,7 @@ class MavsdkError(RuntimeError):
 
 @register_client("mavsdk")
 class MavsdkVehicle(GroundStation):
-    def __init__(self, bench: "Bench") -> None:
+    def __init__(self, bench: BenchPort) -> None:
         # imported here: loading MAVSDK's native library is a side effect kept out of import time
         from mavsdk import Configuration, Mavsdk
         from mavsdk.logging import log_subscribe
@@ -137,9 +134,8 @@ class MavsdkVehicle(GroundStation):
         from mavsdk.plugins.param import Param
         from mavsdk.plugins.telemetry import Telemetry
 
-        gcs = self._bench.gcs
-        if gcs is None:
-            raise MavsdkError(f"MAVSDK needs a GCS link; {self._bench.target.describe()} has none")
+        if not self._bench.has_gcs_link:
+            raise MavsdkError(f"MAVSDK needs a GCS link; {self._bench.fc_description} has none")
         deadline = time.monotonic() + WALL_TIMEOUT_S * 5
         while self._system is None:
             # the first HEARTBEAT went in with on_frames; the FC repeats it each second until the clock starts
@@ -147,7 +143,7 @@ class MavsdkVehicle(GroundStation):
             if self._system is None:
                 if time.monotonic() > deadline:
                     raise MavsdkError("MAVSDK: no autopilot discovered on the GCS link")
-                self.on_frames(gcs.drain())
+                self.on_frames(self._bench.drain_gcs())
         self._direct = MavlinkDirect(self._system)
         self._direct.subscribe_message("", self._on_rx)
         # Frames handed over before this subscription may still be on their way through MAVSDK's
@@ -229,7 +225,7 @@ class MavsdkVehicle(GroundStation):
             self._apply(name, comp, f)
 
     def _apply(self, name: str, comp: int, f: dict) -> None:
-        now = self._bench.physics.time_s
+        now = self._bench.time_s
         if name == "HEARTBEAT" and comp == hil.FC_COMPONENT_ID:
             try:
                 mode = Mode(int(f.get("custom_mode", -1)))

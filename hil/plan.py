@@ -65,13 +65,13 @@ class MavCmd(enum.IntEnum):
 
 def time_s(bench: "Bench") -> float:
     """Sim time now, s: the clock of every wait (`run_for`, `run_until`) and every trace."""
-    return bench.physics.time_s
+    return bench.time_s
 
 
 def period_s(bench: "Bench") -> float:
     """One control period, s (one HIL_SENSOR / HIL_ACTUATOR_CONTROLS exchange; 2.5 ms at 400 Hz):
     the bench's and the FC's time resolution, so the grain of every latency limit."""
-    return bench.physics.control_period_s
+    return bench.period_s
 
 
 def truth(bench: "Bench") -> "GroundTruth":

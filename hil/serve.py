@@ -27,7 +27,7 @@ from bridges.link import Link, open_link
 
 from .bench import Bench, BenchConfig
 from .flight_controllers import check_target_spec
-from .vehicle import GcsPeer, register_client
+from .vehicle import BenchPort, GcsPeer, register_client
 
 # frames that belong to the bench on a shared port, never routed to a ground station
 _HIL_ONLY = {mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, mavlink.MAVLINK_MSG_ID_HIL_SENSOR,
@@ -71,7 +71,7 @@ def _until_stopped() -> Iterator[None]:
 class GcsRouter(GcsPeer):
     """Routes ground-station frames between a shared FC port and UDP links (serial targets)."""
 
-    def __init__(self, bench: Bench) -> None:
+    def __init__(self, bench: BenchPort) -> None:
         self._bench = bench
         self.links: list[Link] = []
         self.routed_to_gcs = 0

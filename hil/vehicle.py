@@ -15,15 +15,33 @@ import importlib
 import math
 from dataclasses import dataclass
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, Callable
+from typing import Any, Callable, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
-if TYPE_CHECKING:
-    from .bench import Bench
+
+
+class BenchPort(Protocol):
+    """What a ground-station client may use of the bench: a protocol, not the class (labgrid's
+    bindings), so clients and the bench do not import each other."""
+
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def period_s(self) -> float: ...
+    @property
+    def has_gcs_link(self) -> bool: ...
+    @property
+    def fc_description(self) -> str: ...
+    def drain_gcs(self) -> list: ...
+    def queue(self, msg: mavlink.MAVLink_message) -> None: ...
+    def queue_raw(self, data: bytes, frames: int) -> None: ...
+    def run_for(self, duration_s: float, probe: Callable[[Any], Any] | None = None) -> list: ...
+    def run_until(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> float: ...
+    def event(self, kind: str, /, **fields: Any) -> None: ...
 
 
 class VehicleCommandError(RuntimeError):
@@ -103,11 +121,11 @@ class GroundStation(GcsPeer):
         return self.try_command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
 
 
-_CLIENTS: dict[str, Callable[["Bench"], GcsPeer]] = {}
+_CLIENTS: dict[str, Callable[[BenchPort], GcsPeer]] = {}
 
 
 def register_client(name: str) -> Callable:
-    def deco(factory: Callable[["Bench"], GcsPeer]) -> Callable[["Bench"], GcsPeer]:
+    def deco(factory: Callable[[BenchPort], GcsPeer]) -> Callable[[BenchPort], GcsPeer]:
         _CLIENTS[name] = factory
         return factory
     return deco
@@ -122,7 +140,7 @@ class RecordedGroundStation(GcsPeer):
     """Sends a recording's ground-station frames again, byte for byte, in the periods they were
     sent in (hil replay RUN.mcap); it listens only to know the mode."""
 
-    def __init__(self, bench: "Bench") -> None:
+    def __init__(self, bench: BenchPort) -> None:
         self._bench = bench
         self.schedule: dict[int, list[bytes]] = {}
         self.mode: Mode | None = None
@@ -141,7 +159,7 @@ class RecordedGroundStation(GcsPeer):
                     pass
 
 
-def make_client(name: str, bench: "Bench") -> GcsPeer:
+def make_client(name: str, bench: BenchPort) -> GcsPeer:
     if name not in _CLIENTS and name in _LAZY_CLIENTS:
         importlib.import_module(_LAZY_CLIENTS[name])  # registers itself
     factory = _CLIENTS.get(name)
@@ -162,7 +180,7 @@ def sticks_to_manual_control(roll: float, pitch: float, throttle: float, yaw: fl
 class Vehicle(GroundStation):
     """The bench's own ground station: pymavlink messages, queued to the next period."""
 
-    def __init__(self, bench: "Bench") -> None:
+    def __init__(self, bench: BenchPort) -> None:
         self._bench = bench
         self.mode: Mode | None = None
         self.armed = False
@@ -183,13 +201,13 @@ class Vehicle(GroundStation):
         t = msg.get_type()
         if t == "HEARTBEAT" and msg.get_srcComponent() == hil.FC_COMPONENT_ID:
             self.heartbeats += 1
-            self.last_heartbeat_s = self._bench.physics.time_s
+            self.last_heartbeat_s = self._bench.time_s
             try:
                 mode = Mode(msg.custom_mode)
             except ValueError:
                 mode = None
             if mode != self.mode and mode is not None:
-                self.mode_changes.append((self._bench.physics.time_s, mode))
+                self.mode_changes.append((self._bench.time_s, mode))
             self.mode = mode
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         elif t == "COMMAND_ACK":
@@ -204,7 +222,7 @@ class Vehicle(GroundStation):
             self.landed_state = msg.landed_state
         elif t == "NAMED_VALUE_FLOAT":
             name = msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")
-            self.named_values.setdefault(name.rstrip("\x00"), []).append((self._bench.physics.time_s, msg.value))
+            self.named_values.setdefault(name.rstrip("\x00"), []).append((self._bench.time_s, msg.value))
         elif t == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
             self.params[name.rstrip("\x00")] = msg.param_value

@@ -153,7 +153,11 @@ class Bench:
         self._gcs_raw: list[tuple[bytes, int]] = []  # frames packed by another codec (MAVSDK), relayed
         self.fc_stats: dict = {}
         self._queue: list[mavlink.MAVLink_message] = []
-        self._cycle = 0
+        self._cycle = 0                 # periods stepped: the bench's clock (time_us)
+        self._period_us = round(self.physics.control_period_s * 1e6)
+        if abs(self._period_us - self.physics.control_period_s * 1e6) > 1e-6:
+            raise ValueError(f"{config.vehicle_path}: [physics] control period {self.physics.control_period_s} s "
+                             f"is not a whole number of microseconds (HIL_SENSOR.time_usec counts them)")
         c = self.params.physics.control_rate_hz
         self._range_div = round(c / self.params.sensors.rangefinder.rate_hz)
         self._enc_div = round(c / self.params.sensors.wheel_encoders.rate_hz)
@@ -171,6 +175,12 @@ class Bench:
     def time_s(self) -> float:
         """Sim time now, s."""
         return self.physics.time_s
+
+    @property
+    def time_us(self) -> int:
+        """Sim time now, µs: the bench's clock, an integer count of whole periods, never a float
+        rounded at each use (HIL_SENSOR.time_usec, log times, fault times)."""
+        return self._cycle * self._period_us
 
     @property
     def period_s(self) -> float:
@@ -344,7 +354,7 @@ class Bench:
 
     def _restart_fc(self) -> None:
         try:
-            self.target.restart(round(self.physics.time_s * 1e6))
+            self.target.restart(self.time_us)
         except (OSError, FcTargetError) as exc:
             raise FcLinkError(f"{self.target.describe()}: could not restart the FC: {exc}") from exc
         if self.pacing.lockstep:
@@ -381,15 +391,15 @@ class Bench:
     def _fault_record(self, target: str, **fields: Any) -> None:
         """Every injected fault: on /hil/faults, and as a `fault` event (the log, the report, hil view)."""
         if self.recorder is not None and not self.recorder.closed:
-            t = self.physics.time_s
-            self.recorder.json("faults", round(t * 1e9), {"time_s": t, "target": target, **fields})
+            t_us = self.time_us
+            self.recorder.json("faults", t_us * 1000, {"time_s": t_us * 1e-6, "target": target, **fields})
         self.event("fault", target=target, **fields)
 
     def event(self, kind: str, /, **fields: Any) -> None:
         """A plan or bench event: on /hil/events as JSON, and as a line on /hil/log."""
         if self.recorder is not None and not self.recorder.closed:
-            t = self.physics.time_s
-            t_ns = round(t * 1e9)
+            t_ns = self.time_us * 1000
+            t = t_ns * 1e-9
             self.recorder.json("events", t_ns, {"time_s": t, "event": kind, **fields})
             if kind == "statustext":
                 return  # the FC's STATUSTEXT is on /hil/log already, with its severity (hil/telemetry.py)
@@ -416,9 +426,9 @@ class Bench:
         """
         if self.recorder is not None:
             key = direction if direction.startswith("gcs_") else "mavlink_" + direction
-            self._pending.append((key, round(self.physics.time_s * 1e9), data))
+            self._pending.append((key, self.time_us * 1000, data))
             if self.tlog is not None and key.startswith("gcs_"):  # the GCS link, as a ground station logs it
-                self.tlog.write(key[4:], round(self.physics.time_s * 1e6), data)
+                self.tlog.write(key[4:], self.time_us, data)
 
     def _flush_pending(self) -> None:
         rec = self.recorder
@@ -436,20 +446,20 @@ class Bench:
                 rec.json(key, t_ns, {"time_s": t_ns * 1e-9, **payload})
             else:
                 rec.raw(key, t_ns, payload)
-        rec.maybe_flush(round(self.physics.time_s * 1e9))
+        rec.maybe_flush(self.time_us * 1000)
 
     def _hear(self, frames: list) -> None:
         """The FC's ground-station frames: to the plan's client, and decoded into the recording."""
         self.vehicle.on_frames(frames)
         if self.recorder is not None and frames:
-            t_ns = round(self.physics.time_s * 1e9)
+            t_ns = self.time_us * 1000
             self._pending += [(k, t_ns, v) for k, v in self._decoder.from_fc([f.msg for f in frames], t_ns * 1e-9)]
 
     def _said(self, msgs: list | None = None, raw: bytes | None = None) -> None:
         """What the ground-station side sent this period, decoded (the sticks) into the recording."""
         if self.recorder is None:
             return
-        t_ns = round(self.physics.time_s * 1e9)
+        t_ns = self.time_us * 1000
         rows = self._decoder.from_gcs(msgs, t_ns * 1e-9) if msgs else self._decoder.from_gcs_bytes(raw or b"", t_ns * 1e-9)
         self._pending += [(k, t_ns, v) for k, v in rows]
 
@@ -464,6 +474,7 @@ class Bench:
         self.faults.tick()
         fc_up = self._fc_life()
         s, fields_updated, send_range = self.sensor_faults.apply(self.sensors.sample())
+        assert s.time_us == self.time_us, f"plant time {s.time_us} us != bench clock {self.time_us} us"
         t1 = pc()
         self._send(s, fields_updated, send_range, fc_up)
         t2 = pc()

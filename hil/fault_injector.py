@@ -129,7 +129,7 @@ class CanNodeFault(Fault):
         nodes = bench.can_nodes
         assert nodes is not None
         if self.kind == "reset":
-            nodes.reset(self.node, round(bench.physics.time_s * 1e6), self.down_s)
+            nodes.reset(self.node, bench.time_us, self.down_s)
         elif self.kind == "silent":
             nodes.silence(self.node)
         else:
@@ -177,7 +177,7 @@ class CanBusFault(Fault):
             raise FcLinkError(f"CAN bus fault {self.kind!r}: {exc}") from exc
         if self.kind == "bus_off":
             assert bench.can_nodes is not None
-            bench.can_nodes.bus_off(round(bench.physics.time_s * 1e6), self.down_s)
+            bench.can_nodes.bus_off(bench.time_us, self.down_s)
 
 
 @dataclass

@@ -1,8 +1,9 @@
-"""MAVLink 2 HIL protocol over any Link, with pymavlink's generated codec.
+"""MAVLink 2 HIL protocol over any Link: the wire native (hil_core), payloads of the two hot
+messages native, every other payload pymavlink's generated classes.
 
-One `MavlinkEndpoint` per link owns one `MAVLink` codec object (no mavutil globals) with
-robust parsing on, so a corrupted byte costs one frame, not the whole read. The channel map
-of HIL_ACTUATOR_CONTROLS and the lockstep contract are in docs/wire.md.
+One `MavlinkEndpoint` per link owns one native codec (sequence numbers, signing, the
+resynchronising framer), so a corrupted byte costs one frame, not the whole read. The channel
+map of HIL_ACTUATOR_CONTROLS and the lockstep contract are in docs/wire.md.
 """
 from __future__ import annotations
 
@@ -10,12 +11,13 @@ import enum
 import struct
 from dataclasses import dataclass
 from time import perf_counter
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Union
 
+import hil_core
 from pymavlink.dialects.v20 import common as mavlink
 
 from .link import Link
-from .signing import SigningConfig, rejected_counts, sim_signing_timestamp
+from .signing import SigningConfig, sim_signing_timestamp
 
 # HIL_ACTUATOR_CONTROLS.controls[] channel map (docs/wire.md)
 CH_THRUST = (0, 1)   # propeller throttle 0..1, left, right
@@ -70,51 +72,81 @@ class LinkStats:
     parse_s: float = 0.0
 
 
+Message = Union[mavlink.MAVLink_message, hil_core.HilSensor, hil_core.HilActuatorControls]
+# packed and decoded natively; every other message's payload is pymavlink's
+_NATIVE = (hil_core.HilSensor, hil_core.HilActuatorControls)
+# every message id of the dialect: (CRC_EXTRA, full payload length), handed to the native framer
+DIALECT: dict[int, tuple[int, int]] = {i: (c.crc_extra, c.unpacker.size) for i, c in mavlink.mavlink_map.items()}
+
+
 @dataclass
 class RxFrame:
     """A received message and its exact wire bytes."""
-    msg: mavlink.MAVLink_message
+    msg: Message
     raw: bytes
 
 
 class MavlinkEndpoint:
     """Encode, send, receive and decode MAVLink 2 on one link.
 
+    The wire is native (`hil_core.MavlinkCodec`, native/src/mavlink.rs): framing, sequence
+    numbers, CRC, signing and its acceptance rules, and the resynchronising stream framer (a
+    bad frame costs one byte of resync, not the good frames around it). HIL_SENSOR and
+    HIL_ACTUATOR_CONTROLS are native messages; any other message's payload is packed by
+    pymavlink and, on receipt, decoded by pymavlink once the native side has checked its CRC
+    and signature.
+
     `tap(direction, data)`, if set, sees every write ("tx") and every frame parsed ("rx",
-    bad data included), for recording.
+    bad data included), for recording. `link` may be replaced (a wrapper) at any time.
     """
 
     def __init__(self, link: Link, system_id: int, component_id: int,
                  tap: Callable[[str, bytes], None] | None = None, signing: SigningConfig | None = None) -> None:
         self.link = link
         self.tap = tap
-        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.system_id = system_id
+        self.component_id = component_id
+        # pymavlink objects for payloads only: never framing or signing (so signing stays off)
+        self._payload_packer = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._payload_decoder = mavlink.MAVLink(None)
+        self.codec = hil_core.MavlinkCodec(system_id, component_id, DIALECT, self._payload_decoder.decode,
+                                           name=getattr(link, "url", repr(link)))
         self.signing = signing
         if signing is not None:
-            signing.apply(self.mav)
-        self._framer = StreamFramer(self.mav)
+            signing.apply(self.codec)
         self.stats = LinkStats()
         self.bad: list[bytes] = []  # the first 100 bad frames, for error messages
 
-    def pack(self, msg: mavlink.MAVLink_message) -> bytes:
-        return msg.pack(self.mav)
+    def _item(self, msg: Message) -> Message | tuple[int, bytes]:
+        """What the native encoder takes: a native message, or a pymavlink one's payload bytes."""
+        if isinstance(msg, _NATIVE):
+            return msg
+        try:
+            msg.pack(self._payload_packer)  # unsigned, seq 0: only its payload is used
+        except (struct.error, TypeError, ValueError) as exc:
+            raise ValueError(f"link {self.codec.name}: {msg.get_type()} ({msg.get_msgId()}): "
+                             f"cannot pack it: {exc}") from exc
+        return msg.get_msgId(), msg.get_payload()
 
-    def send(self, msgs: Iterable[mavlink.MAVLink_message]) -> bytes:
+    def pack(self, msg: Message) -> bytes:
+        """One frame, as `send` would write it (it takes a sequence number and a signing timestamp)."""
+        return self.codec.encode([self._item(msg)])
+
+    def send(self, msgs: Iterable[Message]) -> bytes:
         """Pack and write messages in one write; return the bytes as sent."""
         st = self.stats
         t0 = perf_counter()
-        frames = [m.pack(self.mav) for m in msgs]
-        data = b"".join(frames)
+        items = [self._item(m) for m in msgs]
+        data = self.codec.encode(items)
         st.pack_s += perf_counter() - t0
-        self._write(data, len(frames))
+        self._write(data, len(items))
         return data
 
     def sync_signing_clock(self, time_us: int) -> None:
         """Lockstep signing: timestamps follow HIL time, not the count of frames so far, so what
         was sent before the clock started (wall-timed announcements) leaves no trace."""
         if self.signing is not None and not self.signing.wall_clock:
-            s = self.mav.signing
-            s.timestamp = max(s.timestamp, sim_signing_timestamp(time_us))
+            self.codec.advance_signing_clock(sim_signing_timestamp(time_us))
 
     def send_raw(self, data: bytes, frames: int) -> None:
         """Write frames another codec packed (MAVSDK's, relayed by the bench), as they are."""
@@ -141,28 +173,26 @@ class MavlinkEndpoint:
             return []
         st.bytes_rx += len(data)
         out: list[RxFrame] = []
-        parsed = self._framer.feed(data)
+        parsed = self.codec.feed(data)
         st.parse_s += perf_counter() - t1
         tap = self.tap
         if self.signing is not None:
-            st.unsigned_rejected, st.badsig_rejected = rejected_counts(self.mav)
-        for msg in parsed:
-            raw = bytes(msg.get_msgbuf())
+            st.unsigned_rejected, st.badsig_rejected = self.codec.unsigned_rejected, self.codec.badsig_rejected
+        for raw, msg in parsed:
             if tap is not None:  # per frame: how a stream splits into reads is timing, not data
                 tap("rx", raw)
-            if msg.get_type() == "BAD_DATA":  # the framer's: resynchronised bytes, unknown ids
-                self.stats.bad_frames += 1
-                self.stats.bad_bytes += len(raw)
+            if msg is None:  # resynchronised bytes, bad CRC, unknown id, rejected signature
+                st.bad_frames += 1
+                st.bad_bytes += len(raw)
                 if len(self.bad) < 100:
                     self.bad.append(raw)
                 continue
             out.append(RxFrame(msg, raw))
         if out:
-            self.stats.frames_rx += len(out)
+            st.frames_rx += len(out)
             last = out[-1].msg
-            self.stats.last_rx = f"{last.get_type()} {_brief(last)}"
+            st.last_rx = f"{last.get_type()} {_brief(last)}"
         return out
-
 
     def drain(self) -> list[RxFrame]:
         """Everything readable now, without waiting (a UDP link yields one datagram per read)."""
@@ -175,74 +205,7 @@ class MavlinkEndpoint:
             out.extend(frames)
 
 
-class StreamFramer:
-    """MAVLink framing that resynchronises byte by byte; decoding stays pymavlink's.
-
-    pymavlink's robust parser drops a frame that fails its CRC whole, at the length its
-    (perhaps corrupted) header claims, and with it the good frames in that span; with 1 %
-    of bytes corrupted that loses about 2 % of the intact frames. A receiver should move on
-    by one byte and look again, so the framing is done here: find a start byte, take the
-    length from the header, let `MAVLink.decode` check CRC and signature, and on failure
-    count one byte as bad and look again from the next. Written by hand because pymavlink
-    has no such mode."""
-
-    def __init__(self, mav: mavlink.MAVLink) -> None:
-        self.mav = mav
-        self.buf = bytearray()
-
-    def feed(self, data: bytes) -> list[mavlink.MAVLink_message]:
-        buf = self.buf
-        buf += data
-        out: list[mavlink.MAVLink_message] = []
-        i, bad_from, n = 0, -1, len(buf)
-        decode = self.mav.decode
-        while i < n:
-            c = buf[i]
-            if c == 0xFD:
-                if n - i < 10:
-                    break
-                size = 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)
-            elif c == 0xFE:
-                if n - i < 6:
-                    break
-                size = 8 + buf[i + 1]
-            else:
-                if bad_from < 0:
-                    bad_from = i
-                i += 1
-                continue
-            if n - i < size:
-                break  # the rest of this frame has not come yet
-            try:
-                msg = decode(buf[i:i + size])
-            except (mavlink.MAVError, struct.error, ValueError, IndexError, TypeError):
-                msg = None
-            if msg is None or isinstance(msg, mavlink.MAVLink_unknown):
-                # no CRC to trust: an unknown id has no CRC extra, and on these links it is a
-                # corrupted id far more often than a real message; a start byte inside data
-                if bad_from < 0:
-                    bad_from = i
-                i += 1
-                continue
-            if bad_from >= 0:
-                out.append(_bad_data(bytes(buf[bad_from:i])))
-                bad_from = -1
-            out.append(msg)
-            i += size
-        if bad_from >= 0:
-            out.append(_bad_data(bytes(buf[bad_from:i])))
-        del buf[:i]
-        if len(buf) > 4096:  # a start byte whose frame never completes: give it up
-            out.append(_bad_data(bytes(buf[:1])))
-            del buf[:1]
-        return out
-
-
-def _bad_data(raw: bytes) -> mavlink.MAVLink_message:
-    return mavlink.MAVLink_bad_data(bytearray(raw), "resynchronised past a bad frame")
-
-
-def _brief(msg: mavlink.MAVLink_message) -> str:
+def _brief(msg: Message) -> str:
     for key in ("time_usec", "time_boot_ms", "custom_mode", "command"):
         if hasattr(msg, key):
             return f"{key}={getattr(msg, key)}"
@@ -256,8 +219,8 @@ def heartbeat(mav_type: int, autopilot: int, base_mode: int, custom_mode: int, s
 
 def hil_sensor(time_us: int, accel: tuple[float, float, float], gyro: tuple[float, float, float],
                mag: tuple[float, float, float], abs_pressure_hpa: float, pressure_alt_m: float,
-               temperature_c: float, fields_updated: int = FIELDS_ALL_SIM) -> mavlink.MAVLink_hil_sensor_message:
-    return mavlink.MAVLink_hil_sensor_message(
+               temperature_c: float, fields_updated: int = FIELDS_ALL_SIM) -> hil_core.HilSensor:
+    return hil_core.HilSensor(
         time_us, accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2], mag[0], mag[1], mag[2],
         abs_pressure_hpa, 0.0, pressure_alt_m, temperature_c, fields_updated, 0)
 
@@ -302,6 +265,6 @@ def battery_voltage_v(msg: mavlink.MAVLink_battery_status_message) -> float:
 
 
 # --- message builders (FC side) ------------------------------------------------------------
-def hil_actuator_controls(time_us: int, controls: list[float], mode: int, lockstep: bool) -> mavlink.MAVLink_hil_actuator_controls_message:
-    padded = list(controls) + [0.0] * (16 - len(controls))
-    return mavlink.MAVLink_hil_actuator_controls_message(time_us, padded, mode, FLAG_LOCKSTEP if lockstep else 0)
+def hil_actuator_controls(time_us: int, controls: list[float], mode: int, lockstep: bool) -> hil_core.HilActuatorControls:
+    padded = list(controls[:16]) + [0.0] * (16 - len(controls))
+    return hil_core.HilActuatorControls(time_us, padded, mode, FLAG_LOCKSTEP if lockstep else 0)

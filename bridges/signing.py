@@ -1,4 +1,5 @@
-"""MAVLink 2 message signing for a link, with pymavlink's own signing (docs/wire.md, signing).
+"""MAVLink 2 message signing for a link (docs/wire.md, signing): the configuration and the bench's
+rules; the signing itself is native (hil_core.MavlinkCodec, native/src/mavlink.rs).
 
 The key comes from a key file, as ground stations keep it: either 64 hex digits (the 32-byte
 secret key itself) or a passphrase, whose SHA-256 is the key (what MAVProxy's
@@ -13,6 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import hil_core
 from pymavlink.dialects.v20 import common as mavlink
 
 # MAVLink signing timestamps count 10 us ticks from 2015-01-01T00:00:00Z
@@ -54,14 +56,24 @@ class SigningConfig:
     def with_clock(self, wall_clock: bool) -> "SigningConfig":
         return dataclasses.replace(self, wall_clock=wall_clock)
 
-    def apply(self, mav: mavlink.MAVLink) -> None:
-        """Turn signing on for one codec object: sign everything, accept only good signatures."""
-        s = mav.signing
+    def first_timestamp(self) -> int:
+        """Where a link's signing clock starts: now on the wall clock (10 us since 2015), or 0
+        in lockstep (HIL time moves it on, MavlinkEndpoint.sync_signing_clock)."""
+        return int((time.time() - _EPOCH_2015_S) * 1e5) if self.wall_clock else 0
+
+    def apply(self, codec: hil_core.MavlinkCodec | mavlink.MAVLink) -> None:
+        """Turn signing on for one link: sign everything, accept only good signatures, reject and
+        count unsigned frames. A pymavlink `MAVLink` object is configured the same way, for a
+        peer that is not one of the bench's endpoints (a tool, or a test's intruder)."""
+        if isinstance(codec, hil_core.MavlinkCodec):
+            codec.set_signing(self.key, self.link_id, self.first_timestamp())
+            return
+        s = codec.signing
         s.secret_key = self.key
         s.link_id = self.link_id
         s.sign_outgoing = True
         s.allow_unsigned_callback = _reject_unsigned  # counted in reject_count (None would not count)
-        s.timestamp = int((time.time() - _EPOCH_2015_S) * 1e5) if self.wall_clock else 0
+        s.timestamp = self.first_timestamp()
 
 
 # lockstep: timestamp = this + HIL time in 10 us ticks; frames before the clock count from 0,
@@ -75,11 +87,3 @@ def sim_signing_timestamp(time_us: int) -> int:
 
 def _reject_unsigned(mav: mavlink.MAVLink, msg_id: int) -> bool:
     return False
-
-
-def rejected_counts(mav: mavlink.MAVLink) -> tuple[int, int]:
-    """(unsigned frames rejected, badly signed frames rejected) so far on this codec."""
-    s = mav.signing
-    if s.secret_key is None:
-        return 0, 0
-    return s.reject_count - s.badsig_count, s.badsig_count

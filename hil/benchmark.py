@@ -109,7 +109,7 @@ def format_report(r: dict) -> str:
         f"    physics (mj_step x substeps)   {r['physics_us']:7.1f} us",
         f"    sensor models                  {r['sensors_us']:7.1f} us",
         f"    codec: build messages          {r['build_us']:7.1f} us",
-        f"    codec: pymavlink pack          {r['pack_us']:7.1f} us",
+        f"    codec: pack + frame (native)   {r['pack_us']:7.1f} us",
         f"    link: write to the pty         {r['write_us']:7.1f} us",
         f"    round trip to the FC           {r['round_trip_us']:7.1f} us (written -> reply read)",
         f"      FC process busy              {r['fc_busy_us']:7.1f} us (its parse, estimator, controller, encode, write)",
@@ -117,7 +117,7 @@ def format_report(r: dict) -> str:
         f"      CAN: read + decode FC commands {r['can_rx_us']:5.1f} us (after the HIL reply)",
         f"      link hops + wake-ups         {r['link_and_wakeups_us']:7.1f} us",
         f"      recorder, overlapped         {r['record_us']:7.1f} us (hidden while shorter than the round trip)",
-        f"    codec: pymavlink parse reply   {r['parse_us']:7.1f} us",
+        f"    codec: frame + decode reply    {r['parse_us']:7.1f} us",
         f"    apply actuator commands        {r['apply_us']:7.1f} us",
         f"    CAN: node statuses sent        {r['can_tx_us']:7.1f} us",
         f"  CAN share of the period: {r['can_tx_us'] + r['can_rx_us'] + r['fc_can_us']:.0f} us "

@@ -4,6 +4,7 @@ use pyo3::prelude::*;
 mod dronecan;
 mod floor;
 mod hub;
+mod mavlink;
 mod pacer;
 
 #[pymodule]
@@ -12,6 +13,7 @@ fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     dronecan::register(m)?;
     floor::register(m)?;
     hub::register(m)?;
+    mavlink::register(m)?;
     pacer::register(m)?;
     Ok(())
 }

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Set up .venv/ and run the bench's main job or its tests. Needs only python3 and pip.
 
-    python3 dev.py run    # the default loopback suite, outputs under runs/
-    python3 dev.py test   # unit tests and test plans
+    python3 dev.py run    # the default loopback suite (every plan), outputs under runs/
+    python3 dev.py test   # the unit and integration tests (tests/); pytest arguments pass through
     python3 dev.py bench  # hil bench: real-time factors and the per-period breakdown
 """
 from __future__ import annotations
@@ -68,7 +68,8 @@ def main(argv: list[str]) -> int:
         if cmd == "run":
             sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", *rest)
         elif cmd == "test":
-            sh(BIN / "python", "-m", "pytest", *rest)
+            # the plans are the main job (`run`): here the tests, unless told what to run
+            sh(BIN / "python", "-m", "pytest", *(rest or ["tests"]))
         elif cmd == "bench":
             sh(BIN / "hil", "bench", *rest)
     except subprocess.CalledProcessError as exc:

@@ -45,6 +45,21 @@ FIELD_DIFF_PRESSURE = 1 << 10
 FIELD_PRESSURE_ALT = 1 << 11
 FIELD_TEMPERATURE = 1 << 12
 FIELDS_ALL_SIM = FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG | FIELD_ABS_PRESSURE | FIELD_PRESSURE_ALT | FIELD_TEMPERATURE
+_FIELD_BITS = {"accel": FIELDS_ACCEL, "gyro": FIELDS_GYRO, "mag": FIELDS_MAG, "abs_pressure": FIELD_ABS_PRESSURE,
+               "diff_pressure": FIELD_DIFF_PRESSURE, "pressure_alt": FIELD_PRESSURE_ALT,
+               "temperature": FIELD_TEMPERATURE}
+
+
+def fields_updated(fresh: Iterable[str]) -> int:
+    """The set of fresh measurements, by name ("accel", "gyro", "mag", "abs_pressure",
+    "diff_pressure", "pressure_alt", "temperature") -> HIL_SENSOR.fields_updated."""
+    bits = 0
+    for name in fresh:
+        try:
+            bits |= _FIELD_BITS[name]
+        except KeyError:
+            raise ValueError(f"fields_updated: unknown measurement {name!r} (one of {', '.join(_FIELD_BITS)})") from None
+    return bits
 
 SIM_SYSTEM_ID = 1          # the bench speaks as a component of the vehicle, like PX4's simulator
 SIM_COMPONENT_ID = 51      # MAV_COMP_ID_USER27; anything that is not the autopilot (1)

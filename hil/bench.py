@@ -27,7 +27,7 @@ from bridges.link import LinkClosedError
 from bridges.signing import SigningConfig
 from bridges.can.bus import open_bus
 from bridges.can.hub import HubControl
-from sim_server.actuators import ActuatorMap
+from sim_server.actuators import ActuatorMap, PlantControls
 from devices.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
 from sim_server.faults import ActuatorFaults, SensorFaults
@@ -35,6 +35,7 @@ from sim_server.power import PowerModel, PowerSample
 from sim_server.sensors import SensorSuite
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
+from .actuation import plant_controls
 from .fault_injector import Fault, FaultInjector, LinkFault
 from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
 from .pacing import Pacing, make_pacing
@@ -473,10 +474,10 @@ class Bench:
         self.pacing.begin(self.physics.time_s)
         self.faults.tick()
         fc_up = self._fc_life()
-        s, fields_updated, send_range = self.sensor_faults.apply(self.sensors.sample())
+        s, fresh, send_range = self.sensor_faults.apply(self.sensors.sample())
         assert s.time_us == self.time_us, f"plant time {s.time_us} us != bench clock {self.time_us} us"
         t1 = pc()
-        self._send(s, fields_updated, send_range, fc_up)
+        self._send(s, fresh, send_range, fc_up)
         t2 = pc()
         self._record(s)
         t3 = pc()
@@ -511,7 +512,7 @@ class Bench:
                 faulty.now_s = ph.time_s
         return self.fc_up
 
-    def _send(self, s: Any, fields_updated: int, send_range: bool, fc_up: bool) -> None:
+    def _send(self, s: Any, fresh: frozenset[str], send_range: bool, fc_up: bool) -> None:
         """Everything the FC takes into this cycle, HIL_SENSOR last: the ground station's
         queue, the CAN nodes' statuses (echoed by the hub before HIL_SENSOR is written), and
         the HIL link's frames of this period."""
@@ -541,7 +542,7 @@ class Bench:
         msgs, self._queue = self._queue, []
         if msgs:
             self._said(msgs)
-        msgs += self._period_messages(s, fields_updated, send_range)
+        msgs += self._period_messages(s, fresh, send_range)
         assert self.endpoint is not None
         try:
             if fc_up:
@@ -549,7 +550,7 @@ class Bench:
         except LinkClosedError as exc:
             raise self._fc_error(t_us, str(exc)) from exc
 
-    def _period_messages(self, s: Any, fields_updated: int, send_range: bool) -> list:
+    def _period_messages(self, s: Any, fresh: frozenset[str], send_range: bool) -> list:
         """The HIL link's schedule: HEARTBEAT at 1 Hz, the rangefinder, the wheel encoders and
         the power module at their rates, and HIL_SENSOR every period, last."""
         t_us, cyc = s.time_us, self._cycle
@@ -567,7 +568,7 @@ class Bench:
             ps, cells = self.power.sample, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
         msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
-                                   s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c, fields_updated))
+                                   s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c, hil.fields_updated(fresh)))
         return msgs
 
     def _record(self, s: Any) -> None:
@@ -588,27 +589,28 @@ class Bench:
             self._next_link_stats_us = t_us + 1_000_000
             rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
 
-    def _exchange(self, t_us: int, fc_up: bool, hil_controls: list[float]) -> list[float]:
+    def _exchange(self, t_us: int, fc_up: bool, hil_controls: list[float]) -> PlantControls:
         """After the FC's HIL reply: its GCS traffic of this cycle, and the servo and wheel
         commands, which come from the CAN bus when there is one, not from HIL."""
         if self.gcs is not None and fc_up:  # the FC sent this cycle's GCS traffic before its HIL reply
             self._hear(self.gcs.drain())
         nodes = self.can_nodes
         if nodes is None:
-            return hil_controls
+            return plant_controls(hil_controls)
         tc = time.perf_counter()
         try:
             nodes.take_commands(t_us, block=self.pacing.lockstep and fc_up)
         except (CanTimeout, OSError, can.CanError) as exc:
             raise self._fc_error(t_us, str(exc)) from exc
         self.timing.can_rx_s += time.perf_counter() - tc
-        controls = list(hil_controls)
         tilt_range = self.params.servo.range_rad
-        for i in range(2):
+        measured = (nodes.measured_tilt_rad.get(0), nodes.measured_tilt_rad.get(1))
+        controls = PlantControls(  # thrust from HIL; the servos and wheels from their CAN nodes
+            throttle=plant_controls(hil_controls).throttle,
             # a real servo's measured angle replaces the modelled servo's command
-            measured = nodes.measured_tilt_rad.get(i)
-            controls[hil.CH_TILT[i]] = nodes.tilt_units[i] if measured is None else measured / tilt_range
-            controls[hil.CH_WHEEL[i]] = nodes.wheel_duty[i]
+            tilt_units=(nodes.tilt_units[0] if measured[0] is None else measured[0] / tilt_range,
+                        nodes.tilt_units[1] if measured[1] is None else measured[1] / tilt_range),
+            wheel_duty=(nodes.wheel_duty[0], nodes.wheel_duty[1]))
         t_ns = t_us * 1000
         if self.recorder is not None:
             self._pending += [("can_rx", t_ns, _can_bytes(m)) for m in nodes.frames_rx]
@@ -620,7 +622,7 @@ class Bench:
             self._pending.append(("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate)))
         return controls
 
-    def _apply(self, t_us: int, controls: list[float], hil_controls: list[float]) -> None:
+    def _apply(self, t_us: int, controls: PlantControls, hil_controls: list[float]) -> None:
         """Controls -> actuator set-points: a sagging pack gives less thrust; actuator faults."""
         ph = self.physics
         cmd = self.actuator_map.command(controls, self.power.voltage_v)

@@ -20,9 +20,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bridges import mavlink_hil as hil
-
-from sim_server.actuators import ActuatorMap
+from sim_server.actuators import ActuatorMap, PlantControls
 from sim_server.power import PowerModel
 from sim_server.physics import DoubleBeePhysics
 from sim_server.sensors import SensorSuite
@@ -58,9 +56,10 @@ class ServoMap:
             raise ConfigError(path, f"channels.{sorted(extra)[0]}", f"unknown actuator (expected {list(ACTUATORS)})")
         return cls({k: ch[k] for k in ACTUATORS})
 
-    def controls(self, pwm: tuple[int, ...]) -> list[float]:
-        """PWM (1000-2000 us) -> the bench's normalised channels (docs/wire.md)."""
-        c = [0.0] * 16
+    def plant_controls(self, pwm: tuple[int, ...]) -> PlantControls:
+        """PWM (1000-2000 us) -> the plant's controls: throttle 0..1 from 1000-2000 us, tilt
+        and wheel duty -1..1 about 1500 us; an output not driven (0 us) gives 0."""
+        c = {"thrust": [0.0, 0.0], "tilt": [0.0, 0.0], "wheel": [0.0, 0.0]}
         for name, out in self.channels.items():
             us = pwm[out - 1] if out - 1 < len(pwm) else 0
             kind, side = name.split("_")
@@ -68,11 +67,11 @@ class ServoMap:
             if us == 0:  # output not driven
                 continue
             if kind == "thrust":
-                c[hil.CH_THRUST[i]] = min(1.0, max(0.0, (us - 1000) / 1000.0))
+                c[kind][i] = min(1.0, max(0.0, (us - 1000) / 1000.0))
             else:
-                ch = hil.CH_TILT[i] if kind == "tilt" else hil.CH_WHEEL[i]
-                c[ch] = min(1.0, max(-1.0, (us - 1500) / 500.0))
-        return c
+                c[kind][i] = min(1.0, max(-1.0, (us - 1500) / 500.0))
+        return PlantControls(throttle=(c["thrust"][0], c["thrust"][1]), tilt_units=(c["tilt"][0], c["tilt"][1]),
+                             wheel_duty=(c["wheel"][0], c["wheel"][1]))
 
 
 @dataclass
@@ -132,7 +131,7 @@ class SitlJsonServer:
                 st.lost += frame_count - self._last_frame - 1
         self._last_frame = frame_count
         st.frames += 1
-        self.physics.apply(self.actuator_map.command(self.servo_map.controls(tuple(pwm)), self.power.voltage_v))
+        self.physics.apply(self.actuator_map.command(self.servo_map.plant_controls(tuple(pwm)), self.power.voltage_v))
         dt = 1.0 / max(1, frame_rate)
         self._advance(dt)
         self.power.step(self.physics.time_s, *self.physics.power_inputs(), dt)

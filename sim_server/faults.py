@@ -2,8 +2,9 @@
 the FC sees them only through what the sensors send and what the actuators do.
 
 Sensors (`imu`, `mag`, `baro`, `range`), one fault each at a time:
-- `off`: not updated. HIL_SENSOR's `fields_updated` bits for it are cleared and its values
-  are zero; a rangefinder that is off sends no DISTANCE_SENSOR at all.
+- `off`: not updated. Its measurements leave the set of fresh ones `apply` returns (on the
+  wire, their HIL_SENSOR `fields_updated` bits are cleared) and its values are zero; a
+  rangefinder that is off sends no reading at all.
 - `stuck`: the last value before the fault, repeated.
 - `noise`: extra white noise of standard deviation `value` (SI units of the sensor), seeded.
 - `bias`: `value` added to every axis.
@@ -17,15 +18,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bridges import mavlink_hil as hil
-
 from .physics import ActuatorCommand
 from .sensors import SensorSample
 
 SENSORS = ("imu", "mag", "baro", "range")
 KINDS = ("off", "stuck", "noise", "bias")
-_FIELDS = {"imu": hil.FIELDS_ACCEL | hil.FIELDS_GYRO, "mag": hil.FIELDS_MAG,
-           "baro": hil.FIELD_ABS_PRESSURE | hil.FIELD_PRESSURE_ALT}
+# The measurements of a SensorSample that a sample can carry fresh (the rangefinder aside: it
+# either sends a reading or not). A sensor that is off takes its own out of the fresh set.
+MEASUREMENTS = frozenset({"accel", "gyro", "mag", "abs_pressure", "pressure_alt", "temperature"})
+_MEASURES = {"imu": frozenset({"accel", "gyro"}), "mag": frozenset({"mag"}),
+             "baro": frozenset({"abs_pressure", "pressure_alt"})}
 
 
 @dataclass(frozen=True)
@@ -54,19 +56,20 @@ class SensorFaults:
         if kind == "stuck" and self._last is not None:
             self._stuck[sensor] = self._last
 
-    def apply(self, s: SensorSample) -> tuple[SensorSample, int, bool]:
-        """The sample as sent, its fields_updated, and whether a DISTANCE_SENSOR goes out."""
-        fields, send_range = hil.FIELDS_ALL_SIM, True
+    def apply(self, s: SensorSample) -> tuple[SensorSample, frozenset[str], bool]:
+        """The sample as sent, the set of its fresh measurements (a subset of `MEASUREMENTS`),
+        and whether a rangefinder reading goes out."""
+        fresh, send_range = MEASUREMENTS, True
         if not self.active:
             self._last = s
-            return s, fields, send_range
+            return s, fresh, send_range
         out = {}
         for sensor, f in self.active.items():
             if f.kind == "off":
                 if sensor == "range":
                     send_range = False
                 else:
-                    fields &= ~_FIELDS[sensor]
+                    fresh = fresh - _MEASURES[sensor]
                     out.update(_zero(sensor))
             elif f.kind == "stuck":
                 ref = self._stuck.setdefault(sensor, self._last or s)
@@ -81,7 +84,7 @@ class SensorFaults:
                     cur[k] = tuple(a + b for a, b in zip(v, extra)) if isinstance(v, tuple) else v + extra[0]
                 out.update(cur)
         self._last = s
-        return dataclasses.replace(s, **out), fields, send_range
+        return dataclasses.replace(s, **out), fresh, send_range
 
 
 def _values(sensor: str, s: SensorSample) -> dict:

@@ -134,23 +134,26 @@ def test_actuator_faults_scale_thrust_and_hold_a_stuck_servo():
 
 def test_sensor_faults_off_stuck_noise_bias():
     from dataclasses import replace
-    from bridges import mavlink_hil as hil
-    from sim_server.faults import SensorFaults
+    from sim_server.faults import MEASUREMENTS, SensorFaults
     from sim_server.sensors import SensorSample
     s0 = SensorSample(0, (0.0, 0.0, -9.8), (0.01, 0.02, 0.03), (0.2, 0.0, 0.4), 1013.0, 0.0, 25.0, 0.13, (0.0, 0.0))
     f = SensorFaults(1)
-    assert f.apply(s0) == (s0, hil.FIELDS_ALL_SIM, True)
+    assert f.apply(s0) == (s0, MEASUREMENTS, True)
     f.set("range", "off")
     f.set("baro", "stuck")
     s1 = replace(s0, abs_pressure_hpa=1012.0, gyro_frd_rad_s=(0.5, 0.5, 0.5))
-    out, fields, send_range = f.apply(s1)
+    out, fresh, send_range = f.apply(s1)
     assert not send_range and out.abs_pressure_hpa == 1013.0 and out.gyro_frd_rad_s == (0.5, 0.5, 0.5)
+    assert fresh == MEASUREMENTS  # stuck is sent as fresh: the FC has to notice
     f.set("imu", "off")
-    out, fields, _ = f.apply(s1)
-    assert fields & 0x3F == 0 and out.gyro_frd_rad_s == (0.0, 0.0, 0.0)
+    out, fresh, _ = f.apply(s1)
+    assert fresh == MEASUREMENTS - {"accel", "gyro"} and out.gyro_frd_rad_s == (0.0, 0.0, 0.0)
+    f.set("baro", "off")
+    assert f.apply(s1)[1] == {"mag", "temperature"}
+    f.set("baro", None)
     f.set("imu", "bias", 0.1)
-    out, fields, _ = f.apply(s1)
-    assert out.gyro_frd_rad_s == pytest.approx((0.6, 0.6, 0.6)) and fields & 0x3F == 0x3F
+    out, fresh, _ = f.apply(s1)
+    assert out.gyro_frd_rad_s == pytest.approx((0.6, 0.6, 0.6)) and fresh == MEASUREMENTS
     f.set("mag", "noise", 0.01)
     out, _, _ = f.apply(s1)
     assert out.mag_frd_gauss != s1.mag_frd_gauss

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from sim_server.actuators import ActuatorMap
+from sim_server.actuators import ActuatorMap, PlantControls
 from sim_server.power import Battery, PowerModel
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
@@ -55,8 +55,8 @@ def test_wheel_motor_branch():
 
 def test_a_low_pack_gives_less_thrust_headroom():
     amap = ActuatorMap(P)
-    full = amap.command([1.0, 1.0] + [0.0] * 14, 24.6).thrust_n[0]
-    low = amap.command([1.0, 1.0] + [0.0] * 14, 20.0).thrust_n[0]
+    full = amap.command(PlantControls(throttle=(1.0, 1.0)), 24.6).thrust_n[0]
+    low = amap.command(PlantControls(throttle=(1.0, 1.0)), 20.0).thrust_n[0]
     assert full == pytest.approx(P.propeller.thrust_max_n)
     assert low == pytest.approx(full * (20.0 / 24.6) ** 2)
     hover = P.vehicle.mass_total_kg * 9.80665 / 2

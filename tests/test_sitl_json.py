@@ -110,3 +110,11 @@ def test_a_bad_servo_map_names_the_field(tmp_path):
     p.write_text("[channels]\nthrust_left = 1\nthrust_right = 2\ntilt_left = 40\ntilt_right = 4\nwheel_left = 5\nwheel_right = 6\n")
     with pytest.raises(ConfigError, match="map.toml: channels.tilt_left: expected an output number 1..32, got 40"):
         ServoMap.load(p)
+
+
+def test_the_servo_map_gives_plant_controls():
+    from sim_server.actuators import PlantControls
+    pwm = [1500] * 16
+    pwm[:6] = [1250, 2200, 1000, 1750, 0, 1500]  # thrust clamped at 1, wheel_left not driven
+    assert ServoMap.load().plant_controls(tuple(pwm)) == PlantControls(
+        throttle=(0.25, 1.0), tilt_units=(-1.0, 0.5), wheel_duty=(0.0, 0.0))

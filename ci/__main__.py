@@ -1,6 +1,6 @@
 """`python -m ci --link ...`: run the emulated flight controller as its own process."""
 import sys
 
-from .fc import main
+from .board import main
 
 sys.exit(main())

@@ -295,3 +295,40 @@ def test_killing_a_real_fc_or_an_unstarted_one_is_a_clear_error(tmp_path):
         loop.kill()
     with pytest.raises(FcTargetError, match="after kill"):
         loop.restart(0)
+
+
+def test_the_mode_rules_are_a_table_consulted_by_one_function():
+    from types import SimpleNamespace
+    from ci import modes
+    params = ParamStore.defaults()
+
+    def state(mode, armed=True, wheels_failed=False, c=0.0, airborne=False):
+        return SimpleNamespace(mode=mode, armed=armed, wheels_failed=wheels_failed, transition_scale=c,
+                               airborne=airborne, params=params, servo_stuck=False, gyro_calibrated=True)
+    assert set(modes.RULES) == set(Mode)
+    assert modes.refusal(state(Mode.IDLE), Mode.DECOUPLED) is None
+    assert modes.refusal(state(Mode.AERIAL), Mode.DECOUPLED) == "DECOUPLED: not from AERIAL"
+    assert modes.refusal(state(Mode.GROUND, armed=False), Mode.AERIAL) == "AERIAL: arm first"
+    assert modes.refusal(state(Mode.DECOUPLED), Mode.TRANSITION) == "TRANSITION: only from GROUND"
+    assert modes.refusal(state(Mode.AERIAL, c=0.3), Mode.GROUND) == "GROUND: lower the throttle to idle first"
+    assert modes.refusal(state(Mode.GROUND, wheels_failed=True), Mode.GROUND) is None  # staying is allowed
+    assert modes.refusal(state(Mode.IDLE, wheels_failed=True), Mode.GROUND) == "GROUND: a wheel driver has failed"
+    assert modes.entered_as(Mode.AERIAL) == Mode.TRANSITION
+    assert modes.automatic_change(state(Mode.TRANSITION, c=1.0)).target == Mode.AERIAL
+    assert modes.automatic_change(state(Mode.TRANSITION, c=0.0, airborne=True)).target == Mode.GROUND
+    assert modes.automatic_change(state(Mode.GROUND)) is None
+    assert modes.arm_refusal(state(Mode.IDLE)).why == "select a mode other than IDLE first"
+
+
+def test_every_disarm_path_goes_through_disarm():
+    from ci.failsafes import DISARMS
+    seen = []
+    fc = _armed_fc()
+    real = fc.disarm
+    fc.disarm = lambda reason, text=None: seen.append(reason) or real(reason, text)
+    fc._arm(False)                                   # the pilot
+    fc.armed = True
+    fc.hil_lost()                                    # nothing left to fly on
+    fc.armed = True
+    fc._enter(Mode.IDLE)                             # IDLE
+    assert seen == ["pilot", "failsafe", "mode"] and set(seen) <= set(DISARMS) and not fc.armed

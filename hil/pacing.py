@@ -143,7 +143,8 @@ class RealtimePacing(Pacing):
         self.passed_deadlines = 0         # deadlines the schedule moved past after a pause
         self.rtt_s: list[float] = []      # HIL_SENSOR written -> its reply read
         self.stale_commands = 0           # periods that went on with an older period's command
-        self._sent_at: dict[int, float] = {}
+        self._sent_at: dict[int, float | None] = {}  # time_usec -> write time; None: not known yet
+        self._answered_at: dict[int, float] = {}     # replies read before their write time was known
         # stall detection: since when the FC has left frames unanswered. It starts at the first
         # write after the last reply, so a pause of the bench itself (nothing written) is no stall
         self._unanswered_since: float | None = None
@@ -188,6 +189,8 @@ class RealtimePacing(Pacing):
         link, writer = self.link, self.writer
         assert link is not None and writer is not None
         seq = link.last_seq if link.last_seq is not None else writer.submit(b"", self._deadline_ns)  # pace alone
+        if fc_up:
+            self._sent_at.setdefault(t_us, None)  # its reply may be read before wait() says when it left
         # until the write, read what arrives (late replies of earlier periods): round trips stay true
         while fc_up and (left := (self._deadline_ns - hil_core.monotonic_ns()) * 1e-9) > self.IDLE_SPIN_S:
             self._read_replies(left - self.IDLE_SPIN_S, t_us)
@@ -203,7 +206,10 @@ class RealtimePacing(Pacing):
         if not fc_up:
             return list(NO_CONTROLS)
         sent = written_ns * 1e-9
-        self._sent_at.setdefault(t_us, sent)
+        if (answered := self._answered_at.pop(t_us, None)) is not None:
+            self.rtt_s.append(answered - sent)
+        elif self._sent_at.get(t_us) is None:
+            self._sent_at[t_us] = sent
         if self._unanswered_since is None:
             self._unanswered_since = sent
         return self._latest(t_us, sent + b.config.reply_window_s)
@@ -223,9 +229,12 @@ class RealtimePacing(Pacing):
         for f in frames:
             msg = f.msg
             if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
-                sent = self._sent_at.pop(msg.time_usec, None)
-                if sent is not None:
-                    self.rtt_s.append(now - sent)
+                if msg.time_usec in self._sent_at:
+                    sent = self._sent_at.pop(msg.time_usec)
+                    if sent is None:  # read while controls() still waits to learn when it was written
+                        self._answered_at[msg.time_usec] = now
+                    else:
+                        self.rtt_s.append(now - sent)
                 self.last_controls = list(msg.controls)
                 self._unanswered_since = None
             elif b.gcs is None:
@@ -274,6 +283,7 @@ class RealtimePacing(Pacing):
                 "missed_deadlines": self.missed_deadlines - m0, "stale_commands": self.stale_commands - s0}
 
     def reset_replies(self) -> None:
+        self._answered_at.clear()
         self._unanswered_since = None  # stall detection starts again with the next write
         self._sent_at.clear()
 

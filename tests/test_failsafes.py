@@ -83,12 +83,17 @@ def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
     t0 = b.physics.time_s
     b.inject(LinkFault("hil", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + 1.5, directions=("tx",))))
     n = len(b.vehicle.status_texts)
+    passed = b.pacing.passed_deadlines
     took = b.run_until(lambda: not b.vehicle.armed, 1.5, "the FC disarming")
     assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])
-    timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time; in real time sim time follows it
+    timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time
+    # in real time sim time follows the wall clock, but for the deadlines the pacing passed by
+    # after a pause of the machine: add them back to compare with the FC's wall-time timer
+    period = b.physics.control_period_s
+    wall_s = took + (b.pacing.passed_deadlines - passed) * period
     # the FC's timer runs from the last HIL_SENSOR it got, written a period before the blackout,
     # and the bench prepares each period up to a period ahead of its deadline
-    assert timeout - 2 * b.physics.control_period_s <= took <= timeout + 0.2, took
+    assert timeout - 2 * period <= wall_s and took <= timeout + 0.2, (took, wall_s)
 
 
 def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():

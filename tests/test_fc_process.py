@@ -156,16 +156,18 @@ def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_be
 
 
 def test_a_machine_pause_longer_than_the_stall_limit_is_not_a_stall(make_bench):
-    """The bench and the FC paused together for 0.3 s (the stall limit is 0.1 s): the FC
-    answered everything the bench wrote, so the run goes on, and the deadlines the pause
-    passed by are counted as missed."""
-    b = make_bench("pause", fc="loopback:realtime")
+    """The bench and the FC paused together for 1.5 s, longer than the stall limit (1 s here,
+    so that an FC starved by a loaded machine is not taken for a stalled one; its own HIL-lost
+    failsafe is set past the pause): the FC answered everything the bench wrote, so the run
+    goes on, and the deadlines the pause passed by are counted as missed."""
+    from conftest import LENIENT_STALL_S
+    b = make_bench("pause", fc="loopback:realtime,FS_HIL_TIMEOUT=5", stall_timeout_s=LENIENT_STALL_S)
     ground_scenario(b, 0.5)
     missed = b.pacing.missed_deadlines
-    _machine_pause(b, 0.3)
+    _machine_pause(b, 1.5 * LENIENT_STALL_S)
     b.run_for(0.5)
     assert b.vehicle.armed
-    assert b.pacing.missed_deadlines - missed >= round(0.3 / b.physics.control_period_s) - 2
+    assert b.pacing.missed_deadlines - missed >= round(1.5 * LENIENT_STALL_S / b.physics.control_period_s) - 2
 
 
 class _DiskFillsUp:

@@ -66,10 +66,10 @@ def main(argv: list[str]) -> int:
     cmd, rest = argv[0], argv[1:]
     try:
         if cmd == "run":
-            sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", *rest)
+            sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", "--workers", "auto", *rest)
         elif cmd == "test":
             # the plans are the main job (`run`): here the tests, unless told what to run
-            sh(BIN / "python", "-m", "pytest", *(rest or ["tests"]))
+            sh(BIN / "python", "-m", "pytest", *(rest or ["-n", "auto", "tests"]))  # pytest-xdist: a worker a core
         elif cmd == "bench":
             sh(BIN / "hil", "bench", *rest)
     except subprocess.CalledProcessError as exc:

@@ -53,6 +53,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         pytest_args += ["--gcs-client", args.gcs_client]
     if args.signing_key:
         pytest_args += ["--signing-key", args.signing_key]
+    if args.workers != "1":
+        pytest_args += ["-n", args.workers]  # pytest-xdist: each plan's bench, FC and hub are its own
     return int(pytest.main(pytest_args))
 
 
@@ -150,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--gcs-client", choices=("pymavlink", "mavsdk"),
                    help="ground station of every plan (default: each plan's own choice)")
     r.add_argument("--signing-key", help="MAVLink 2 signing on the HIL and GCS links, with this key file")
+    r.add_argument("-n", "--workers", default="1", metavar="N",
+                   help="plans run at once (pytest-xdist), a number or 'auto' (one per core); only for targets "
+                        "that can run several benches at once, such as loopback (default 1)")
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="benchmark the bench: real-time factors and a per-period breakdown")
     b.add_argument("--seconds", type=float, help="sim seconds of the run (default 20 lockstep, 60 real time)")

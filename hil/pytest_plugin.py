@@ -23,6 +23,8 @@ from .html_report import write_html_report
 from .record import Measurement, PlanRecord, write_junit, write_report
 
 RECORDS = pytest.StashKey[list]()
+RECORD_ATTR = "hil_plan_record"  # a report attribute: xdist serialises the report's __dict__
+_CONFIG: list[pytest.Config] = []  # pytest_runtest_logreport is given no config
 ITEM_RECORD = pytest.StashKey[PlanRecord]()
 
 
@@ -76,6 +78,7 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: a HIL test plan; it runs against the --fc flight controller")
     config.addinivalue_line("markers", "gcs_client(name): the plan's ground station: pymavlink or mavsdk")
     config.stash[RECORDS] = []
+    _CONFIG[:] = [config]
     # wrong options fail once, in one line, before any plan runs
     try:
         load_vehicle(config.getoption("--vehicle"))
@@ -97,7 +100,6 @@ def plan_name(item: pytest.Item) -> str:
 def plan_record(request: pytest.FixtureRequest) -> PlanRecord:
     rec = PlanRecord(name=plan_name(request.node))
     request.node.stash[ITEM_RECORD] = rec
-    request.config.stash[RECORDS].append(rec)
     return rec
 
 
@@ -166,11 +168,25 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Itera
     elif rep.failed:  # setup or teardown
         rec.outcome = "error"
         rec.error = rec.error or (call.excinfo.exconly() if call.excinfo else str(rep.longrepr))
+    if rep.when == "teardown":
+        # the finished record rides on the last report, which pytest-xdist carries from its
+        # worker to the controller: one path to the report whether plans run in parallel or not
+        setattr(rep, RECORD_ATTR, json.dumps(rec.to_json()))
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    record = getattr(report, RECORD_ATTR, None)
+    if record is not None:
+        _CONFIG[0].stash[RECORDS].append(PlanRecord.from_json(json.loads(record)))
+
+
+def _is_xdist_worker(config: pytest.Config) -> bool:
+    return hasattr(config, "workerinput")
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
-    records = session.config.stash.get(RECORDS, [])
-    if records:
+    records = sorted(session.config.stash.get(RECORDS, []), key=lambda r: r.name)
+    if records and not _is_xdist_worker(session.config):
         opt = session.config.getoption
         out = Path(opt("--out"))
         write_report(out / "report.json", records, {"fc": opt("--fc"), "seed": opt("--seed"), "vehicle": opt("--vehicle")})
@@ -182,8 +198,8 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
-    records = config.stash.get(RECORDS, [])
-    if not records:
+    records = sorted(config.stash.get(RECORDS, []), key=lambda r: r.name)
+    if not records or _is_xdist_worker(config):
         return
     terminalreporter.section("HIL measurements")
     for rec in records:

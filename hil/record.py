@@ -40,6 +40,10 @@ class Measurement:
         d["passed"] = self.passed
         return d
 
+    @classmethod
+    def from_json(cls, d: dict) -> "Measurement":
+        return cls(d["name"], d["value"], d["unit"], d.get("low"), d.get("high"))
+
 
 @dataclass
 class PlanRecord:
@@ -62,6 +66,13 @@ class PlanRecord:
         return {"name": self.name, "passed": self.passed, "outcome": self.outcome, "error": self.error,
                 "measurements": [m.to_json() for m in self.measurements], "artifacts": self.artifacts,
                 "sim_time_s": self.sim_time_s, "wall_time_s": self.wall_time_s}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "PlanRecord":
+        """The inverse of to_json: how a pytest-xdist worker's record reaches the controller."""
+        return cls(name=d["name"], measurements=[Measurement.from_json(m) for m in d["measurements"]],
+                   error=d.get("error"), outcome=d.get("outcome", "not run"), artifacts=dict(d.get("artifacts", {})),
+                   sim_time_s=d.get("sim_time_s", 0.0), wall_time_s=d.get("wall_time_s", 0.0))
 
 
 def write_report(path: Path, records: list[PlanRecord], meta: dict) -> None:

@@ -82,3 +82,31 @@ def test_paper_table_comes_from_the_report():
     assert "| settle_time_s | 4.5 s | [-inf, 3] | FAIL |" in text
     assert "| overshoot_deg | 1.5 deg | [-inf, 20] | pass |" in text
     assert "| steady_pitch_rms_deg | not run |" in text
+
+
+def test_plans_run_in_parallel_workers_reach_one_report(tmp_path):
+    """`hil run --workers 2` (pytest-xdist): each worker's plan records reach the one report.json."""
+    for name, high in (("held", 90.0), ("too_strict", 1.0)):
+        (tmp_path / f"test_{name}.py").write_text(textwrap.dedent(f"""
+            import math, os, pathlib
+
+            def test_{name}(bench, vehicle, measure):
+                pathlib.Path(__file__).with_suffix(".pid").write_text(str(os.getpid()))
+                bench.hold_at_pitch(math.radians(-20))
+                bench.run_for(0.1)
+                measure("held_pitch_deg", abs(math.degrees(bench.physics.pitch_rad())), "deg", high={high})
+        """))
+    out = tmp_path / "out"
+    r = _hil("run", str(tmp_path / "test_held.py"), str(tmp_path / "test_too_strict.py"), "--out", str(out),
+             "--workers", "2")
+    assert r.returncode == 1, r.stdout + r.stderr
+    pids = {(tmp_path / f"test_{n}.pid").read_text() for n in ("held", "too_strict")}
+    assert len(pids) == 2  # two xdist workers, not one process
+    report = json.loads((out / "report.json").read_text())
+    by_name = {p["name"]: p for p in report["plans"]}
+    assert set(by_name) == {"held", "too_strict"} and report["passed"] is False
+    assert by_name["held"]["passed"] is True and by_name["too_strict"]["outcome"] == "failed"
+    (m,) = by_name["held"]["measurements"]
+    assert m["unit"] == "deg" and 19.0 < m["value"] < 21.0
+    for name in by_name:
+        assert (out / name / "run.mcap").stat().st_size > 1000 and (out / name / "junit.xml").exists()

@@ -85,7 +85,6 @@ class BenchConfig:
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
     reply_window_s: float = 0.0005  # real time: how long a period waits for its own reply before going on
     stall_timeout_s: float = 0.1    # real time: no reply for this long (wall = sim) and the FC is stalled
-    recording_stream: Any = None     # tests: a file object for run.mcap instead of opening it (a full disk, say)
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
@@ -227,8 +226,7 @@ class Bench:
                 "timestep_s": repr(self.params.physics.timestep_s),
                 "control_rate_hz": repr(self.params.physics.control_rate_hz)},
                 extra_metadata={"vehicle": vehicle_metadata(self.params.source), "versions": package_versions()},
-                attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())},
-                stream=self.config.recording_stream)
+                attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())})
             self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte

@@ -180,6 +180,10 @@ class RealtimePacing(Pacing):
             self.passed_deadlines += passed
             self._anchor = (wall0 + passed * period_ns, sim0)
             deadline += passed * period_ns
+            if self._unanswered_since is not None:
+                # a pause of the machine stops the FC too: what it had not yet answered when the
+                # pause began gets the stall limit again from now, not from before the pause
+                self._unanswered_since = time.monotonic()
         self._deadline_ns = deadline
         self.link.deadline_ns = self._deadline_ns
         self.link.last_seq = None

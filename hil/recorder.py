@@ -11,23 +11,27 @@ Channels (docs/recording.md):
   FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code.
 - /hil/events: JSON with a JSON schema; low rate.
 
-The recorder runs in the bench process, in the window where the bench waits for the FC's
-reply, so it costs no lockstep time as long as it is quicker than the FC's round trip.
-(A separate recorder process was tried: on 2 cores it competes with the bench and the FC
-and made the lockstep loop slower.) Chunks are 256 KiB, about a second of data, so a killed
-bench loses at most the open chunk.
+The bench hands its records over in the window where it waits for the FC's reply (in
+lockstep that costs no time while it is quicker than the FC's round trip). Each record is
+one call into the native writer (hil_core.McapWriter, native/src/recorder.rs), which queues
+its bytes; chunking, zstd and the file writes run on the writer's own thread, without the
+GIL. (A separate recorder process was tried: on 2 cores it competes with the bench and the
+FC and made the lockstep loop slower; a thread that needs no GIL does not hold up the
+period.) Chunks are 256 KiB, about a second of data, and one is closed every sim second, so
+a killed bench loses at most the open chunk.
 """
 from __future__ import annotations
 
 import json
 import struct
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
+
+import hil_core
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.Log_pb2 import Log
-from mcap.writer import CompressionType, Writer
 
 from sim_server.physics import ACTUATORS_LAYOUT, GROUND_TRUTH_LAYOUT
 from sim_server.power import POWER_LAYOUT
@@ -75,6 +79,9 @@ REALTIME_SCHEMA = {"type": "object", "description": "Real-time jitter of the las
 
 EVENT_SCHEMA = {"type": "object", "description": "Plan and bench events",
                 "properties": {"time_s": {"type": "number"}, "event": {"type": "string"}}}
+JSON_SCHEMAS = {"doublebee.Fault": FAULT_SCHEMA, "doublebee.LinkStats": LINK_STATS_SCHEMA,
+                "doublebee.Event": EVENT_SCHEMA, "doublebee.CanStats": CAN_STATS_SCHEMA,
+                "doublebee.RealtimeStats": REALTIME_SCHEMA}
 
 # key -> (topic, message encoding, schema name or None)
 TOPICS: dict[str, tuple[str, str, str | None]] = {
@@ -191,46 +198,40 @@ class RecordingError(OSError):
 class McapRecorder:
     """Writes one run.mcap; close() (or the context manager) finishes the summary.
 
-    If a write fails (ENOSPC, EIO) the recorder stops at once and raises RecordingError once,
-    naming the file and how far it got: every chunk written before is complete and readable
+    The file is written by the native writer (hil_core.McapWriter, the `mcap` crate) on a
+    thread of its own: a record costs the period one call that queues its bytes. If a write
+    fails (ENOSPC, EFBIG, EIO) the recorder stops and raises RecordingError once, naming the
+    file and how far it got: every chunk written before is complete and readable
     (hil.runfile.read_run), so at most the last second is lost."""
 
     def __init__(self, path: Path, metadata: dict[str, str],
                  extra_metadata: dict[str, dict[str, str]] | None = None,
-                 attachments: dict[str, tuple[str, bytes]] | None = None,
-                 stream: BinaryIO | None = None) -> None:
+                 attachments: dict[str, tuple[str, bytes]] | None = None) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
         self.failed: str | None = None
-        self._flushed_ns = 0
-        self._file: BinaryIO = stream if stream is not None else open(path, "wb")
-        self._w = Writer(self._file, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="doublebee-hil")
+        try:
+            self._w = hil_core.McapWriter(str(path), CHUNK_SIZE, "doublebee-hil")
+        except OSError as exc:
+            raise RecordingError(exc.errno, f"recording {path}: cannot open it: {exc.strerror or exc}") from exc
         fds = descriptor_pb2.FileDescriptorSet(file=[_file_descriptor()]).SerializeToString()
-        schema_ids = {f"{PROTO_PACKAGE}.{name}": self._w.register_schema(f"{PROTO_PACKAGE}.{name}", "protobuf", fds)
-                      for name in PROTO_MESSAGES}
-        for name, cls in FOXGLOVE.items():
-            schema_ids[name] = self._w.register_schema(name, "protobuf", _foxglove_descriptor_set(cls))
-        schema_ids["doublebee.Fault"] = self._w.register_schema("doublebee.Fault", "jsonschema",
-                                                                json.dumps(FAULT_SCHEMA).encode())
-        schema_ids["doublebee.LinkStats"] = self._w.register_schema("doublebee.LinkStats", "jsonschema",
-                                                                    json.dumps(LINK_STATS_SCHEMA).encode())
-        schema_ids["doublebee.Event"] = self._w.register_schema("doublebee.Event", "jsonschema",
-                                                                json.dumps(EVENT_SCHEMA).encode())
-        schema_ids["doublebee.CanStats"] = self._w.register_schema("doublebee.CanStats", "jsonschema",
-                                                                   json.dumps(CAN_STATS_SCHEMA).encode())
-        schema_ids["doublebee.RealtimeStats"] = self._w.register_schema("doublebee.RealtimeStats", "jsonschema",
-                                                                        json.dumps(REALTIME_SCHEMA).encode())
-        self._ch = {key: self._w.register_channel(topic, enc, schema_ids[schema] if schema else 0)
-                    for key, (topic, enc, schema) in TOPICS.items()}
-        self._seq = {key: 0 for key in TOPICS}
+        schemas: dict[str, tuple[str, bytes]] = {f"{PROTO_PACKAGE}.{name}": ("protobuf", fds) for name in PROTO_MESSAGES}
+        schemas.update({name: ("protobuf", _foxglove_descriptor_set(cls)) for name, cls in FOXGLOVE.items()})
+        for name, schema in JSON_SCHEMAS.items():
+            schemas[name] = ("jsonschema", json.dumps(schema).encode())
+        schema_ids = {name: i for i, name in enumerate(schemas, start=1)}
+        for name, (encoding, data) in schemas.items():
+            self._w.add_schema(schema_ids[name], name, encoding, data)
+        self._ch = {key: i for i, key in enumerate(TOPICS)}
+        for key, (topic, enc, schema) in TOPICS.items():
+            self._w.add_channel(self._ch[key], schema_ids[schema] if schema else 0, topic, enc)
         self._proto = {key: FixedDoubles(PROTO_MESSAGES[schema.rsplit(".", 1)[1]])
                        for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf" and schema in schema_ids
                        and schema.startswith(PROTO_PACKAGE + ".")}
         for name, data in (extra_metadata or {}).items():
             self._w.add_metadata(name, data)
         for name, (media_type, blob) in (attachments or {}).items():  # e.g. the vehicle file itself
-            self._w.add_attachment(0, 0, name, media_type, blob)
+            self._w.add_attachment(name, media_type, blob)
         self._w.add_metadata("run", metadata)
         self._next_flush_ns = FLUSH_EVERY_NS
         self.closed = False
@@ -238,10 +239,8 @@ class McapRecorder:
     def raw(self, key: str, t_ns: int, data: bytes) -> None:
         if self.failed is not None:
             return
-        seq = self._seq[key]
-        self._seq[key] = seq + 1
         try:
-            self._w.add_message(self._ch[key], t_ns, data, t_ns, seq)
+            self._w.write(self._ch[key], t_ns, data)
         except OSError as exc:
             self._fail(exc)
 
@@ -249,7 +248,7 @@ class McapRecorder:
         self.failed = f"{exc.strerror or exc}"
         raise RecordingError(exc.errno, f"recording {self.path}: writing failed ({self.failed}); the file is "
                                         f"readable up to its last complete chunk, sim time "
-                                        f"{self._flushed_ns * 1e-9:.1f} s or later") from exc
+                                        f"{self._w.flushed_ns * 1e-9:.3f} s") from exc
 
     def proto(self, key: str, t_ns: int, fields: dict[str, Any]) -> None:
         self.raw(key, t_ns, self._proto[key].pack_fields(fields))
@@ -282,24 +281,19 @@ class McapRecorder:
         if t_ns >= self._next_flush_ns and self.failed is None:
             self._next_flush_ns = t_ns + FLUSH_EVERY_NS
             try:
-                self._w.flush()
+                self._w.flush(t_ns)
             except OSError as exc:
                 self._fail(exc)
-            self._flushed_ns = t_ns
 
     def close(self) -> None:
+        """Finish the summary and wait for the writer thread. A write that failed and was not yet
+        reported (it failed after the last record) is kept in `failed`: the chunks before stand."""
         if not self.closed:
             self.closed = True
             try:
-                if self.failed is None:
-                    self._w.finish()
-            except OSError as exc:  # the summary did not fit: the chunks before it stand
-                self.failed = f"{exc.strerror or exc}"
-            finally:
-                try:
-                    self._file.close()
-                except OSError:
-                    pass
+                self._w.close()
+            except OSError as exc:
+                self.failed = self.failed or f"{exc.strerror or exc}"
 
     def __enter__(self) -> "McapRecorder":
         return self

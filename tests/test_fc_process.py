@@ -1,5 +1,9 @@
 """The emulated FC is a separate OS process behind a real pty; losing it fails clearly."""
+import contextlib
+import errno
 import os
+import re
+import resource
 import signal
 import subprocess
 import sys
@@ -170,28 +174,20 @@ def test_a_machine_pause_longer_than_the_stall_limit_is_not_a_stall(make_bench):
     assert b.pacing.missed_deadlines - missed >= round(1.5 * LENIENT_STALL_S / b.physics.control_period_s) - 2
 
 
-class _DiskFillsUp:
-    """A real file on disk whose device 'fills up' after `limit` bytes: a test double for ENOSPC
-    beside the real file path (mounting a small filesystem needs privileges CI may not have)."""
-
-    def __init__(self, path, limit):
-        self._f = open(path, "wb")
-        self._left = limit
-
-    def write(self, data):
-        if len(data) > self._left:
-            raise OSError(28, "No space left on device")
-        self._left -= len(data)
-        return self._f.write(data)
-
-    def flush(self):
-        self._f.flush()
-
-    def close(self):
-        self._f.close()
-
-    def tell(self):
-        return self._f.tell()
+@contextlib.contextmanager
+def _file_size_limit(limit_bytes: int):
+    """The kernel's own per-file size limit (RLIMIT_FSIZE) on this process and what it starts:
+    a write past it fails with EFBIG, as a full disk fails with ENOSPC, on a real file,
+    without the privileges a small filesystem would need. SIGXFSZ is ignored, so the write
+    returns the error instead of killing the process."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    old_handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+        signal.signal(signal.SIGXFSZ, old_handler)
 
 
 def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed(tmp_path):
@@ -199,19 +195,24 @@ def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed
     from hil.recorder import RecordingError
     from hil.runfile import read_run
     out = tmp_path / "full"
-    out.mkdir()
-    b = Bench(BenchConfig(out_dir=out, recording_stream=_DiskFillsUp(out / "run.mcap", 600_000)))
-    b.start()
-    try:
-        with pytest.raises(RecordingError, match=r"run.mcap: writing failed \(No space left on device\)") as e:
-            ground_scenario(b, 10.0)
-        t_fail = b.physics.time_s
-    finally:
-        b.close()
+    b = Bench(BenchConfig(out_dir=out))
+    with _file_size_limit(600_000):
+        b.start()
+        try:
+            with pytest.raises(RecordingError, match=r"run.mcap: writing failed \(File too large\)") as e:
+                ground_scenario(b, 10.0)
+            t_fail = b.physics.time_s
+        finally:
+            b.close()
+    assert e.value.errno == errno.EFBIG
+    # the message names the sim time of the last chunk in the file, and the file holds it
+    t_kept = float(re.search(r"readable up to its last complete chunk, sim time ([0-9.]+) s", str(e.value))[1])
     run = read_run(out / "run.mcap")
     t_last = run.series("ground_truth", "time_s")[-1]
-    assert t_last >= t_fail - 1.0 - 0.01, f"kept {t_last:.2f} s of {t_fail:.2f} s"
-    assert "readable up to its last complete chunk" in str(e.value)
+    assert t_last >= t_kept - 0.0026, f"the file ends at {t_last:.3f} s, the error said {t_kept:.3f} s"
+    # a chunk is closed every sim second; the writer thread reports a failure a little later
+    # than it happened (it writes while the bench runs on), hence the allowance past 1 s
+    assert t_kept >= t_fail - 1.0 - 0.5, f"kept {t_kept:.2f} s of {t_fail:.2f} s"
 
 
 def test_a_start_that_fails_leaves_no_process_and_a_finished_recording(tmp_path):

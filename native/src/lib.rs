@@ -6,6 +6,7 @@ mod floor;
 mod hub;
 mod mavlink;
 mod pacer;
+mod recorder;
 
 #[pymodule]
 fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -15,5 +16,6 @@ fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     hub::register(m)?;
     mavlink::register(m)?;
     pacer::register(m)?;
+    recorder::register(m)?;
     Ok(())
 }

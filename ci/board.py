@@ -71,7 +71,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
     except (LinkError, CanConfigError) as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
-    can_codec = dc.DroneCanCodec(int(params["CAN_NODE"]))
+    can_codec = dc.DroneCanCodec(int(params.CAN_NODE))
     ep = hil.MavlinkEndpoint(link, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, signing=signing)
     gcss = [hil.MavlinkEndpoint(g, hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, signing=signing) for g in gcs_links]
     by_fd = {g.link.fileno(): g for g in gcss}
@@ -94,7 +94,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
             clocked = lockstep and fc.last_time_us is not None
             ready, _, _ = select.select(fds[:1] if clocked else fds, (), (), 0.05 if not lockstep else 1.0)
             if not lockstep and fc.armed and last_sensor_wall and \
-                    time.monotonic() - last_sensor_wall > params["FS_HIL_TIMEOUT"]:
+                    time.monotonic() - last_sensor_wall > params.FS_HIL_TIMEOUT:
                 fc.hil_lost()  # real hardware would see its sensor feed stop: it disarms
                 out = fc.take_broadcast()
                 for g in gcss:

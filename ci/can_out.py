@@ -48,9 +48,9 @@ class CanActuatorOutput:
         """This cycle's DroneCAN payloads, servos before wheels (the bench relies on the order)."""
         out: list[Any] = []
         if self._srv_model_us is not None:
-            step = self.p["SRV_RATE_MAX"] * (t_us - self._srv_model_us) * 1e-6
+            step = self.p.SRV_RATE_MAX * (t_us - self._srv_model_us) * 1e-6
             for i in (0, 1):
-                cmd = controls[hil.CH_TILT[i]] * self.p["SERVO_RANGE"]
+                cmd = controls[hil.CH_TILT[i]] * self.p.SERVO_RANGE
                 m = self._srv_model_rad[i]
                 self._srv_model_rad[i] = m + max(-step, min(step, cmd - m))
         self._srv_model_us = t_us
@@ -58,17 +58,17 @@ class CanActuatorOutput:
             self._next_status_us = t_us + 1_000_000
             out.append(dc.node_status(t_us // 1_000_000))
         if t_us >= self._next_srv_us:
-            self._next_srv_us = t_us + round(1e6 / self.p["CAN_SRV_RT"])
+            self._next_srv_us = t_us + round(1e6 / self.p.CAN_SRV_RT)
             out.append(dc.array_command({i: controls[hil.CH_TILT[i]] for i in (0, 1)}))
         if t_us >= self._next_esc_us:
-            self._next_esc_us = t_us + round(1e6 / self.p["CAN_ESC_RT"])
+            self._next_esc_us = t_us + round(1e6 / self.p.CAN_ESC_RT)
             out.append(dc.raw_command([controls[ch] for ch in hil.CH_WHEEL]))
         return out
 
     def on_transfer(self, r: dc.Received, t_us: int) -> str | None:
         """Track nodes; returns a line to report when a node has told its name."""
         if r.service:
-            if not r.request and r.data_type_id == dc.DTID_GET_NODE_INFO and r.dest_node_id == int(self.p["CAN_NODE"]):
+            if not r.request and r.data_type_id == dc.DTID_GET_NODE_INFO and r.dest_node_id == int(self.p.CAN_NODE):
                 name = r.payload.name
                 name = name if isinstance(name, str) else bytes(name).decode(errors="replace")
                 self.names[r.source_node_id] = name
@@ -105,17 +105,17 @@ class CanActuatorOutput:
 
     def _monitor_servo(self, node: int, aid: int, position_rad: float, t_us: int) -> None:
         """A servo that stays away from where its command should have taken it is stuck."""
-        if aid not in (0, 1) or self.p["SRV_MON_TIME"] <= 0 or aid in self.stuck:
+        if aid not in (0, 1) or self.p.SRV_MON_TIME <= 0 or aid in self.stuck:
             return
         self._servo_node[aid] = node
         model = self._srv_model_rad[aid]
-        if abs(position_rad - model) <= self.p["SRV_MON_ERR"]:
+        if abs(position_rad - model) <= self.p.SRV_MON_ERR:
             self._srv_bad_since_us[aid] = None
             return
         since = self._srv_bad_since_us[aid]
         if since is None:
             self._srv_bad_since_us[aid] = t_us
-        elif t_us - since >= self.p["SRV_MON_TIME"] * 1e6:
+        elif t_us - since >= self.p.SRV_MON_TIME * 1e6:
             self.stuck.add(aid)
             self._new_stuck.append((node, aid, model, position_rad))
 
@@ -150,7 +150,7 @@ class CanActuatorOutput:
     def newly_failed(self, t_us: int) -> list[tuple[int, str]]:
         """Nodes that failed since the last call, and why: lost (no NodeStatus for
         CAN_NODE_TIMEOUT) or their own report."""
-        timeout_us = round(self.p["CAN_NODE_TIMEOUT"] * 1e6)
+        timeout_us = round(self.p.CAN_NODE_TIMEOUT * 1e6)
         for n, seen in self.last_seen_us.items():
             if n not in self.lost and t_us - seen > timeout_us:
                 self.lost.add(n)

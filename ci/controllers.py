@@ -120,15 +120,15 @@ class GroundController:
 
     def update(self, s: VehicleState, pilot: PilotInput, dt_s: float, speed_accel_m_s2: float) -> Outputs:
         p = self.p
-        kv = p["GND_KV"]
+        kv = p.GND_KV
         self.pitch_target_rad = kv * (pilot.speed_m_s - s.speed_m_s)  # the speed loop's pitch set-point
         theta_e = self.pitch_target_rad - s.pitch_rad
         # d(theta_e)/dt from the gyro and the filtered speed derivative, not a noisy difference
         theta_e_rate = -kv * speed_accel_m_s2 - s.pitch_rate_rad_s
-        i_max = p["GND_I_MAX"]
+        i_max = p.GND_I_MAX
         self.integral = max(-i_max, min(i_max, self.integral + theta_e * dt_s))
-        base = p["GND_KP"] * theta_e + p["GND_KI"] * self.integral + p["GND_KD"] * theta_e_rate
-        steer = p["GND_KS"] * (pilot.steer_rate_rad_s - s.steer_rate_rad_s)
+        base = p.GND_KP * theta_e + p.GND_KI * self.integral + p.GND_KD * theta_e_rate
+        steer = p.GND_KS * (pilot.steer_rate_rad_s - s.steer_rate_rad_s)
         return Outputs(wheel_torque_nm=(base - steer, base + steer))
 
 
@@ -153,9 +153,11 @@ class AerialController:
     def sync(self) -> None:
         """Take the current gains (after a PARAM_SET) without touching the integrators."""
         p = self.p
-        for pid, axis in zip(self.rate_pids, ("RLL", "PIT", "YAW")):
-            pid.kp, pid.ki, pid.kd = p[f"AIR_{axis}_P"], p[f"AIR_{axis}_I"], p[f"AIR_{axis}_D"]
-            pid.i_max = p["AIR_I_MAX"]
+        gains = ((p.AIR_RLL_P, p.AIR_RLL_I, p.AIR_RLL_D), (p.AIR_PIT_P, p.AIR_PIT_I, p.AIR_PIT_D),
+                 (p.AIR_YAW_P, p.AIR_YAW_I, p.AIR_YAW_D))
+        for pid, (kp, ki, kd) in zip(self.rate_pids, gains):
+            pid.kp, pid.ki, pid.kd = kp, ki, kd
+            pid.i_max = p.AIR_I_MAX
 
     @staticmethod
     def desired_rotation(roll: float, pitch: float, yaw: float) -> list[list[float]]:
@@ -177,7 +179,7 @@ class AerialController:
         self.yaw_d += pilot.yaw_rate_rad_s * dt_s
         r_d = self.desired_rotation(pilot.roll_rad, pilot.pitch_rad, self.yaw_d)
         e = self.attitude_error(r_d, s.rot)
-        gains = (p["AIR_ANG_RLL"], p["AIR_ANG_PIT"], p["AIR_ANG_YAW"])
+        gains = (p.AIR_ANG_RLL, p.AIR_ANG_PIT, p.AIR_ANG_YAW)
         tau = tuple(pid.update(-k * ei - w, dt_s) for pid, k, ei, w in zip(self.rate_pids, gains, e, s.rates_rad_s))
         thrust, tilt = bicopter_mix(tau, pilot.throttle)  # type: ignore[arg-type]
         return Outputs(thrust=thrust, tilt_rad=tilt)
@@ -191,7 +193,7 @@ class TransitionController:
         self.scale = 0.0
 
     def update(self, s: VehicleState, pilot: PilotInput, dt_s: float, speed_accel_m_s2: float) -> Outputs:
-        c = transition_scale(pilot.throttle, self.p["TRANS_T_IDLE"], self.p["TRANS_T_HOVER"])
+        c = transition_scale(pilot.throttle, self.p.TRANS_T_IDLE, self.p.TRANS_T_HOVER)
         self.scale = c
         a = self.aerial.update(s, pilot, dt_s)
         g = self.ground.update(s, pilot, dt_s, speed_accel_m_s2)
@@ -222,17 +224,18 @@ class DecoupledController:
     def sync(self) -> None:
         """Take the current gains (after a PARAM_SET) without touching the integrators."""
         p = self.p
-        for pid, key in ((self.thrust_pid, "T"), (self.tilt_pid, "S")):
-            pid.kp, pid.ki, pid.kd = p[f"DEC_{key}_P"], p[f"DEC_{key}_I"], p[f"DEC_{key}_D"]
-            pid.i_max = p["DEC_I_MAX"]
+        gains = ((p.DEC_T_P, p.DEC_T_I, p.DEC_T_D), (p.DEC_S_P, p.DEC_S_I, p.DEC_S_D))
+        for pid, (kp, ki, kd) in zip((self.thrust_pid, self.tilt_pid), gains):
+            pid.kp, pid.ki, pid.kd = kp, ki, kd
+            pid.i_max = p.DEC_I_MAX
 
     def update(self, s: VehicleState, pilot: PilotInput, dt_s: float) -> Outputs:
         p = self.p
-        rate_d = p["DEC_KP"] * (pilot.pitch_setpoint_rad - s.pitch_rad)
+        rate_d = p.DEC_KP * (pilot.pitch_setpoint_rad - s.pitch_rad)
         rate_e = rate_d - s.pitch_rate_rad_s
-        rule = THRUST_ERROR_RULES[int(p["DEC_TE_RULE"])]
+        rule = THRUST_ERROR_RULES[int(p.DEC_TE_RULE)]
         t_e = rule(s.pitch_rad, s.pitch_rate_rad_s, rate_d, rate_e)
-        thrust = clamp(p["DEC_T_HOLD"] + self.thrust_pid.update(t_e, dt_s), 0.0, 1.0)
+        thrust = clamp(p.DEC_T_HOLD + self.thrust_pid.update(t_e, dt_s), 0.0, 1.0)
         tilt = -s.pitch_rad + self.tilt_pid.update(rate_e, dt_s)
-        fwd, steer = p["DEC_KV"] * pilot.speed_m_s, p["DEC_KS"] * pilot.steer_rate_rad_s
+        fwd, steer = p.DEC_KV * pilot.speed_m_s, p.DEC_KS * pilot.steer_rate_rad_s
         return Outputs(thrust=(thrust, thrust), tilt_rad=(tilt, tilt), wheel_torque_nm=(fwd - steer, fwd + steer))

@@ -51,8 +51,8 @@ class ControlCycle:
         # in the air the accelerometer measures thrust, not gravity: trust the gyro more, and do
         # not learn a gyro bias from it. In TRANSITION (C < 1) the wheels are on the ground.
         in_air = self.mode == Mode.AERIAL
-        self.ahrs.kp = self.params["AHRS_KP_AIR" if in_air else "AHRS_KP"]
-        self.ahrs.ki = 0.0 if in_air else self.params["AHRS_KI"]
+        self.ahrs.kp = self.params.AHRS_KP_AIR if in_air else self.params.AHRS_KP
+        self.ahrs.ki = 0.0 if in_air else self.params.AHRS_KI
         if self.armed:
             self.ahrs.calibrated = True  # the offsets are frozen once armed
         fields = msg.fields_updated
@@ -79,8 +79,8 @@ class ControlCycle:
         # body FRD rates -> paper axes: pitch about FLU +y is -y_FRD; steer about world up
         pitch_rate = -g[1]
         steer_rate = -(g[0] * dx + g[1] * dy + g[2] * dz)
-        speed = self._rel_speed + self.params["WHEEL_RADIUS"] * pitch_rate
-        alpha = 1.0 - math.exp(-2 * math.pi * self.params["GND_V_LPF_HZ"] * dt)
+        speed = self._rel_speed + self.params.WHEEL_RADIUS * pitch_rate
+        alpha = 1.0 - math.exp(-2 * math.pi * self.params.GND_V_LPF_HZ * dt)
         self._speed_accel += alpha * ((speed - self._speed) / dt - self._speed_accel)
         self._speed = speed
         state = VehicleState(t_us * 1e-6, math.atan2(dx, dz), pitch_rate, steer_rate, speed)
@@ -96,10 +96,10 @@ class ControlCycle:
     def _stick_pilot(self) -> PilotInput:
         p, s, m = self.params, self.sticks, self.mode
         if m in (Mode.AERIAL, Mode.TRANSITION):
-            a = p["PILOT_ANGLE_MAX"]
+            a = p.PILOT_ANGLE_MAX
             return PilotInput(throttle=s["throttle"], roll_rad=s["roll"] * a, pitch_rad=s["pitch"] * a,
-                              yaw_rate_rad_s=s["yaw"] * p["PILOT_YAW_RATE"])
-        pilot = PilotInput(speed_m_s=s["pitch"] * p["PILOT_SPEED_MAX"], steer_rate_rad_s=s["yaw"] * p["PILOT_STEER_MAX"])
+                              yaw_rate_rad_s=s["yaw"] * p.PILOT_YAW_RATE)
+        pilot = PilotInput(speed_m_s=s["pitch"] * p.PILOT_SPEED_MAX, steer_rate_rad_s=s["yaw"] * p.PILOT_STEER_MAX)
         if m == Mode.DECOUPLED:
             pilot.pitch_setpoint_rad = (2.0 * s["throttle"] - 1.0) * (math.pi / 2)
         return pilot
@@ -128,12 +128,12 @@ class ControlCycle:
             return self.decoupled.update(s, pilot, dt)
         if self.mode == Mode.TRANSITION:
             return self.transition.update(s, pilot, dt, self._speed_accel)
-        self.transition.scale = transition_scale(pilot.throttle, self.params["TRANS_T_IDLE"], self.params["TRANS_T_HOVER"])
+        self.transition.scale = transition_scale(pilot.throttle, self.params.TRANS_T_IDLE, self.params.TRANS_T_HOVER)
         return self.aerial.update(s, pilot, dt)
 
     def _controls(self, out: Outputs) -> list[float]:
-        stall = self.params["WHEEL_STALL_TQ"]
-        rng = self.params["SERVO_RANGE"]
+        stall = self.params.WHEEL_STALL_TQ
+        rng = self.params.SERVO_RANGE
         c = [0.0] * 16
         for i in range(2):
             c[hil.CH_THRUST[i]] = clamp(out.thrust[i], 0.0, 1.0)
@@ -152,7 +152,7 @@ class ControlCycle:
         if self._wheel_dist is not None and msg.time_usec > self._wheel_time_us:
             dt = (msg.time_usec - self._wheel_time_us) * 1e-6
             raw = 0.5 * ((dist[0] - self._wheel_dist[0]) + (dist[1] - self._wheel_dist[1])) / dt
-            alpha = 1.0 - math.exp(-2 * math.pi * self.params["GND_V_LPF_HZ"] * dt)
+            alpha = 1.0 - math.exp(-2 * math.pi * self.params.GND_V_LPF_HZ * dt)
             self._rel_speed += alpha * (raw - self._rel_speed)
         self._wheel_dist, self._wheel_time_us = dist, msg.time_usec
         return []

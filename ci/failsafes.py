@@ -106,8 +106,8 @@ class Failsafes:
         in SYS_STATUS and a STATUSTEXT; a lost IMU disarms (nothing to balance or fly on)."""
         p = self.params
         for name, seen in self._sensor_seen_us.items():
-            stale = t_us - seen > p["FS_SENS_TIMEOUT"] * 1e6
-            stuck = self._sensor_repeats.get(name, 0) >= p["FS_STUCK_SAMPLES"]
+            stale = t_us - seen > p.FS_SENS_TIMEOUT * 1e6
+            stuck = self._sensor_repeats.get(name, 0) >= p.FS_STUCK_SAMPLES
             bad = stale or stuck
             if bad and name not in self.unhealthy:
                 self.unhealthy.add(name)
@@ -125,13 +125,13 @@ class Failsafes:
         """GCS lost: level and land in the air, stop the wheels and balance on the ground.
         Battery critical: the same, latched. A returning GCS ends the GCS failsafe."""
         p = self.params
-        gcs_lost = (p["FS_GCS_ENABLE"] > 0.5 and self._gcs_heard_us is not None
-                    and t_us - self._gcs_heard_us > p["FS_GCS_TIMEOUT"] * 1e6)
-        if self.battery is not None and self.battery[0] < p["BATT_CRT_VOLT"]:
+        gcs_lost = (p.FS_GCS_ENABLE > 0.5 and self._gcs_heard_us is not None
+                    and t_us - self._gcs_heard_us > p.FS_GCS_TIMEOUT * 1e6)
+        if self.battery is not None and self.battery[0] < p.BATT_CRT_VOLT:
             self._batt_low_since_us = t_us if self._batt_low_since_us is None else self._batt_low_since_us
         else:
             self._batt_low_since_us = None
-        batt = self._batt_low_since_us is not None and t_us - self._batt_low_since_us >= p["BATT_CRT_TIME"] * 1e6
+        batt = self._batt_low_since_us is not None and t_us - self._batt_low_since_us >= p.BATT_CRT_TIME * 1e6
         if self.failsafe is None and self.armed and (gcs_lost or batt):
             self._begin_failsafe("battery" if batt else "gcs", t_us, "battery critical" if batt else "GCS lost")
         elif self.failsafe == "gcs" and not gcs_lost:
@@ -142,7 +142,7 @@ class Failsafes:
         """Fly the failsafe pilot from now (_failsafe_pilot), from the throttle held, at most hover."""
         self.failsafe = kind
         self._failsafe_since_us = t_us
-        self._failsafe_throttle = min(self.sticks["throttle"], self.params["TRANS_T_HOVER"])
+        self._failsafe_throttle = min(self.sticks["throttle"], self.params.TRANS_T_HOVER)
         self._broadcast.append(statustext(f"Failsafe: {what}", mavlink.MAV_SEVERITY_CRITICAL))
 
     def _failsafe_pilot(self) -> PilotInput:
@@ -150,7 +150,7 @@ class Failsafes:
         p, m = self.params, self.mode
         if m in (Mode.AERIAL, Mode.TRANSITION):
             elapsed = ((self.last_time_us or 0) - self._failsafe_since_us) * 1e-6
-            return PilotInput(throttle=max(0.0, self._failsafe_throttle - p["FS_LAND_RATE"] * elapsed))
+            return PilotInput(throttle=max(0.0, self._failsafe_throttle - p.FS_LAND_RATE * elapsed))
         pilot = PilotInput()
         if m == Mode.DECOUPLED:  # keep the pitch it holds; no driving
             pilot.pitch_setpoint_rad = (2.0 * self.sticks["throttle"] - 1.0) * (math.pi / 2)

@@ -31,7 +31,7 @@ class FlightController(ControlCycle, Failsafes, MavlinkApi):
     def __init__(self, params: ParamStore, lockstep: bool = True) -> None:
         self.params = params
         self.lockstep = lockstep
-        self.ahrs = MahonyFilter(params["AHRS_KP"], params["AHRS_KI"])
+        self.ahrs = MahonyFilter(params.AHRS_KP, params.AHRS_KI)
         self.ground = GroundController(params)
         self.aerial = AerialController(params)
         self.transition = TransitionController(params, self.aerial, self.ground)

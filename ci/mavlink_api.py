@@ -88,7 +88,7 @@ class MavlinkApi:
     # --- parameters ----------------------------------------------------------------------
     def _param_value(self, name: str) -> mavlink.MAVLink_message:
         names = list(PARAM_DEFS)
-        return mavlink.MAVLink_param_value_message(name.encode(), float(self.params[name]),
+        return mavlink.MAVLink_param_value_message(name.encode(), float(getattr(self.params, name)),
                                                    mavlink.MAV_PARAM_TYPE_REAL32, len(names), names.index(name))
 
     def _on_param_request_list(self, msg: mavlink.MAVLink_message) -> list:
@@ -115,7 +115,7 @@ class MavlinkApi:
 
     def _sync_gains(self) -> None:
         """Apply new gains without resetting integrators."""
-        self.ahrs.kp, self.ahrs.ki = self.params["AHRS_KP"], self.params["AHRS_KI"]
+        self.ahrs.kp, self.ahrs.ki = self.params.AHRS_KP, self.params.AHRS_KI
         self.aerial.sync()
         self.decoupled.sync()
 

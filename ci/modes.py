@@ -91,7 +91,7 @@ class Automatic(NamedTuple):
 # checked in order, the first that applies is taken (one change a cycle)
 AUTOMATIC: tuple[Automatic, ...] = (
     Automatic(Mode.TRANSITION, lambda s: s.transition_scale >= 1.0, Mode.AERIAL, lifts_off=True),
-    Automatic(Mode.AERIAL, lambda s: s.transition_scale < s.params["TRANS_C_EXIT"], Mode.TRANSITION),
+    Automatic(Mode.AERIAL, lambda s: s.transition_scale < s.params.TRANS_C_EXIT, Mode.TRANSITION),
     Automatic(Mode.TRANSITION, lambda s: s.airborne and s.transition_scale <= 0.0, Mode.GROUND),
 )
 

@@ -77,7 +77,7 @@ def test_ground_controller_balances_on_its_own_estimate():
 def test_wrong_sign_gains_make_it_fall():
     """The loop is really closed on the FC's outputs: flip K_p and the robot falls over."""
     params = ParamStore.defaults()
-    params.set("GND_KP", -params["GND_KP"])
+    params.set("GND_KP", -params.GND_KP)
     ph, _, _ = _closed_loop(3.0, params)
     assert abs(math.degrees(ph.pitch_rad())) > 60
 

@@ -36,7 +36,7 @@ def _texts(fc):
 
 def test_gcs_silence_starts_and_a_message_ends_the_failsafe():
     fc = _armed_fc()
-    timeout = fc.params["FS_GCS_TIMEOUT"]
+    timeout = fc.params.FS_GCS_TIMEOUT
     fc.handle(_sensor(0))
     fc.handle(_frame(mavlink.MAVLink_manual_control_message(1, 0, 0, 0, 500, 0), hil.GCS_SYSTEM_ID))  # sticks: speed
     texts = []
@@ -57,7 +57,7 @@ def test_gcs_silence_starts_and_a_message_ends_the_failsafe():
 
 def test_a_critical_battery_for_its_time_starts_the_failsafe():
     fc = _armed_fc()
-    crt, hold = fc.params["BATT_CRT_VOLT"], fc.params["BATT_CRT_TIME"]
+    crt, hold = fc.params.BATT_CRT_VOLT, fc.params.BATT_CRT_TIME
     low = hil.battery_status(6, crt - 0.3, 20.0, 4000, 90.0, 0.1)
     t = 0
     fc.handle(_frame(low, hil.SIM_SYSTEM_ID))
@@ -111,7 +111,7 @@ def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():
         stuck.time_usec = t
         fc.handle(stuck)
         texts += _texts(fc)
-    assert not fc.armed and "imu" in fc.unhealthy and n <= fc.params["FS_STUCK_SAMPLES"] + 1
+    assert not fc.armed and "imu" in fc.unhealthy and n <= fc.params.FS_STUCK_SAMPLES + 1
     assert any("IMU lost" in str(x) for x in texts)
     fc2 = _armed_fc()
     t = 0
@@ -269,7 +269,7 @@ def test_the_servo_monitor_lets_a_slewing_servo_be_and_names_a_stuck_one():
     fc.mode = Mode.AERIAL
     texts = _servo_run(fc, lambda t, model: 0.0)  # never moves
     stuck = [(t, x) for t, x in texts if "stuck" in x]
-    hold = fc.params["SRV_MON_TIME"]
+    hold = fc.params.SRV_MON_TIME
     # the model leaves the SRV_MON_ERR band within 13 ms; the first report outside it is at
     # 0.1 s, and the first one SRV_MON_TIME (0.25 s) after that is at 0.4 s
     assert hold == 0.25 and stuck and stuck[0][0] == pytest.approx(0.4)

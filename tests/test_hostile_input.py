@@ -106,7 +106,7 @@ def test_fc_handles_hostile_command_stick_and_param_values(cmd, params, x, z, na
               mavlink.MAVLink_param_request_read_message(1, 1, name.encode()[:16], -1)):
         fc.handle(mavlink.MAVLink(None).decode(bytearray(m.pack(mavlink.MAVLink(None, 255, 190)))))
     assert all(0.0 <= fc.sticks[k] <= 1.0 or -1.0 <= fc.sticks[k] <= 1.0 for k in fc.sticks)
-    assert not any(math.isnan(fc.params[n]) for n in ("GND_KP", "AIR_RLL_P")) or math.isnan(value)
+    assert not any(math.isnan(getattr(fc.params, n)) for n in ("GND_KP", "AIR_RLL_P")) or math.isnan(value)
 
 
 @given(st.lists(st.tuples(st.integers(0, (1 << 29) - 1), st.binary(max_size=8), st.booleans()), max_size=60))

@@ -181,9 +181,9 @@ class RealtimePacing(Pacing):
             self._anchor = (wall0 + passed * period_ns, sim0)
             deadline += passed * period_ns
             if self._unanswered_since is not None:
-                # a pause of the machine stops the FC too: what it had not yet answered when the
-                # pause began gets the stall limit again from now, not from before the pause
-                self._unanswered_since = time.monotonic()
+                # a pause of the machine stops the FC too: the stall limit counts the time the
+                # bench ran, not the deadlines the pause passed by
+                self._unanswered_since += passed * self.period_s
         self._deadline_ns = deadline
         self.link.deadline_ns = self._deadline_ns
         self.link.last_seq = None

@@ -316,12 +316,12 @@ def test_the_hub_process_ends_on_sigint_and_names_a_bad_scale_flag(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "bridges.can.hub", "--port", "0", "--port-file", str(port_file),
                              "--parent-pid", str(os.getpid())], cwd=ROOT, stderr=subprocess.PIPE)
     try:
-        _until("the hub's port file", lambda: port_file.exists() and port_file.read_text().strip(), 10.0)
+        _until("the hub's port file", lambda: port_file.exists() and port_file.read_text().strip(), 30.0)
         a, b = Raw(int(port_file.read_text())), Raw(int(port_file.read_text()))
         a.send("< send 123 1 5 >")
         assert frame_fields(b.line()) == ("123", "05")
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=10) == 0
+        assert proc.wait(timeout=30) == 0  # a hang guard, generous for a loaded machine
         a.close()
         b.close()
     finally:

@@ -48,7 +48,7 @@ def served(tmp_path: Path):
 
 def _stop(proc) -> str:
     proc.send_signal(signal.SIGINT)
-    rest, _ = proc.communicate(timeout=20)
+    rest, _ = proc.communicate(timeout=60)  # a hang guard: generous for a loaded machine
     assert proc.returncode == 0, rest
     return rest
 

@@ -1,9 +1,16 @@
+import signal
 from pathlib import Path
 
 import pytest
 
 from hil import stand_up_and_arm
 from hil.bench import Bench, BenchConfig
+
+# Tests Ctrl-C the processes they start (hil serve, the hub). A shell's background job (`cmd &`,
+# nohup) starts with SIGINT ignored, and children inherit that, so the Ctrl-C would do nothing:
+# take SIGINT back here, as an interactive shell would have it.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # For real-time tests of something other than stall detection: a loaded CI machine can pause a
 # process longer than the bench's 100 ms stall limit, and that is not what they test.

@@ -89,10 +89,15 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
     import sys
     from hil.bench import Bench, BenchConfig
     b = Bench(BenchConfig(out_dir=tmp_path / "real", real_can_nodes=("tilt_left",))).start()
+    player = None
     try:
         spec = ",".join(f"{k}={v}" for k, v in b.can_nodes.bus_kwargs.items())
         player = subprocess.Popen([sys.executable, "-m", "bridges.can.play_node", "--bus", spec, "--node-id", "11",
-                                   "--actuator-id", "0", "--offset-rad", "0.3", "--seconds", "20"])
+                                   "--actuator-id", "0", "--offset-rad", "0.3", "--seconds", "60"],
+                                  stdout=subprocess.PIPE, text=True)
+        # the player runs on the wall clock and the bench in sim time: wait (wall) until it has
+        # sent its first Status, however long a loaded machine takes to start it
+        assert player.stdout.readline().strip() == "on the bus"
         b.run_for(1.0)  # idle: the FC commands 0 tilt; the real servo reports 0 + 0.3 rad
         b.run_until(lambda: 0 in b.can_nodes.measured_tilt_rad, 5.0, "a Status from the real node")
         b.run_for(0.5)
@@ -100,7 +105,8 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
         assert b.can_nodes.measured_tilt_rad[0] == pytest.approx(0.3, abs=0.02)
         assert gt.tilt_rad[0] == pytest.approx(0.3, abs=0.05)   # the sim follows the measurement
         assert gt.tilt_rad[1] == pytest.approx(0.0, abs=0.02)   # the emulated right servo follows the FC
-        player.terminate()
-        player.wait(timeout=5)
     finally:
+        if player is not None:
+            player.terminate()
+            player.wait(timeout=30)
         b.close()

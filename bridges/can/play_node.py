@@ -29,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
     t0 = last = time.monotonic()
     next_status = next_node = t0
     try:
+        for f in codec.encode(dc.ActuatorStatus(args.actuator_id, position + args.offset_rad)):
+            bus.send(f)
+        print("on the bus", flush=True)  # for a caller that waits for it (its clock is not ours)
+        next_status = time.monotonic() + 0.01
         while time.monotonic() - t0 < args.seconds:
             msg = bus.recv(0.005)
             if msg is not None and (r := rx.feed(msg)) is not None and r.data_type_id == dc.DTID_ARRAY_COMMAND:

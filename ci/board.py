@@ -20,6 +20,7 @@ import can
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
+from bridges import sched
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec, send_frames
 from bridges.link import LinkClosedError, LinkError, PeerUnreachable, open_link
@@ -27,6 +28,9 @@ from bridges.signing import SigningConfig, SigningError
 
 from .fc import FlightController
 from .params import ParamStore
+
+
+FC_LOOP_PRIORITY = 45
 
 
 def _can_drain(bus: can.BusABC, codec: dc.DroneCanCodec) -> list:
@@ -227,5 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     except SigningError as exc:
         print(f"emulated FC: {exc}", file=sys.stderr)
         return 2
+    if args.realtime:
+        # a flight controller's main loop is a real-time task: it answers each HIL_SENSOR ahead of
+        # whatever else the machine runs (below the bench's deadline writer, above its period thread)
+        print(f"emulated FC: real time, {sched.raise_to_fifo(FC_LOOP_PRIORITY).note}", file=sys.stderr)
     return run(args.link, gcs_urls, params, args.stats, lockstep=not args.realtime, can_spec=args.can,
                signing=signing, clock_us=args.clock_us)

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, ClassVar
 import hil_core
 from pymavlink.dialects.v20 import common as mavlink
 
+from bridges import sched
 from bridges.link import Link, LinkClosedError, LinkError
 
 if TYPE_CHECKING:
@@ -128,6 +129,7 @@ class RealtimePacing(Pacing):
     """The wall clock; frames written at absolute deadlines by a native thread."""
 
     lockstep = False
+    PERIOD_THREAD_PRIORITY = 40
     IDLE_SPIN_S = 0.0003   # stop reading replies this long before the deadline: the write needs no Python
     WRITE_TIMEOUT_S = 2.0  # the deadline thread must have written by then, or the link is stuck
 
@@ -150,10 +152,13 @@ class RealtimePacing(Pacing):
         self._unanswered_since: float | None = None
         self._next_stats_us = 1_000_000
         self._marks = (0, 0, 0, 0)        # errors, round trips, missed, stale at the last stats
+        self._sched: sched.Scheduling | None = None
 
     @property
     def policy(self) -> str:
-        return self.writer.policy if self.writer is not None else "not started"
+        if self.writer is None or self._sched is None:
+            return "not started"
+        return f"deadline writer {self.writer.policy}, period thread {self._sched.note}"
 
     def attach(self) -> None:
         b = self.bench
@@ -166,6 +171,9 @@ class RealtimePacing(Pacing):
         self.writer = hil_core.DeadlineWriter(fd, self.period_s, name=inner.url)
         self.link = DeadlineLink(inner, self.writer)
         b.endpoint.link = self.link
+        # the period's Python (sensors, physics, encoding) must be ready by the deadline, so it
+        # runs ahead of ordinary processes too, below the writer (50) and the FC's loop (45)
+        self._sched = sched.raise_to_fifo(self.PERIOD_THREAD_PRIORITY)
 
     def begin(self, sim_time_s: float) -> None:
         assert self.link is not None
@@ -294,6 +302,9 @@ class RealtimePacing(Pacing):
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+        if self._sched is not None:
+            sched.restore(self._sched)
+            self._sched = None
 
 
 def make_pacing(bench: "Bench", lockstep: bool) -> Pacing:

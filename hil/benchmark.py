@@ -23,12 +23,12 @@ from pathlib import Path
 
 import mujoco
 
-from bridges.mavlink_hil import Mode
 from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .bench import Bench, BenchConfig
 from .pacing import RealtimePacing
+from .pilot import stand_up_and_arm
 from .floor import lockstep_floor, realtime_floor
 
 FLOOR_PERIODS = 4000
@@ -43,20 +43,10 @@ def physics_rtf(vehicle_path: Path, sim_s: float) -> float:
     return n * ph.model.opt.timestep / (time.perf_counter() - t)
 
 
-def start_ground_recovery(b: Bench) -> None:
-    """The ground-recovery scenario up to the release: held still at -20 deg while the FC
-    calibrates its gyros, ground mode, armed, let go."""
-    b.hold_at_pitch(math.radians(-20.0))
-    b.run_for(1.2)
-    b.vehicle.set_mode(Mode.GROUND)
-    b.vehicle.arm()
-    b.release()
-
-
 def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str, record: bool = True) -> Bench:
     b = Bench(BenchConfig(out_dir=out_dir, fc=fc, vehicle_path=vehicle_path, record=record))
     with b:
-        start_ground_recovery(b)
+        stand_up_and_arm(b, pitch_deg=-20.0)  # the ground-recovery scenario's start
         b.reset_timing()  # measure steady stepping only, not the start-up
         b.run_for(sim_s)
     return b
@@ -152,7 +142,7 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
         # period error, missed deadlines) instead of ending the run at the 100 ms stall limit
         b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0))
         with b:
-            start_ground_recovery(b)
+            stand_up_and_arm(b, pitch_deg=-20.0)  # the ground-recovery scenario's start
             pacing = b.pacing
             assert isinstance(pacing, RealtimePacing), f"{fc}: not a real-time target"
             n0, r0 = len(pacing.errors_s), len(pacing.rtt_s)

@@ -177,9 +177,9 @@ def test_a_corrupted_hil_link_in_real_time_is_survived_and_counted(make_bench):
     """The emulated FC in real time behind a link that corrupts 1 % of the bytes it delivers:
     the bench keeps running on the intact replies and counts the bad data."""
     from bridges.faults import LinkFaults
-    from hil.benchmark import start_ground_recovery
+    from hil.pilot import stand_up_and_arm
     b = make_bench("faulty", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S, hil_link_faults=LinkFaults(corrupt=0.01, directions=("rx",)))
-    start_ground_recovery(b)
+    stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(1.0)
     st, fst = b.endpoint.stats, b.faulty_link.stats
     assert fst.bytes_corrupted > 100 and st.bad_frames > 0 and st.bad_bytes > 0
@@ -220,10 +220,10 @@ def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
     """2 ms (+0-1 ms jitter) on every reply in real time: the round trip grows by about that,
     commands are older, and the balance loop copes."""
     from bridges.faults import LinkFaults
-    from hil.benchmark import start_ground_recovery
+    from hil.pilot import stand_up_and_arm
     b = make_bench("latency", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S,
                    hil_link_faults=LinkFaults(latency_s=0.002, jitter_s=0.001, directions=("rx",)))
-    start_ground_recovery(b)
+    stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(2.0)
     rtt = sorted(b.pacing.rtt_s)
     assert b.faulty_link.stats.chunks_delayed > 100

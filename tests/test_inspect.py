@@ -15,7 +15,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from mcap.reader import make_reader
 
 from bridges.mavlink_hil import Mode
-from hil.benchmark import start_ground_recovery
+from hil.pilot import stand_up_and_arm
 from hil.runfile import read_run
 
 RERUN = str(Path(sys.executable).with_name("rerun"))
@@ -34,7 +34,7 @@ def recorded(tmp_path_factory):
     out = tmp_path_factory.mktemp("inspect")
     b = Bench(BenchConfig(out_dir=out, plan="inspect_probe")).start()
     try:
-        start_ground_recovery(b)
+        stand_up_and_arm(b, pitch_deg=-20.0)
         b.vehicle.set_sticks(pitch=0.3)
         b.run_for(1.0)
         b.event("measurement", name="probe_pitch_deg", value=1.0, unit="deg", low=-5.0, high=5.0, passed=True)

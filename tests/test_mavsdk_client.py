@@ -6,7 +6,7 @@ from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.mavlink_hil import Mode
-from hil.benchmark import start_ground_recovery
+from hil.pilot import stand_up_and_arm
 
 MAVSDK_SYSID = 245  # MAVSDK's default system id as a ground station
 
@@ -84,7 +84,7 @@ def test_lockstep_replays_exactly_on_the_hil_link_with_mavsdk(make_bench):
     runs = []
     for name in ("a", "b"):
         b = make_bench(name, gcs_client="mavsdk", seed=3)
-        start_ground_recovery(b)
+        stand_up_and_arm(b, pitch_deg=-20.0)
         b.vehicle.set_sticks(throttle=0.5)
         b.run_for(0.5)
         b.vehicle.set_mode(Mode.DECOUPLED)

@@ -64,12 +64,12 @@ def test_a_low_pack_gives_less_thrust_headroom():
 
 
 def test_the_fc_reports_the_pack_it_is_fed(make_bench):
-    from hil.benchmark import start_ground_recovery
+    from hil.pilot import stand_up_and_arm
     from hil.runfile import read_run
     from pymavlink.dialects.v20 import common as mavlink
     from mcap.reader import make_reader
     b = make_bench()
-    start_ground_recovery(b)
+    stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(2.0)
     b.close()
     run = read_run(b.mcap_path)

@@ -9,7 +9,7 @@ from bridges.mavlink_hil import Mode
 from bridges.signing import SigningConfig, SigningError
 from hil import FcRestart
 from hil.bench import FcLinkError
-from hil.benchmark import start_ground_recovery
+from hil.pilot import stand_up_and_arm
 from hil.flight_controllers import TargetOptions
 
 from conftest import LENIENT_STALL_S
@@ -47,7 +47,7 @@ def _raw(path, topic):
 
 def test_signed_links_work_and_unsigned_or_badly_signed_frames_are_rejected_and_counted(make_bench, key):
     b = make_bench(signing_key=key)
-    start_ground_recovery(b)  # arms and sets a mode over the signed GCS link: accepted
+    stand_up_and_arm(b, pitch_deg=-20.0)  # arms and sets a mode over the signed GCS link: accepted
     b.run_for(0.5)
     assert b.vehicle.mode == Mode.GROUND and b.vehicle.armed
     # a ground station without the key: an unsigned disarm, then one signed with another key
@@ -88,7 +88,7 @@ def test_signed_lockstep_run_replays_byte_for_byte(make_bench, key):
     runs = []
     for name in ("a", "b"):
         b = make_bench(name, signing_key=key)
-        start_ground_recovery(b)
+        stand_up_and_arm(b, pitch_deg=-20.0)
         b.run_for(0.3)
         b.close()
         runs.append(_raw(b.mcap_path, "/hil/mavlink/tx") + _raw(b.mcap_path, "/hil/mavlink/rx"))
@@ -97,12 +97,12 @@ def test_signed_lockstep_run_replays_byte_for_byte(make_bench, key):
 
 def _signed_restart(make_bench, key, name, **kw):
     b = make_bench(name, signing_key=key, seed=4, **kw)
-    start_ground_recovery(b)
+    stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(0.3)
     b.inject(FcRestart(0.2))
     b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
     assert b.vehicle.mode == Mode.IDLE and not b.vehicle.armed  # a new life: booted disarmed
-    start_ground_recovery(b)  # commands over the signed GCS link reach the new FC and are answered
+    stand_up_and_arm(b, pitch_deg=-20.0)  # commands over the signed GCS link reach the new FC and are answered
     b.run_for(0.3)
     assert b.vehicle.mode == Mode.GROUND and b.vehicle.armed
     b.close()

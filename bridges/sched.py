@@ -5,7 +5,7 @@ whatever else the machine is doing (a build, a browser, `yes > /dev/null`): the 
 scheduler's SCHED_FIFO gives a thread its core as soon as it is runnable, ahead of every
 ordinary process. Both only block between their periods (reads with timeouts, waits on the
 deadline writer), so they take only what their period needs. SCHED_FIFO needs root or
-CAP_SYS_NICE; without it the thread stays as it was, and `fifo_policy` says why.
+CAP_SYS_NICE; without it the thread stays as it was, and `Scheduling.note` says why.
 """
 from __future__ import annotations
 

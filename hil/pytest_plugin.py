@@ -24,7 +24,6 @@ from .record import Measurement, PlanRecord, write_junit, write_report
 
 RECORDS = pytest.StashKey[list]()
 RECORD_ATTR = "hil_plan_record"  # a report attribute: xdist serialises the report's __dict__
-_CONFIG: list[pytest.Config] = []  # pytest_runtest_logreport is given no config
 ITEM_RECORD = pytest.StashKey[PlanRecord]()
 
 
@@ -78,7 +77,7 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: a HIL test plan; it runs against the --fc flight controller")
     config.addinivalue_line("markers", "gcs_client(name): the plan's ground station: pymavlink or mavsdk")
     config.stash[RECORDS] = []
-    _CONFIG[:] = [config]
+    config.pluginmanager.register(_RecordCollector(config.stash[RECORDS]), "hil-record-collector")
     # wrong options fail once, in one line, before any plan runs
     try:
         load_vehicle(config.getoption("--vehicle"))
@@ -174,19 +173,29 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Itera
         setattr(rep, RECORD_ATTR, json.dumps(rec.to_json()))
 
 
-def pytest_runtest_logreport(report: pytest.TestReport) -> None:
-    record = getattr(report, RECORD_ATTR, None)
-    if record is not None:
-        _CONFIG[0].stash[RECORDS].append(PlanRecord.from_json(json.loads(record)))
+class _RecordCollector:
+    """Takes each plan's record off its teardown report, in this process or (pytest-xdist) the
+    controller, which is given every worker's reports."""
+
+    def __init__(self, records: list[PlanRecord]) -> None:
+        self.records = records
+
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        record = getattr(report, RECORD_ATTR, None)
+        if record is not None:
+            self.records.append(PlanRecord.from_json(json.loads(record)))
 
 
-def _is_xdist_worker(config: pytest.Config) -> bool:
-    return hasattr(config, "workerinput")
+def _records(config: pytest.Config) -> list[PlanRecord]:
+    """The plan records to report, by name; none in an xdist worker (its controller reports)."""
+    if hasattr(config, "workerinput"):
+        return []
+    return sorted(config.stash.get(RECORDS, []), key=lambda r: r.name)
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
-    records = sorted(session.config.stash.get(RECORDS, []), key=lambda r: r.name)
-    if records and not _is_xdist_worker(session.config):
+    records = _records(session.config)
+    if records:
         opt = session.config.getoption
         out = Path(opt("--out"))
         write_report(out / "report.json", records, {"fc": opt("--fc"), "seed": opt("--seed"), "vehicle": opt("--vehicle")})
@@ -198,8 +207,8 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
-    records = sorted(config.stash.get(RECORDS, []), key=lambda r: r.name)
-    if not records or _is_xdist_worker(config):
+    records = _records(config)
+    if not records:
         return
     terminalreporter.section("HIL measurements")
     for rec in records:

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     codec, rx = dc.DroneCanCodec(args.node_id), dc.DroneCanCodec(0)
     target = position = 0.0
     t0 = last = time.monotonic()
-    next_status = next_node = t0
+    next_node = t0
     try:
         for f in codec.encode(dc.ActuatorStatus(args.actuator_id, position + args.offset_rad)):
             bus.send(f)

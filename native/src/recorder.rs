@@ -58,7 +58,7 @@ fn strerror(n: i32) -> String {
 
 type FileWriter = Writer<BufWriter<File>>;
 
-fn apply(w: &mut FileWriter, cmd: Cmd, shared: &Shared) -> Result<bool, McapError> {
+fn apply(w: &mut FileWriter, cmd: Cmd, shared: &Shared) -> Result<(), McapError> {
     match cmd {
         Cmd::Schema { id, name, encoding, data } => {
             w.add_schema_with_id(id, &name, &encoding, &data)?;
@@ -81,10 +81,9 @@ fn apply(w: &mut FileWriter, cmd: Cmd, shared: &Shared) -> Result<bool, McapErro
         }
         Cmd::Finish => {
             w.finish()?;
-            return Ok(true);
         }
     }
-    Ok(false)
+    Ok(())
 }
 
 /// MCAP writer fed without blocking; close() finishes the summary and joins the thread.
@@ -155,17 +154,13 @@ impl McapWriter {
         let thread = std::thread::Builder::new()
             .name("hil-mcap".into())
             .spawn(move || {
-                let mut done = false;
                 'run: while let Ok(batch) = rx.recv() {
                     for cmd in batch {
                         let finish = matches!(cmd, Cmd::Finish);
                         if !sh.failed.load(Ordering::Relaxed) {
-                            match apply(&mut writer, cmd, &sh) {
-                                Ok(f) => done = f,
-                                Err(e) => {
-                                    *sh.error.lock().unwrap() = Some(errno_of(&e));
-                                    sh.failed.store(true, Ordering::Release);
-                                }
+                            if let Err(e) = apply(&mut writer, cmd, &sh) {
+                                *sh.error.lock().unwrap() = Some(errno_of(&e));
+                                sh.failed.store(true, Ordering::Release);
                             }
                         }
                         if finish {
@@ -173,12 +168,8 @@ impl McapWriter {
                         }
                     }
                 }
-                if !done && !sh.failed.load(Ordering::Relaxed) {
-                    // the queue closed without a Finish (the object was dropped): finish anyway
-                    let _ = writer.finish();
-                }
-                // the Writer flushes its BufWriter when dropped; a failure there was already seen
-                drop(writer);
+                // every way out of the object (close, drop) queues a Finish last; dropping the
+                // Writer then only closes the file
             })
             .map_err(|e| PyOSError::new_err((libc::EAGAIN, format!("{path}: cannot start the writer thread: {e}"))))?;
         Ok(Self { tx: Some(tx), batch: Vec::with_capacity(BATCH), thread: Some(thread), shared, sequence: Vec::new(), path })

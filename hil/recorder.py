@@ -14,7 +14,7 @@ Channels (docs/recording.md):
 The bench hands its records over in the window where it waits for the FC's reply (in
 lockstep that costs no time while it is quicker than the FC's round trip). Each record is
 one call into the native writer (hil_core.McapWriter, native/src/recorder.rs), which queues
-its bytes; chunking, zstd and the file writes run on the writer's own thread, without the
+its bytes; chunking, LZ4 and the file writes run on the writer's own thread, without the
 GIL. (A separate recorder process was tried: on 2 cores it competes with the bench and the
 FC and made the lockstep loop slower; a thread that needs no GIL does not hold up the
 period.) Chunks are 256 KiB, about a second of data, and one is closed every sim second, so

@@ -1,4 +1,4 @@
-//! The run's MCAP writer on a thread of its own (the `mcap` crate, zstd chunks).
+//! The run's MCAP writer on a thread of its own (the `mcap` crate, LZ4 chunks: zstd's C library added ~25 s to a fresh build).
 //!
 //! The period hands each record over with one call that copies its bytes into a queue and
 //! returns: chunking, compression and the file writes happen on the writer thread, without
@@ -140,7 +140,7 @@ impl McapWriter {
             PyOSError::new_err((errno, text))
         })?;
         let opts = WriteOptions::new()
-            .compression(Some(Compression::Zstd))
+            .compression(Some(Compression::Lz4))
             .chunk_size(Some(chunk_size))
             .library(library)
             .profile(profile);

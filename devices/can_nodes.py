@@ -9,6 +9,8 @@ the wheel driver from RawCommand (its index). The sim applies these, not the HIL
 Lockstep rule (docs/can.md): the FC sends its cycle's ArrayCommand (when due) and then its
 RawCommand before HIL_ACTUATOR_CONTROLS; after that reply the bench reads the bus up to and
 including the next RawCommand, which is this cycle's. The hub keeps the FC's frames in order.
+What the nodes send at a period start is in the FC's socket before HIL_SENSOR is written: on
+the bench's own hub (bridges/can/hub.py) a send returns once every client has it.
 """
 from __future__ import annotations
 
@@ -59,9 +61,6 @@ class ActuatorNodes:
     """The emulated nodes; a node named in `real` is not emulated: the bench listens to the real
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
 
-    echo = True  # the bus echoes our frames (the loopback hub's `+echo` channel); see publish()
-    lockstep = True  # in real time nobody waits: no echo wait, commands taken as they come
-
     def __init__(self, physics: DoubleBeePhysics, bus: can.BusABC, fc_node_id: int = 10,
                  nodes: tuple[NodeSpec, ...] | None = None, timeout_s: float = 2.0,
                  real: tuple[str, ...] = ()) -> None:
@@ -87,9 +86,7 @@ class ActuatorNodes:
         self.wheel_duty = [0.0, 0.0]           # last RawCommand per wheel driver, -1..1
         self.frames_rx: list[can.Message] = []  # for the recorder, taken by the bench
         self.frames_tx: list[can.Message] = []
-        self._pending_rx: list[can.Message] = []  # frames read while waiting for echoes
         self._queued: list[can.Message] = []      # service responses, sent at the next period start
-        self._own_ids = {n.spec.node_id for n in self.nodes}
         self._tilt_range = physics.params.servo.range_rad
         self._volt = physics.params.wheel_motor.voltage_max_v
         self._cmd_timeout_us = round(physics.params.can.command_timeout_s * 1e6)
@@ -153,23 +150,17 @@ class ActuatorNodes:
         """On the bus: up, and not bus-off."""
         return self._up(n) and self._now_us >= self.bus_off_until_us
 
-    def _live(self, kind: str, index: int) -> bool:
-        """Takes commands from the bus and acts on them."""
-        return any(n.spec.kind == kind and n.spec.index == index and self._talks(n) and not n.error
-                   for n in self.nodes)
+    def _live(self) -> set[tuple[str, int]]:
+        """(kind, index) of the nodes that take commands from the bus and act on them now."""
+        return {(n.spec.kind, n.spec.index) for n in self.nodes if self._talks(n) and not n.error}
 
-    def _drives(self, index: int) -> bool:
-        """The wheel driver's power stage is on: up, no latched fault (bus-off or not)."""
-        return any(n.spec.kind == "esc" and n.spec.index == index and self._up(n) and not n.error
-                   for n in self.nodes)
+    def _driving(self) -> set[int]:
+        """The wheel drivers whose power stage is on: up, no latched fault (bus-off or not)."""
+        return {n.spec.index for n in self.nodes if n.spec.kind == "esc" and self._up(n) and not n.error}
 
     # --- node -> bus ---------------------------------------------------------------------------
     def publish(self, t_us: int) -> None:
-        """Send what each live node has due at this period start, and wait for the hub's echo.
-
-        The echo means the frames are in the FC's socket before HIL_SENSOR is written, so the
-        FC takes them into this cycle: the run stays deterministic (the bus is opened as
-        `<channel>+echo` on the loopback hub)."""
+        """Send what each live node has due at this period start."""
         self._now_us = t_us
         sent: list[can.Message] = list(self._queued) if t_us >= self.bus_off_until_us else []
         self._queued.clear()
@@ -192,22 +183,6 @@ class ActuatorNodes:
                 sent += n.codec.encode(p)
         send_frames(self.bus, sent)
         self.frames_tx.extend(sent)
-        if sent and self.echo and self.lockstep:
-            self._await_echo(sent[-1], t_us)
-
-    def _await_echo(self, last: can.Message, t_us: int) -> None:
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
-            if msg is None:
-                raise CanTimeout(f"CAN: the hub did not echo the nodes' frames for time_usec={t_us} within "
-                                 f"{self.timeout_s} s on {self.bus.channel_info}")
-            if msg.is_error_frame:
-                self._pending_rx.append(msg)
-            elif msg.arbitration_id == last.arbitration_id and bytes(msg.data) == bytes(last.data):
-                return
-            elif (msg.arbitration_id & 0x7F) not in self._own_ids:
-                self._pending_rx.append(msg)
 
     def _status(self, n: "_Node", gt) -> dc.ActuatorStatus | dc.EscStatus:
         i = n.spec.index
@@ -238,10 +213,11 @@ class ActuatorNodes:
         With block=False (real time) take whatever has arrived and keep the latest. While the
         nodes are bus-off the FC's frames are still read (lockstep needs them) but nobody hears them."""
         self._now_us = t_us
+        live = self._live()
         deadline = time.monotonic() + self.timeout_s
         while True:
             wait = max(0.0, deadline - time.monotonic()) if block else 0.0
-            msg = self._pending_rx.pop(0) if self._pending_rx else self.bus.recv(wait)
+            msg = self.bus.recv(wait)
             if msg is not None and msg.is_error_frame:
                 self.rx.feed(msg)  # counted
                 continue
@@ -251,8 +227,6 @@ class ActuatorNodes:
             if msg is None:
                 raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
                                  f"within {self.timeout_s} s on {self.bus.channel_info}; last CAN transfer: {self.last_rx}")
-            if (msg.arbitration_id & 0x7F) in self._own_ids and msg.is_extended_id:
-                continue  # an echo of our own frame
             self.frames_rx.append(msg)
             r = self.rx.feed(msg)
             if r is not None and r.source_node_id in self.real:
@@ -268,12 +242,12 @@ class ActuatorNodes:
             self.last_rx = f"type {r.data_type_id} transfer {r.transfer_id}"
             if r.data_type_id == dc.DTID_ARRAY_COMMAND:
                 for c in r.payload.commands:
-                    if c.actuator_id in (0, 1) and self._live("servo", c.actuator_id):
+                    if ("servo", c.actuator_id) in live:
                         self.tilt_units[c.actuator_id] = max(-1.0, min(1.0, c.command_value))
             elif r.data_type_id == dc.DTID_RAW_COMMAND:
                 cmd = list(r.payload.cmd)
                 for i in (0, 1):
-                    if i < len(cmd) and self._live("esc", i):
+                    if i < len(cmd) and ("esc", i) in live:
                         self.wheel_duty[i] = max(-1.0, min(1.0, cmd[i] / 8191.0))
                         self._last_cmd_us[i] = t_us
                 if block:
@@ -283,6 +257,7 @@ class ActuatorNodes:
     def _watchdog(self, t_us: int) -> None:
         """A driver that is off drives nothing; one that has heard no command for
         command_timeout_s stops (bus-off, an FC that went away)."""
+        driving = self._driving()
         for i in (0, 1):
-            if not self._drives(i) or t_us - self._last_cmd_us[i] > self._cmd_timeout_us:
+            if i not in driving or t_us - self._last_cmd_us[i] > self._cmd_timeout_us:
                 self.wheel_duty[i] = 0.0

@@ -25,8 +25,7 @@ from bridges import mavlink_hil as hil
 from bridges.faults import FaultyLink, LinkFaults
 from bridges.link import LinkClosedError
 from bridges.signing import SigningConfig
-from bridges.can.bus import open_bus
-from bridges.can.hub import HubControl
+from bridges.can.hub import HubBus
 from sim_server.actuators import ActuatorMap, PlantControls
 from devices.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
@@ -147,8 +146,7 @@ class Bench:
         self.endpoint: hil.MavlinkEndpoint | None = None      # HIL link
         self.gcs: hil.MavlinkEndpoint | None = None           # ground-station link, if the target has one
         self.can_nodes: ActuatorNodes | None = None           # emulated servo and wheel nodes, if on CAN
-        self._can_hub: tuple[str, int] | None = None          # the loopback hub, for bus faults
-        self._hub_control: HubControl | None = None
+        self._can_hub: HubBus | None = None                   # the bus, when the bench serves it (loopback)
         self._gcs_queue: list[mavlink.MAVLink_message] = []
         self._gcs_raw: list[tuple[bytes, int]] = []  # frames packed by another codec (MAVSDK), relayed
         self.fc_stats: dict = {}
@@ -240,10 +238,9 @@ class Bench:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
                                            tap=lambda d, data: self._tap("gcs_" + d, data), signing=signing)
         if links.can is not None:
-            self.can_nodes = ActuatorNodes(self.physics, open_bus(**links.can), timeout_s=self.config.fc_timeout_s,
+            self.can_nodes = ActuatorNodes(self.physics, links.can, timeout_s=self.config.fc_timeout_s,
                                            real=self.config.real_can_nodes)
-            self.can_nodes.bus_kwargs = {**links.can, "channel": links.can["channel"].removesuffix("+echo")}
-            self.can_nodes.lockstep = self.pacing.lockstep
+            self.can_nodes.bus_kwargs = links.can_join or {}
         self._can_hub = links.can_hub
         self._await_heartbeat()
         self.target.link_up()
@@ -258,8 +255,6 @@ class Bench:
             if self.recorder is not None:
                 stack.callback(self._close_recording)
             stack.callback(self._close_target)
-            if self._hub_control is not None:
-                stack.callback(self._hub_control.close)
             if self.can_nodes is not None:
                 stack.callback(self.can_nodes.bus.shutdown)
             stack.callback(self.pacing.close)
@@ -289,9 +284,13 @@ class Bench:
         deadline = time.monotonic() + self.config.connect_timeout_s
         assert self.endpoint is not None
         heard_hil = heard_gcs = False
+        # the FC joins the bench's CAN hub before it says hello: the hub answers only when served
+        wait_s = 0.1 if self._can_hub is None else 0.005
         while time.monotonic() < deadline:
+            if self._can_hub is not None:
+                self._can_hub.pump()
             try:
-                frames = self.endpoint.receive(0.1)
+                frames = self.endpoint.receive(wait_s)
                 gcs_frames = self.gcs.drain() if self.gcs is not None else frames
             except LinkClosedError as exc:
                 if after_restart and self.target.health() is None:

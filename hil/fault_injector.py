@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from bridges.faults import FaultyLink, LinkFaults
-from bridges.can.hub import HubControl
 
 if TYPE_CHECKING:
     from .bench import Bench
@@ -153,8 +152,8 @@ class CanBusFault(Fault):
             raise ValueError(f"CAN bus fault {self.kind}: no CAN bus on {bench.target.describe()}")
         _one_of("CAN bus fault: kind", self.kind, self.KINDS)
         if bench._can_hub is None:
-            raise ValueError(f"CAN bus faults need the loopback CAN hub; {bench.target.describe()} has a real "
-                             f"bus (error frames on a real bus need a hardware disruptor)")
+            raise ValueError(f"CAN bus faults need the bench's own CAN hub (loopback); {bench.target.describe()} "
+                             f"has a real bus (error frames on a real bus need a hardware disruptor)")
         if not 0 < self.count <= 1000 or not self.down_s > 0:
             raise ValueError(f"CAN bus fault {self.kind}: count must be 1..1000 and down_s > 0")
 
@@ -168,12 +167,10 @@ class CanBusFault(Fault):
 
     def start(self, bench: "Bench") -> None:
         from .bench import FcLinkError
+        assert bench._can_hub is not None
         try:
-            if bench._hub_control is None:
-                assert bench._can_hub is not None
-                bench._hub_control = HubControl(*bench._can_hub)
-            bench._hub_control.error_frames(self.errors)
-        except (OSError, RuntimeError) as exc:  # the hub vanished or stalled
+            bench._can_hub.error_frames(self.errors)
+        except (OSError, RuntimeError) as exc:  # the hub was stopped
             raise FcLinkError(f"CAN bus fault {self.kind!r}: {exc}") from exc
         if self.kind == "bus_off":
             assert bench.can_nodes is not None

@@ -7,15 +7,16 @@ Targets are registered by name, like python-can interfaces.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import can
+
+from bridges.can.hub import CanHub, HubBus, parse_scale
 from bridges.link import Link, PtyLink, UdpInLink, open_link
 
 
@@ -28,8 +29,9 @@ class FcLinks:
     """The bench's ends of the links to one FC."""
     hil: Link
     gcs: Link | None = None     # the ground-station port, where the bench plays the pilot
-    can: dict | None = None     # python-can keywords of the actuator CAN bus, if there is one
-    can_hub: tuple[str, int] | None = None  # the loopback hub's address: bus faults (bridges/can/hub.py)
+    can: can.BusABC | None = None  # the actuator CAN bus, for the bench's nodes, if there is one
+    can_join: dict | None = None   # python-can keywords with which another process joins that bus
+    can_hub: HubBus | None = None  # the bus, when it is the bench's own hub: it serves it, and bus faults
 
 
 @dataclass(frozen=True)
@@ -133,7 +135,8 @@ class SerialFc(FcTarget):
 @register_target("loopback")
 class LoopbackFc(FcTarget):
     """The emulated FC (`python -m ci`) in its own process: HIL on a real pty pair, GCS on UDP,
-    servos and wheel drivers on a CAN hub shared with the bench's emulated actuator nodes."""
+    servos and wheel drivers on a CAN hub in the bench's process, whose local end is the bench's
+    emulated actuator nodes (bridges/can/hub.py)."""
 
     lockstep = True
     own_gcs_links = True
@@ -150,32 +153,21 @@ class LoopbackFc(FcTarget):
         self.proc: subprocess.Popen | None = None
         self.link: PtyLink | None = None
         self.gcs: UdpInLink | None = None
-        self.hub: subprocess.Popen | None = None
+        self.hub: CanHub | None = None
         self.stats_path = workdir / "fc_stats.json"
         self.log_path = workdir / "fc.log"
 
     def _start_hub(self) -> dict:
-        """The loopback CAN bus: a socketcand hub process on 127.0.0.1 (docs/can.md)."""
-        port_file = self.workdir / "can_hub.port"
-        port_file.unlink(missing_ok=True)
-        self._hub_log = open(self.workdir / "can_hub.log", "wb")
-        cmd = [sys.executable, "-m", "bridges.can.hub", "--port", "0", "--port-file", str(port_file),
-               "--parent-pid", str(os.getpid())]
-        if self.hub_scale:
-            cmd += ["--scale", self.hub_scale]
-        self.hub = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._hub_log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 10.0
-        while not (port_file.exists() and port_file.read_text().strip()):
-            if self.hub.poll() is not None or time.monotonic() > deadline:
-                raise FcTargetError(f"loopback CAN hub did not start (see {self.workdir / 'can_hub.log'})")
-            time.sleep(0.01)
-        return {"interface": "socketcand", "channel": "can0", "host": "127.0.0.1",
-                "port": int(port_file.read_text()), "tcp_tune": True}
-
-    @staticmethod
-    def bench_can(can_kw: dict) -> dict:
-        """The bench's own connection: with echo, so its frames are known delivered (docs/can.md)."""
-        return {**can_kw, "channel": can_kw["channel"] + "+echo"}
+        """The loopback CAN bus: a socketcand hub on 127.0.0.1 in this process (docs/can.md).
+        Returns how the FC (or any tool) joins it."""
+        try:
+            scale = parse_scale(self.hub_scale) if self.hub_scale else None
+            self.hub = CanHub("127.0.0.1", 0, scale=scale, local=True)
+        except (ValueError, OSError) as exc:
+            raise FcTargetError(f"loopback CAN hub: hub_scale={self.hub_scale}: {exc}" if self.hub_scale
+                                else f"loopback CAN hub: {exc}") from exc
+        return {"interface": "socketcand", "channel": "can0", "host": self.hub.host, "port": self.hub.port,
+                "tcp_tune": True}
 
     def open(self) -> FcLinks:
         self.workdir.mkdir(parents=True, exist_ok=True)
@@ -201,7 +193,9 @@ class LoopbackFc(FcTarget):
         self._cmd = cmd
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
-        return FcLinks(self.link, self.gcs, self.bench_can(can_kw), can_hub=(can_kw["host"], can_kw["port"]))
+        assert self.hub is not None
+        bus = HubBus(self.hub)
+        return FcLinks(self.link, self.gcs, can=bus, can_join=can_kw, can_hub=bus)
 
     def kill(self) -> None:
         if self.proc is None:
@@ -246,12 +240,7 @@ class LoopbackFc(FcTarget):
                 self.proc.wait()
             self._log.close()
         if self.hub is not None:
-            self.hub.terminate()
-            try:
-                self.hub.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.hub.kill()
-            self._hub_log.close()
+            self.hub.stop()
         try:
             return json.loads(self.stats_path.read_text())
         except (OSError, ValueError):

@@ -3,13 +3,14 @@ through the socketcand hub, across processes."""
 import subprocess
 import sys
 import time
+import threading
 
 import can
 import pytest
 
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec
-from bridges.can.hub import CanHub, HubControl
+from bridges.can.hub import CAN_ERR_BUSERROR, CAN_ERR_PROT, CanHub, HubBus, HubControl
 
 
 def _roundtrip(payload, node_id=10):
@@ -92,6 +93,66 @@ def test_hub_carries_frames_between_processes():
         hub.stop()
 
 
+def _recv_served(bus, hub_bus, timeout_s=5.0):
+    """A TCP client's next frame, the in-process hub served meanwhile (as the bench does)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        hub_bus.pump()
+        if (m := bus.recv(0.01)) is not None:
+            return m
+    return None
+
+
+def test_the_bench_end_of_an_in_process_hub_trades_frames_with_a_tcp_client():
+    """The loopback bus: the hub in the bench's process, its nodes the hub's local end."""
+    local = HubBus(CanHub(local=True))
+    try:
+        with pytest.raises(RuntimeError, match="served by its owner"):
+            local.hub.start()  # a hub with a local end is served by its owner, never a thread
+        deadline = time.monotonic() + 10
+        opened = []
+        t = threading.Thread(target=lambda: opened.append(_bus(local.hub.port)))
+        t.start()  # python-can's handshake waits for the hub's answers: served by pump below
+        while t.is_alive() and time.monotonic() < deadline:
+            local.pump()
+            time.sleep(0.001)
+        t.join(timeout=1)
+        client = opened[0]
+        enc, dec = dc.DroneCanCodec(13), dc.DroneCanCodec(1)
+        frames = enc.encode(dc.EscStatus(error_count=0, voltage=24.0, current=1.0, temperature=300.0, rpm=100,
+                                         power_rating_pct=5, esc_index=0))
+        assert len(frames) > 1  # a multi-frame transfer
+        local.send_many(frames)
+        # in the client's socket when send returns: read without serving the hub again
+        got = None
+        while got is None:
+            m = client.recv(1.0)
+            assert m is not None, "the local end's frames were not in the client's socket"
+            got = dec.feed(m)
+        assert got.source_node_id == 13 and got.payload.rpm == 100
+        # the client's frames wait in the hub's socket until the owner reads the bus
+        fc = dc.DroneCanCodec(10)
+        for m in fc.encode(dc.raw_command([0.25, -0.25])):
+            client.send(m)
+        rx, r = dc.DroneCanCodec(0), None
+        while r is None:
+            m = local.recv(1.0)
+            assert m is not None, "the client's frames did not reach the local end"
+            r = rx.feed(m)
+        assert r.source_node_id == 10 and list(r.payload.cmd) == [round(0.25 * 8191), round(-0.25 * 8191)]
+        assert local.recv(0.0) is None
+        local.error_frames(2)  # everyone: the client and the local end
+        assert [client.recv(1.0).is_error_frame for _ in range(2)] == [True, True]
+        errs = [local.recv(1.0) for _ in range(2)]
+        assert all(e.is_error_frame and e.arbitration_id == CAN_ERR_PROT | CAN_ERR_BUSERROR for e in errs)
+        assert local.hub.error_frames == 2 and local.hub.frames >= len(frames) + 1
+        client.shutdown()
+    finally:
+        local.shutdown()
+    with pytest.raises(RuntimeError, match="stopped"):
+        local.hub.pump(0.0)
+
+
 def test_hub_scale_can_scale_a_command_in_flight():
     hub = CanHub(scale=(dc.DTID_RAW_COMMAND, 0.5)).start()
     try:
@@ -139,7 +200,7 @@ def test_hub_control_puts_error_frames_on_the_bus_for_every_client():
         for bus in (a, b):
             got = [bus.recv(1.0) for _ in range(5)]
             assert all(m is not None and m.is_error_frame for m in got)
-            assert {m.arbitration_id for m in got} == {HubControl.CAN_ERR_PROT | HubControl.CAN_ERR_BUSERROR}
+            assert {m.arbitration_id for m in got} == {CAN_ERR_PROT | CAN_ERR_BUSERROR}
             assert bus.recv(0.05) is None
         codec = dc.DroneCanCodec(1)
         ctl.error_frames(3)

@@ -85,8 +85,10 @@ def test_the_fc_learns_each_node_by_get_node_info(make_bench):
 
 def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path):
     """A separate process plays the real left tilt servo; the bench does not emulate it."""
+    import select
     import subprocess
     import sys
+    import time
     from hil.bench import Bench, BenchConfig
     b = Bench(BenchConfig(out_dir=tmp_path / "real", real_can_nodes=("tilt_left",))).start()
     player = None
@@ -95,8 +97,12 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
         player = subprocess.Popen([sys.executable, "-m", "bridges.can.play_node", "--bus", spec, "--node-id", "11",
                                    "--actuator-id", "0", "--offset-rad", "0.3", "--seconds", "60"],
                                   stdout=subprocess.PIPE, text=True)
-        # the player runs on the wall clock and the bench in sim time: wait (wall) until it has
-        # sent its first Status, however long a loaded machine takes to start it
+        # the player runs on the wall clock and the bench in sim time: step until it has sent its
+        # first Status, however long a loaded machine takes to start it (the bench serves its CAN
+        # hub as it steps, so the player's handshake goes on only while the bench runs)
+        deadline = time.monotonic() + 120.0
+        while not select.select([player.stdout], [], [], 0)[0] and time.monotonic() < deadline:
+            b.run_for(0.01)
         assert player.stdout.readline().strip() == "on the bus"
         b.run_for(1.0)  # idle: the FC commands 0 tilt; the real servo reports 0 + 0.3 rad
         b.run_until(lambda: 0 in b.can_nodes.measured_tilt_rad, 5.0, "a Status from the real node")

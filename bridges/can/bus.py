@@ -14,6 +14,8 @@ from typing import Any, Callable, Sequence
 import can
 from can.interfaces.socketcand.socketcand import SocketCanDaemonBus, convert_can_message_to_ascii_message
 
+from .hub import HubBus
+
 
 class CanConfigError(ValueError):
     """A CAN bus could not be opened; the message names the configuration tried."""
@@ -52,7 +54,8 @@ def _socketcand_batch(bus: SocketCanDaemonBus, frames: Sequence[can.Message]) ->
 
 
 # buses that can take several frames in one write: on loopback TCP each write costs ~40 us
-_BATCH_SENDERS: dict[type, Callable[[Any, Sequence[can.Message]], None]] = {SocketCanDaemonBus: _socketcand_batch}
+_BATCH_SENDERS: dict[type, Callable[[Any, Sequence[can.Message]], None]] = {
+    SocketCanDaemonBus: _socketcand_batch, HubBus: HubBus.send_many}
 
 
 def send_frames(bus: can.BusABC, frames: Sequence[can.Message]) -> None:

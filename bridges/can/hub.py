@@ -1,5 +1,14 @@
 """A socketcand-compatible CAN hub on 127.0.0.1, so several processes share one virtual bus.
 
+The loopback target's bus is a hub in the bench's own process (`CanHub(local=True)`), served
+by the bench as it reads the bus: its nodes are the hub's local end (`HubBus`, a python-can
+bus), and the emulated FC, and any tool that joins (`bridges.can.play_node`), connect over
+TCP with python-can's `socketcand` interface. Nobody waits in a poll on the hub's sockets, so
+a frame costs its sender one write and wakes no process; a frame the local end sends is in
+every client's socket when `send` returns, so no echo is needed to keep lockstep. Frames
+between other clients are relayed when the bench next reads the bus (every period). `python
+-m bridges.can.hub` serves the same hub in a process of its own, for buses without a bench.
+
 This kernel has no vcan, and python-can's `virtual` bus lives in one process. python-can's
 `socketcand` interface speaks a small ASCII protocol over TCP; this hub implements the server
 side of its raw mode (`< hi >`, `< open CH >`, `< rawmode >`, `< send ID LEN B.. >` in,
@@ -44,18 +53,71 @@ import socket
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
+import can
 import hil_core
 
 CanHub = hil_core.CanHub
 
+# SocketCAN error classes (linux/can/error.h), as a receiving controller reports them
+CAN_ERR_PROT = 0x08       # a protocol violation (bit, form, stuff error)
+CAN_ERR_BUSERROR = 0x80
+
+
+def parse_scale(text: str) -> tuple[int, float]:
+    """`DTID:FACTOR` (the scale fault, e.g. `1030:0.5`) -> (dtid, factor); ValueError if not."""
+    dtid, sep, factor = text.partition(":")
+    try:
+        if sep:
+            return int(dtid), float(factor)
+    except ValueError:
+        pass
+    raise ValueError("expected DTID:FACTOR, e.g. 1030:0.5")
+
+
+class HubBus(can.BusABC):
+    """The local end of an in-process CanHub as a python-can bus: what the bench's nodes use.
+
+    `send` puts a frame on the bus (in every client's socket on return); `recv` serves the hub
+    while it waits, so the bus moves while its owner reads it. Error frames arrive as python-can
+    error frames, their arbitration id the SocketCAN error class, as socketcand's do."""
+
+    def __init__(self, hub: CanHub, channel: str = "can0", **kwargs: object) -> None:
+        self.hub = hub
+        self.channel_info = f"loopback CAN hub {hub.host}:{hub.port} (in the bench), channel {channel}"
+        super().__init__(channel=channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.send_many((msg,))
+
+    def send_many(self, msgs: Sequence[can.Message]) -> None:
+        """Several frames in order, in one call."""
+        self.hub.local_send([(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in msgs])
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        got = self.hub.local_recv(timeout)
+        if got is None:
+            return None, False
+        can_id, data, extended, error = got
+        return can.Message(timestamp=time.time(), arbitration_id=can_id, data=data, is_extended_id=extended,
+                           is_error_frame=error, channel=self.channel_info), False
+
+    def pump(self) -> None:
+        """Serve the hub once without waiting: take new clients, relay between them."""
+        self.hub.pump(0.0)
+
+    def error_frames(self, count: int, err_class: int = CAN_ERR_PROT | CAN_ERR_BUSERROR) -> None:
+        """Bus fault: `count` error frames on the bus, in every client's socket on return."""
+        self.hub.inject_error_frames(count, err_class)
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.hub.stop()
+
 
 class HubControl:
     """The bench's control connection to a CanHub: faults that belong to the bus itself."""
-
-    # SocketCAN error classes (linux/can/error.h), as a receiving controller reports them
-    CAN_ERR_PROT = 0x08       # a protocol violation (bit, form, stuff error)
-    CAN_ERR_BUSERROR = 0x80
 
     def __init__(self, host: str, port: int, timeout_s: float = 2.0) -> None:
         self.where = f"CAN hub {host}:{port}"
@@ -102,16 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", metavar="DTID:FACTOR", help="fault injection: scale commands of this DroneCAN "
                                                           "type in flight, e.g. 1010:0.5 (ArrayCommand) or 1030:0.5")
     args = ap.parse_args(argv)
-    scale = None
-    if args.scale:
-        dtid, sep, factor = args.scale.partition(":")
-        try:
-            scale = (int(dtid), float(factor)) if sep else None
-        except ValueError:
-            pass
-        if scale is None:
-            ap.error(f"--scale {args.scale!r}: expected DTID:FACTOR, e.g. 1030:0.5")
     try:
+        scale = parse_scale(args.scale) if args.scale else None
         hub = CanHub(args.host, args.port, scale=scale)
     except ValueError as exc:
         ap.error(f"--scale {args.scale!r}: {exc}")

@@ -12,6 +12,12 @@
 //! - `< errors N CLASS >` from a control client: N `< error CLASS SECS.USECS >` lines to every
 //!   raw client (echo clients last), then `< ok >` to the controller.
 //!
+//! Two ways to serve it: a thread of its own (`start`, `serve_forever`: the hub process), or
+//! in its owner's thread (`pump`, `local_recv`: the bench, whose nodes are the hub's local
+//! end). Served by its owner, nobody sleeps in a poll on the hub's sockets, so a client's
+//! frame costs it a plain write, no wake-up of another process; the owner relays it when it
+//! next reads the bus.
+//!
 //! Reads never block (MSG_DONTWAIT after poll); writes block, with a timeout: a client that
 //! stops reading for WRITE_TIMEOUT is dropped, as is one that disconnects, and the others go on.
 //!
@@ -20,7 +26,7 @@
 //! collected per (client, can id), reassembled with crate::dronecan's checks, scaled, and
 //! re-framed with the same transfer id and a new CRC; a transfer that does not reassemble goes
 //! on untouched, as do all other frames.
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::io::{ErrorKind, Read, Write};
 use std::net::{TcpListener, TcpStream, ToSocketAddrs};
 use std::os::fd::AsRawFd;
@@ -113,6 +119,28 @@ struct Server {
     out: Vec<(usize, Vec<u8>)>,
     fds: Vec<libc::pollfd>,
     chunk: Vec<u8>,
+    /// the bench's own place on the bus, in the hub's process (`local=True`): what the others
+    /// put on the bus waits here for `local_recv`; `local_send` writes to every client at once
+    local: Option<Local>,
+}
+
+#[derive(Default)]
+struct Local {
+    inbox: VecDeque<LocalRx>,
+    /// scale: the local end's transfers being collected, per can id
+    pending: HashMap<u32, Vec<Vec<u8>>>,
+}
+
+enum LocalRx {
+    Frame { can_id: u32, data: Vec<u8>, extended: bool },
+    Error { class: u32 },
+}
+
+/// Who put a frame on the bus.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum From {
+    Client(usize),
+    Local,
 }
 
 /// Python's str.split() whitespace, as far as ASCII goes.
@@ -232,43 +260,64 @@ impl Server {
                 },
                 None => SLICE,
             };
-            self.fds.clear();
-            for fd in [self.listener.as_raw_fd(), self.wake.as_raw_fd()]
-                .into_iter()
-                .chain(self.clients.iter().map(|c| c.sock.as_raw_fd()))
-            {
-                self.fds.push(libc::pollfd { fd, events: libc::POLLIN, revents: 0 });
-            }
-            let ms = wait.as_micros().div_ceil(1000).min(i32::MAX as u128) as libc::c_int;
-            // SAFETY: fds is a valid array of fds.len() pollfd structs
-            let n = unsafe { libc::poll(self.fds.as_mut_ptr(), self.fds.len() as libc::nfds_t, ms) };
-            if n < 0 {
-                if std::io::Error::last_os_error().kind() != ErrorKind::Interrupted {
-                    std::thread::sleep(Duration::from_millis(1)); // not expected: no busy loop on it
-                } else if slice.is_some() {
-                    return Exit::Slice; // a signal, for the caller to check
-                }
-                continue;
-            }
-            if n == 0 {
-                continue;
-            }
-            if self.fds[1].revents != 0 {
-                let mut sink = [0u8; 64];
-                while matches!((&self.wake).read(&mut sink), Ok(k) if k > 0) {}
-            }
-            for i in 0..self.clients.len() {
-                if self.fds[2 + i].revents != 0 && !self.clients[i].dead {
-                    self.read(i);
-                }
-            }
-            if self.clients.iter().any(|c| c.dead) {
-                self.clients.retain(|c| !c.dead); // dropping a client closes its socket
-            }
-            if self.fds[0].revents != 0 {
-                self.accept();
+            if !self.serve_once(wait) && slice.is_some() {
+                return Exit::Slice; // a signal, for the caller to check
             }
         }
+    }
+
+    /// One pass: wait up to `wait` for anything to read, then serve what came (reads, relays,
+    /// new clients). False when a signal interrupted the wait.
+    fn serve_once(&mut self, wait: Duration) -> bool {
+        self.fds.clear();
+        for fd in [self.listener.as_raw_fd(), self.wake.as_raw_fd()]
+            .into_iter()
+            .chain(self.clients.iter().map(|c| c.sock.as_raw_fd()))
+        {
+            self.fds.push(libc::pollfd { fd, events: libc::POLLIN, revents: 0 });
+        }
+        let ms = wait.as_micros().div_ceil(1000).min(i32::MAX as u128) as libc::c_int;
+        // SAFETY: fds is a valid array of fds.len() pollfd structs
+        let n = unsafe { libc::poll(self.fds.as_mut_ptr(), self.fds.len() as libc::nfds_t, ms) };
+        if n < 0 {
+            if std::io::Error::last_os_error().kind() != ErrorKind::Interrupted {
+                std::thread::sleep(Duration::from_millis(1)); // not expected: no busy loop on it
+                return true;
+            }
+            return false;
+        }
+        if n == 0 {
+            return true;
+        }
+        if self.fds[1].revents != 0 {
+            let mut sink = [0u8; 64];
+            while matches!((&self.wake).read(&mut sink), Ok(k) if k > 0) {}
+        }
+        for i in 0..self.clients.len() {
+            if self.fds[2 + i].revents != 0 && !self.clients[i].dead {
+                self.read(i);
+            }
+        }
+        if self.clients.iter().any(|c| c.dead) {
+            self.clients.retain(|c| !c.dead); // dropping a client closes its socket
+        }
+        if self.fds[0].revents != 0 {
+            self.accept();
+        }
+        true
+    }
+
+    /// Write what was queued, one write per receiver.
+    fn flush(&mut self) {
+        let out = std::mem::take(&mut self.out);
+        for (to, bytes) in &out {
+            let c = &mut self.clients[*to];
+            if !c.dead && c.sock.write_all(bytes).is_err() {
+                c.dead = true;
+            }
+        }
+        self.out = out;
+        self.out.clear();
     }
 
     fn accept(&mut self) {
@@ -324,15 +373,7 @@ impl Server {
         }
         buf.drain(..pos);
         self.clients[ci].buf = buf;
-        // one write per receiver for everything this read carried: fewer syscalls and wake-ups
-        let out = std::mem::take(&mut self.out);
-        for (to, bytes) in &out {
-            let c = &mut self.clients[*to];
-            if !c.dead && c.sock.write_all(bytes).is_err() {
-                c.dead = true;
-            }
-        }
-        self.out = out;
+        self.flush(); // one write per receiver for everything this read carried: fewer syscalls and wake-ups
     }
 
     fn command(&mut self, ci: usize, words: &[&[u8]]) {
@@ -374,24 +415,56 @@ impl Server {
             self.shared.malformed();
             return;
         };
-        let extended = args[0].len() > 3;
+        self.broadcast(From::Client(ci), can_id, data, args[0].len() > 3);
+    }
+
+    /// One frame onto the bus (scaled, if it is the scaled type): queued to every raw client
+    /// but its sender, into the local end's inbox, and (echo) back to its sender last.
+    fn broadcast(&mut self, from: From, can_id: u32, data: Vec<u8>, extended: bool) {
         let frames = match &self.scale {
             None => vec![(can_id, data)],
-            Some(s) => s.frame(&mut self.clients[ci].pending, can_id, data),
+            Some(s) => {
+                let pending = match from {
+                    From::Client(ci) => &mut self.clients[ci].pending,
+                    From::Local => &mut self.local.as_mut().expect("a local sender").pending,
+                };
+                s.frame(pending, can_id, data)
+            }
         };
         let mut last = None;
-        for (fid, fdata) in &frames {
+        for (fid, fdata) in frames {
             self.shared.frames.fetch_add(1, Ordering::Relaxed);
-            let line = frame_line(*fid, fdata, extended);
+            let line = frame_line(fid, &fdata, extended);
             for (i, other) in self.clients.iter().enumerate() {
-                if i != ci && other.state == State::Raw {
+                if From::Client(i) != from && other.state == State::Raw {
                     queue(&mut self.out, i, &line);
                 }
             }
+            if let (Some(local), true) = (self.local.as_mut(), from != From::Local) {
+                local.inbox.push_back(LocalRx::Frame { can_id: fid, data: fdata, extended });
+            }
             last = Some(line);
         }
-        if let Some(line) = last.filter(|_| self.clients[ci].echo) {
-            queue(&mut self.out, ci, &line); // after every other client: the echo proves the frames are there
+        if let (From::Client(ci), Some(line)) = (from, last) {
+            if self.clients[ci].echo {
+                queue(&mut self.out, ci, &line); // after every other client: the echo proves the frames are there
+            }
+        }
+    }
+
+    /// `count` error frames of `class` to every raw client (echo clients last) and the local end.
+    fn put_error_frames(&mut self, count: usize, class: u32) {
+        self.shared.error_frames.fetch_add(count as u64, Ordering::Relaxed);
+        let line = format!("< error {class:08X} {} >", timestamp()).into_bytes().repeat(count);
+        for echo in [false, true] {
+            for (i, other) in self.clients.iter().enumerate() {
+                if other.state == State::Raw && other.echo == echo {
+                    queue(&mut self.out, i, &line);
+                }
+            }
+        }
+        if let Some(local) = self.local.as_mut() {
+            local.inbox.extend((0..count).map(|_| LocalRx::Error { class }));
         }
     }
 
@@ -407,16 +480,7 @@ impl Server {
             queue(&mut self.out, ci, b"< error bad errors command >");
             return;
         };
-        self.shared.error_frames.fetch_add(count as u64, Ordering::Relaxed);
-        let line = format!("< error {class:08X} {} >", timestamp()).into_bytes().repeat(count);
-        for echo in [false, true] {
-            // echo clients last, as for frames
-            for (i, other) in self.clients.iter().enumerate() {
-                if other.state == State::Raw && other.echo == echo {
-                    queue(&mut self.out, i, &line);
-                }
-            }
-        }
+        self.put_error_frames(count, class);
         queue(&mut self.out, ci, b"< ok >"); // after every client's lines: they are written
     }
 }
@@ -458,6 +522,21 @@ impl CanHub {
         }
     }
 
+    /// Work on the server in the calling thread, the GIL released; an error while a thread
+    /// serves it (`start()`) or after `stop()`.
+    fn with_server<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut Server) -> T + Send) -> PyResult<T> {
+        let r = py.detach(|| {
+            let mut slot = self.server.lock().unwrap_or_else(|e| e.into_inner());
+            slot.as_mut().map(f)
+        });
+        r.ok_or_else(|| PyRuntimeError::new_err(format!("{}: served by its own thread, or stopped", self.where_())))
+    }
+
+    fn with_local<T: Send>(&self, py: Python<'_>, f: impl FnOnce(&mut Server) -> T + Send) -> PyResult<T> {
+        let r = self.with_server(py, |srv| srv.local.is_some().then(|| f(srv)))?;
+        r.ok_or_else(|| PyRuntimeError::new_err(format!("{}: has no local end (CanHub(local=True))", self.where_())))
+    }
+
     fn signal_stop(&self) {
         self.shared.stop.store(true, Ordering::Release);
         let _ = (&self.wake).write(b"x");
@@ -467,8 +546,8 @@ impl CanHub {
 #[pymethods]
 impl CanHub {
     #[new]
-    #[pyo3(signature = (host="127.0.0.1", port=0, scale=None))]
-    fn new(host: &str, port: u16, scale: Option<(u16, f64)>) -> PyResult<Self> {
+    #[pyo3(signature = (host="127.0.0.1", port=0, scale=None, local=false))]
+    fn new(host: &str, port: u16, scale: Option<(u16, f64)>, local: bool) -> PyResult<Self> {
         let scale = match scale {
             None => None,
             Some((dtid, factor)) => {
@@ -510,6 +589,7 @@ impl CanHub {
             out: Vec::new(),
             fds: Vec::new(),
             chunk: vec![0; READ_CHUNK],
+            local: local.then(Local::default),
         };
         Ok(CanHub {
             host: bound.ip().to_string(),
@@ -542,6 +622,10 @@ impl CanHub {
     /// Serve in a native background thread (tests, or a bench that hosts the hub); returns self.
     fn start(slf: Bound<'_, Self>) -> PyResult<Bound<'_, Self>> {
         let hub = slf.get();
+        if hub.server.lock().unwrap_or_else(|e| e.into_inner()).as_ref().is_some_and(|s| s.local.is_some()) {
+            return Err(PyRuntimeError::new_err(format!(
+                "{}: a hub with a local end is served by its owner (pump, local_recv), not a thread", hub.where_())));
+        }
         let mut server = hub.take_server()?;
         let handle = std::thread::Builder::new()
             .name("can-hub".into())
@@ -581,9 +665,75 @@ impl CanHub {
         Ok(())
     }
 
+    /// Serve once, in the calling thread: wait up to `timeout_s` for a client to send, then
+    /// relay what came and take new clients. The hub served this way (not by `start()`) does
+    /// its work only when called, so a frame written to it wakes nobody.
+    #[pyo3(signature = (timeout_s=0.0))]
+    fn pump(&self, py: Python<'_>, timeout_s: f64) -> PyResult<()> {
+        let wait = duration(timeout_s)?;
+        self.with_server(py, |srv| {
+            srv.serve_once(wait);
+        })
+    }
+
+    /// The local end puts frames on the bus, `[(can_id, data, extended)]`, in order: when this
+    /// returns they are in every client's socket.
+    fn local_send(&self, py: Python<'_>, frames: Vec<(u32, Vec<u8>, bool)>) -> PyResult<()> {
+        self.with_local(py, |srv| {
+            for (can_id, data, extended) in frames {
+                srv.broadcast(From::Local, can_id, data, extended);
+            }
+            srv.flush();
+        })
+    }
+
+    /// The next thing on the bus for the local end, `(can_id, data, extended, is_error_frame)`
+    /// (an error frame's can_id is its SocketCAN error class), serving the hub meanwhile; None
+    /// after `timeout_s` (None: wait for ever) with nothing.
+    #[pyo3(signature = (timeout_s=None))]
+    fn local_recv(&self, py: Python<'_>, timeout_s: Option<f64>) -> PyResult<Option<(u32, Vec<u8>, bool, bool)>> {
+        let deadline = timeout_s.map(duration).transpose()?.map(|d| Instant::now() + d);
+        loop {
+            let got = self.with_local(py, |srv| {
+                let local = srv.local.as_mut().expect("checked by with_local");
+                if let Some(rx) = local.inbox.pop_front() {
+                    return Some(rx);
+                }
+                let left = deadline.map_or(SLICE, |d| d.saturating_duration_since(Instant::now()).min(SLICE));
+                srv.serve_once(left);
+                srv.local.as_mut().expect("checked by with_local").inbox.pop_front()
+            })?;
+            match got {
+                Some(LocalRx::Frame { can_id, data, extended }) => return Ok(Some((can_id, data, extended, false))),
+                Some(LocalRx::Error { class }) => return Ok(Some((class, Vec::new(), true, true))),
+                None if deadline.is_some_and(|d| Instant::now() >= d) => return Ok(None),
+                None => py.check_signals()?,
+            }
+        }
+    }
+
+    /// Bus fault: `count` error frames of SocketCAN error `class` on the bus, read by every
+    /// client as socketcand's `< error CLASS SECS.USECS >` and by the local end; in every
+    /// client's socket when this returns.
+    fn inject_error_frames(&self, py: Python<'_>, count: usize, class: u32) -> PyResult<()> {
+        if !(1..=1000).contains(&count) || class > 0x1FFF_FFFF {
+            return Err(PyValueError::new_err(format!(
+                "{}: error frames: count {count} not in 1..1000 or class {class:#x} not a 29-bit id", self.where_())));
+        }
+        self.with_server(py, |srv| {
+            srv.put_error_frames(count, class);
+            srv.flush();
+        })
+    }
+
     fn __repr__(&self) -> String {
         format!("CanHub({}:{})", self.host, self.port)
     }
+}
+
+fn duration(seconds: f64) -> PyResult<Duration> {
+    Duration::try_from_secs_f64(seconds.max(0.0))
+        .map_err(|_| PyValueError::new_err(format!("timeout {seconds} s is not a duration")))
 }
 
 impl Drop for CanHub {

@@ -5,6 +5,7 @@ import os
 import re
 import resource
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -120,7 +121,7 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
     verify = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "verify", str(tmp_path / "killed.rrd")],
                             capture_output=True, text=True, timeout=120, env=_rerun_env(tmp_path))
     assert verify.returncode == 0, verify.stderr
-    # and nothing of the bench is left running: the FC sees its pty close, the CAN hub its parent go
+    # and nothing of the bench is left running: the FC sees its pty close (the CAN hub died with the bench)
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline:
         left = subprocess.run(["pgrep", "-f", str(tmp_path)], capture_output=True, text=True).stdout.split()
@@ -217,7 +218,7 @@ def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed
 
 def test_a_start_that_fails_leaves_no_process_and_a_finished_recording(tmp_path):
     """The FC refuses its parameters and exits: start() raises naming it, and what start()
-    had opened is closed: no CAN hub or FC process is left, and run.mcap is readable."""
+    had opened is closed: no FC process is left, the CAN hub no longer listens, and run.mcap is readable."""
     from hil.bench import Bench, BenchConfig
     out = tmp_path / "bad_start"
     b = Bench(BenchConfig(out_dir=out, fc="loopback:NO_SUCH_PARAM=1"))
@@ -225,5 +226,7 @@ def test_a_start_that_fails_leaves_no_process_and_a_finished_recording(tmp_path)
         b.start()
     left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
     assert not left, f"processes left behind: {left}"
+    with pytest.raises(ConnectionRefusedError):  # the bench's CAN hub closed its port
+        socket.create_connection(("127.0.0.1", b.target.hub.port), timeout=2.0).close()
     with open(out / "run.mcap", "rb") as f:
         assert make_reader(f).get_summary() is not None  # closed properly: it has its summary

@@ -19,32 +19,32 @@ and the others go on. Everything one read of a client carried goes out as one wr
 receiver. TCP_NODELAY on every socket: without it a round trip takes ~44 ms.
 
 The server, `CanHub`, is native (hil_core, native/src/hub.rs): it relays every frame of every
-control period, between processes, so its cost is in every period's round trip; it serves
-in a thread of its own that never holds the GIL. No package serves the server side of
-socketcand.
+control period, so its cost is in every period; it never holds the GIL while it waits. No
+package serves the server side of socketcand.
 
-`CanHub(host="127.0.0.1", port=0, scale=None)`: `port` is the bound one; `frames`,
-`error_frames` and `malformed` count live; `start()` serves in a native background thread
-(returns the hub), `stop()` joins it and closes every socket; `serve_forever(parent_pid=None)`
-serves in the calling thread until stop() or until `parent_pid` is no longer the parent
-process (no orphan hubs), and Ctrl-C or a signal handler's exception ends it.
+`CanHub(host="127.0.0.1", port=0, scale=None, local=False)`: `port` is the bound one; `frames`,
+`error_frames` and `malformed` count live. Served by its owner (`local=True`, the bench):
+`pump(timeout_s)` serves once, `local_send`/`local_recv` are the local end (`HubBus` wraps
+them), `inject_error_frames(count, class)` puts error frames on the bus. Served by a thread
+(a hub without a local end): `start()` serves in a native background thread (returns the
+hub), `serve_forever(parent_pid=None)` in the calling thread until stop() or until
+`parent_pid` is no longer the parent process (no orphan hubs; Ctrl-C or a signal handler's
+exception ends it). `stop()` joins the thread, if any, and closes every socket.
 
 `scale=(DTID, FACTOR)` is the fault injection "corrupt the command on the bus": every
 actuator.ArrayCommand (1010) command_value or esc.RawCommand (1030) cmd is scaled in flight,
 the transfer collected per sender, reassembled, re-framed with its transfer id and a new CRC;
 other frames pass untouched (`--fc loopback:hub_scale=1030:0.5`, docs/can.md).
 
-A client that opens channel `<name>+echo` also gets each of its own frames back, after the
-hub has written it to every other client. On loopback TCP a written frame is in the peer's
-socket buffer, so the echo tells the sender its frames are there to be read: the bench uses
-this to keep lockstep deterministic with CAN (docs/can.md).
-
-A client that says `< control >` instead of `< open CH >` drives the bus itself, for fault
-injection (`HubControl`): `< errors N CLASS >` puts N error frames on the bus, which every
-raw client reads as socketcand's `< error CLASS SECS.USECS >` (python-can: a Message with
-is_error_frame), echo clients last. The hub answers `< ok >` once they are written to every
-client, so the bench knows they are in the FC's socket before it writes the period's
-HIL_SENSOR. Error frames cannot be put on a real bus from software; that needs a bus disruptor.
+For the clients of a hub served by a thread, where no local end sees the bus: a client that
+opens channel `<name>+echo` also gets each of its own frames back, after the hub has written
+it to every other client (on loopback TCP a written frame is in the peer's socket buffer, so
+the echo tells the sender its frames are there to be read), and a client that says
+`< control >` instead of `< open CH >` drives the bus itself (`HubControl`): `< errors N CLASS >`
+puts N error frames on the bus, which every raw client reads as socketcand's
+`< error CLASS SECS.USECS >` (python-can: a Message with is_error_frame), echo clients last,
+answered `< ok >` once they are written to every client. Error frames cannot be put on a real
+bus from software; that needs a bus disruptor.
 """
 from __future__ import annotations
 
@@ -117,7 +117,8 @@ class HubBus(can.BusABC):
 
 
 class HubControl:
-    """The bench's control connection to a CanHub: faults that belong to the bus itself."""
+    """A control connection to a hub served by a thread (`python -m bridges.can.hub`): faults
+    that belong to the bus itself."""
 
     def __init__(self, host: str, port: int, timeout_s: float = 2.0) -> None:
         self.where = f"CAN hub {host}:{port}"

@@ -111,7 +111,7 @@ def format_report(r: dict) -> str:
         f"    apply actuator commands        {r['apply_us']:7.1f} us",
         f"    CAN: node statuses sent        {r['can_tx_us']:7.1f} us",
         f"  CAN share of the period: {r['can_tx_us'] + r['can_rx_us'] + r['fc_can_us']:.0f} us "
-        f"(bench nodes {r['can_tx_us'] + r['can_rx_us']:.0f}, FC {r['fc_can_us']:.0f}) plus its hub hops",
+        f"(bench nodes {r['can_tx_us'] + r['can_rx_us']:.0f}, FC {r['fc_can_us']:.0f}); the hub is served in the bench's reads",
         f"  recording: {r['mcap_bytes'] / 1e6:.2f} MB; without it a period takes {r['period_norec_us']:.0f} us "
         f"(rtf {r['rtf_norec']:.2f}): recording costs {100 * (r['period_us'] / r['period_norec_us'] - 1):+.1f} % a period",
         f"  hil view of it: {r['view_rows']} rows in {r['view_s']:.2f} s "

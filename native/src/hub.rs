@@ -431,24 +431,28 @@ impl Server {
                 s.frame(pending, can_id, data)
             }
         };
+        let echo = matches!(from, From::Client(ci) if self.clients[ci].echo);
+        let heard = |i: usize, c: &Client| From::Client(i) != from && c.state == State::Raw;
+        // the line is formatted only for a client that reads it: the FC's frames, heard by the bench alone, need none
+        let wanted = echo || self.clients.iter().enumerate().any(|(i, c)| heard(i, c));
         let mut last = None;
         for (fid, fdata) in frames {
             self.shared.frames.fetch_add(1, Ordering::Relaxed);
-            let line = frame_line(fid, &fdata, extended);
-            for (i, other) in self.clients.iter().enumerate() {
-                if From::Client(i) != from && other.state == State::Raw {
-                    queue(&mut self.out, i, &line);
+            if wanted {
+                let line = frame_line(fid, &fdata, extended);
+                for (i, other) in self.clients.iter().enumerate() {
+                    if heard(i, other) {
+                        queue(&mut self.out, i, &line);
+                    }
                 }
+                last = Some(line);
             }
             if let (Some(local), true) = (self.local.as_mut(), from != From::Local) {
                 local.inbox.push_back(LocalRx::Frame { can_id: fid, data: fdata, extended });
             }
-            last = Some(line);
         }
-        if let (From::Client(ci), Some(line)) = (from, last) {
-            if self.clients[ci].echo {
-                queue(&mut self.out, ci, &line); // after every other client: the echo proves the frames are there
-            }
+        if let (From::Client(ci), Some(line), true) = (from, last, echo) {
+            queue(&mut self.out, ci, &line); // after every other client: the echo proves the frames are there
         }
     }
 

@@ -2,10 +2,12 @@
 MAVSDK on the API port, as with PX4 SITL; Ctrl-C closes the recording cleanly."""
 import json
 import shutil
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -30,14 +32,21 @@ def served(tmp_path: Path):
                              "--gcs", f"udpout:127.0.0.1:{gcs}", "--api", f"udpout:127.0.0.1:{api}"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        banner = []
+        banner: list[str] = []
+        lines: queue.Queue = queue.Queue()
+        deadline = time.monotonic() + 60.0  # a hang guard: the banner comes within seconds
         while not any("recording:" in line for line in banner) and len(banner) < 30:
-            line = proc.stdout.readline()
+            reader = threading.Thread(target=lambda: lines.put(proc.stdout.readline()), daemon=True)
+            reader.start()
+            try:
+                line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                break
             if not line:
                 break
             banner.append(line)
         text = "".join(banner)
-        assert "recording:" in text, text
+        assert "recording:" in text, f"no banner within 60 s (running: {proc.poll() is None}): {text!r}"
         assert f"udpin:127.0.0.1:{gcs}" in text and f"udpin://127.0.0.1:{api}" in text, text
         yield proc, gcs, api, out
     finally:  # also when the banner is wrong: no server left running

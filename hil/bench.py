@@ -241,7 +241,8 @@ class Bench:
             self.can_nodes = ActuatorNodes(self.physics, links.can, timeout_s=self.config.fc_timeout_s,
                                            real=self.config.real_can_nodes)
             self.can_nodes.bus_kwargs = links.can_join or {}
-        self._can_hub = links.can_hub
+        # the bench's own hub moves only when the bench serves it; it also takes bus faults
+        self._can_hub = links.can if isinstance(links.can, HubBus) else None
         self._await_heartbeat()
         self.target.link_up()
         self.vehicle.connect()

@@ -31,7 +31,6 @@ class FcLinks:
     gcs: Link | None = None     # the ground-station port, where the bench plays the pilot
     can: can.BusABC | None = None  # the actuator CAN bus, for the bench's nodes, if there is one
     can_join: dict | None = None   # python-can keywords with which another process joins that bus
-    can_hub: HubBus | None = None  # the bus, when it is the bench's own hub: it serves it, and bus faults
 
 
 @dataclass(frozen=True)
@@ -194,8 +193,7 @@ class LoopbackFc(FcTarget):
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
         assert self.hub is not None
-        bus = HubBus(self.hub)
-        return FcLinks(self.link, self.gcs, can=bus, can_join=can_kw, can_hub=bus)
+        return FcLinks(self.link, self.gcs, can=HubBus(self.hub), can_join=can_kw)
 
     def kill(self) -> None:
         if self.proc is None:

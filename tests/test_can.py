@@ -1,5 +1,6 @@
 """CAN foundation: DroneCAN framing with the dronecan package over real python-can buses,
 through the socketcand hub, across processes."""
+import socket
 import subprocess
 import sys
 import time
@@ -182,6 +183,46 @@ def test_hub_counts_malformed_lines_and_a_vanished_hub_is_an_error():
             bus.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
             bus.recv(0.05)
     bus.shutdown()
+
+
+def _busy_socketcand(races: int):
+    """A socketcand server on a busy bus: for the first `races` clients its first frame follows
+    the `< ok >` to `< rawmode >` at once (one write), as traffic can on a loaded machine."""
+    srv = socket.create_server(("127.0.0.1", 0))
+    served = []
+
+    def serve():
+        for n in range(races + 1):
+            c, _ = srv.accept()
+            served.append(c)
+            c.sendall(b"< hi >")
+            c.recv(256)
+            c.sendall(b"< ok >")
+            c.recv(256)
+            c.sendall(b"< ok >< frame 123 0.000000 01 >" if n < races else b"< ok >")
+            if n < races:
+                continue
+            time.sleep(0.05)
+            c.sendall(b"< frame 123 0.000000 02 >")
+    threading.Thread(target=serve, daemon=True).start()
+    return srv, served
+
+
+def test_a_socketcand_handshake_met_by_traffic_is_tried_again():
+    srv, served = _busy_socketcand(races=2)
+    bus = open_bus(interface="socketcand", channel="can0", host="127.0.0.1", port=srv.getsockname()[1])
+    try:
+        assert len(served) == 3  # two handshakes met frames at once; the third one held
+        m = bus.recv(2.0)
+        assert m is not None and m.arbitration_id == 0x123 and bytes(m.data) == b"\x02"
+    finally:
+        bus.shutdown()
+        srv.close()
+    srv, served = _busy_socketcand(races=99)  # never a clean handshake: a clear error, in the end
+    with pytest.raises(CanConfigError, match=r"interface=socketcand.*cannot open: Expected '< ok >'"):
+        open_bus(interface="socketcand", channel="can0", host="127.0.0.1", port=srv.getsockname()[1])
+    assert len(served) == 5
+    srv.close()
 
 
 def test_bus_config_errors_name_the_config():

@@ -21,15 +21,27 @@ class CanConfigError(ValueError):
     """A CAN bus could not be opened; the message names the configuration tried."""
 
 
+# python-can's socketcand handshake takes the server's `< ok >` to `< rawmode >` from one read and
+# wants nothing after it; on a busy bus the first frames can arrive in that same read. Joining
+# again is what a client can do about it.
+_SOCKETCAND_HANDSHAKE_RACE = "got: '< ok >< "
+HANDSHAKE_ATTEMPTS = 5
+
+
 def open_bus(interface: str | None = None, channel: str | int | None = None, bitrate: int | None = None,
              **kwargs: Any) -> can.BusABC:
     given = {k: v for k, v in dict(interface=interface, channel=channel, bitrate=bitrate, **kwargs).items()
              if v is not None}
-    try:
-        return can.Bus(**given)
-    except (can.CanError, ValueError, OSError, ImportError, NotImplementedError) as exc:
-        cfg = ", ".join(f"{k}={v}" for k, v in given.items()) or "python-can defaults (can.conf, CAN_* env)"
-        raise CanConfigError(f"CAN bus {cfg}: cannot open: {exc}") from exc
+    attempt = 1
+    while True:
+        try:
+            return can.Bus(**given)
+        except (can.CanError, ValueError, OSError, ImportError, NotImplementedError) as exc:
+            if isinstance(exc, can.CanError) and _SOCKETCAND_HANDSHAKE_RACE in str(exc) and attempt < HANDSHAKE_ATTEMPTS:
+                attempt += 1
+                continue
+            cfg = ", ".join(f"{k}={v}" for k, v in given.items()) or "python-can defaults (can.conf, CAN_* env)"
+            raise CanConfigError(f"CAN bus {cfg}: cannot open: {exc}") from exc
 
 
 def parse_bus_spec(spec: str) -> dict[str, Any]:

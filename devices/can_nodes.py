@@ -23,7 +23,7 @@ import can
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import send_frames
 
-from sim_server.physics import DoubleBeePhysics
+from sim_server.plant import Plant
 
 @dataclass
 class NodeSpec:
@@ -61,12 +61,13 @@ class ActuatorNodes:
     """The emulated nodes; a node named in `real` is not emulated: the bench listens to the real
     node's actuator.Status instead and feeds its measured angle into the sim (servos)."""
 
-    def __init__(self, physics: DoubleBeePhysics, bus: can.BusABC, fc_node_id: int = 10,
+    def __init__(self, plant: Plant, bus: can.BusABC, fc_node_id: int = 10,
                  nodes: tuple[NodeSpec, ...] | None = None, timeout_s: float = 2.0,
                  real: tuple[str, ...] = ()) -> None:
-        nodes = nodes_from_params(physics.params) if nodes is None else nodes
-        self.status_period_us = round(1e6 / physics.params.can.status_rate_hz)
-        self.physics = physics
+        params = plant.params
+        nodes = nodes_from_params(params) if nodes is None else nodes
+        self.status_period_us = round(1e6 / params.can.status_rate_hz)
+        self.plant = plant
         self.bus = bus
         self._now_us = 0  # sim time of the latest period the nodes were told of
         self.bus_kwargs: dict = {}  # how the bench opened the bus (for tools that join it)
@@ -87,9 +88,9 @@ class ActuatorNodes:
         self.frames_rx: list[can.Message] = []  # for the recorder, taken by the bench
         self.frames_tx: list[can.Message] = []
         self._queued: list[can.Message] = []      # service responses, sent at the next period start
-        self._tilt_range = physics.params.servo.range_rad
-        self._volt = physics.params.wheel_motor.voltage_max_v
-        self._cmd_timeout_us = round(physics.params.can.command_timeout_s * 1e6)
+        self._tilt_range = params.servo.range_rad
+        self._volt = params.wheel_motor.voltage_max_v
+        self._cmd_timeout_us = round(params.can.command_timeout_s * 1e6)
         self._last_cmd_us = [0, 0]             # when each wheel driver last took a RawCommand
         self.bus_off_until_us = -1             # the nodes' side of the bus is off until then
         self.last_rx = "nothing yet"
@@ -175,7 +176,7 @@ class ActuatorNodes:
                 payloads.append(dc.node_status((t_us - n.boot_us) // 1_000_000, health=health))
             if t_us >= n.next_status_us:
                 n.next_status_us = t_us + self.status_period_us
-                gt = gt or self.physics.ground_truth()
+                gt = gt or self.plant.ground_truth()
                 if n.error:
                     n.error_count += 1
                 payloads.append(self._status(n, gt))
@@ -189,7 +190,7 @@ class ActuatorNodes:
         if n.spec.kind == "servo":
             return dc.ActuatorStatus(actuator_id=i, position=gt.tilt_rad[i], force=0.0, speed=0.0,
                                      power_rating_pct=min(100, round(100 * abs(self.tilt_units[i]))))
-        wm = self.physics.params.wheel_motor
+        wm = self.plant.params.wheel_motor
         return dc.EscStatus(error_count=n.error_count, voltage=self._volt,
                             current=abs(gt.wheel_torque_nm[i]) / (wm.kt_nm_per_a * wm.gear_ratio),
                             temperature=298.15, rpm=round(gt.wheel_speed_rad_s[i] * 60 / (2 * math.pi) * wm.gear_ratio),

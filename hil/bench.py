@@ -26,12 +26,11 @@ from bridges.faults import FaultyLink, LinkFaults
 from bridges.link import LinkClosedError
 from bridges.signing import SigningConfig
 from bridges.can.hub import HubBus
-from sim_server.actuators import ActuatorMap, PlantControls
+from sim_server.actuators import PlantControls
 from devices.can_nodes import ActuatorNodes, CanTimeout
-from sim_server.physics import DoubleBeePhysics, ground_truth_from_vector
-from sim_server.faults import ActuatorFaults, SensorFaults
-from sim_server.power import PowerModel, PowerSample
-from sim_server.sensors import SensorSuite
+from sim_server.physics import ground_truth_from_vector
+from sim_server.faults import SensorFaults
+from sim_server.plant import Plant
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .actuation import plant_controls
@@ -58,17 +57,6 @@ _PROTO_KEYS = {"fc_state", "setpoints", "sticks"}
 def _about_y(angle_rad: float) -> tuple[float, float, float, float]:
     """w, x, y, z of a rotation about +y (the hinges of pods and wheels)."""
     return (math.cos(angle_rad / 2), 0.0, math.sin(angle_rad / 2), 0.0)
-
-
-def _power_values(p: PowerSample) -> list[float]:
-    return [p.time_s, *p.propeller_w, *p.wheel_w, *p.servo_w, p.avionics_w, p.total_w, p.voltage_v, p.current_a,
-            p.soc, p.consumed_mah, p.energy_wh]
-
-
-def _sensor_values(s: Any) -> list[float]:
-    """A SensorSample as the flat doubles of doublebee.Sensors (hil/recorder.py)."""
-    return [s.time_us * 1e-6, *s.accel_frd_m_s2, *s.gyro_frd_rad_s, *s.mag_frd_gauss, s.abs_pressure_hpa,
-            s.pressure_alt_m, s.temperature_c, math.nan if s.range_m is None else s.range_m, *s.wheel_distance_m]
 
 
 class FcLinkError(RuntimeError):
@@ -119,12 +107,9 @@ class Bench:
     def __init__(self, config: BenchConfig) -> None:
         self.config = config
         self.params = load_vehicle(config.vehicle_path)
-        self.physics = DoubleBeePhysics(self.params)
-        self.sensors = SensorSuite(self.physics, config.seed)
-        self.actuator_map = ActuatorMap(self.params)
-        self.power = PowerModel(self.params)
+        self.plant = Plant(self.params, config.seed)    # sim_server/plant.py: actuators, physics, power, sensors
+        self.physics = self.plant.physics
         self.sensor_faults = SensorFaults(config.seed)   # sim_server/faults.py: none until injected
-        self.actuator_faults = ActuatorFaults()
         self.faults = FaultInjector(self)   # hil/fault_injector.py: every fault, one protocol
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
@@ -238,7 +223,7 @@ class Bench:
             self.gcs = hil.MavlinkEndpoint(links.gcs, hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID,
                                            tap=lambda d, data: self._tap("gcs_" + d, data), signing=signing)
         if links.can is not None:
-            self.can_nodes = ActuatorNodes(self.physics, links.can, timeout_s=self.config.fc_timeout_s,
+            self.can_nodes = ActuatorNodes(self.plant, links.can, timeout_s=self.config.fc_timeout_s,
                                            real=self.config.real_can_nodes)
             self.can_nodes.bus_kwargs = links.can_join or {}
         # the bench's own hub moves only when the bench serves it; it also takes bus faults
@@ -472,19 +457,20 @@ class Bench:
         self.pacing.begin(self.physics.time_s)
         self.faults.tick()
         fc_up = self._fc_life()
-        s, fresh, send_range = self.sensor_faults.apply(self.sensors.sample())
-        assert s.time_us == self.time_us, f"plant time {s.time_us} us != bench clock {self.time_us} us"
+        t_us = self.time_us
+        sensed = self.plant.sense(t_us)
+        s, fresh, send_range = self.sensor_faults.apply(sensed)
         t1 = pc()
-        self._send(s, fresh, send_range, fc_up)
+        self._send(t_us, s, fresh, send_range, fc_up)
         t2 = pc()
-        self._record(s)
+        self._record(t_us, s)
         t3 = pc()
-        hil_controls = self.pacing.controls(s.time_us, fc_up)
-        controls = self._exchange(s.time_us, fc_up, hil_controls)
+        hil_controls = self.pacing.controls(t_us, fc_up)
+        controls = self._exchange(t_us, fc_up, hil_controls)
         t4 = pc()
-        self._apply(s.time_us, controls, hil_controls)
+        self._apply(t_us, controls, hil_controls)
         t5 = pc()
-        self._physics_step(s.time_us)
+        self._physics_step(t_us)
         t6 = pc()
         self._after_step()
         tm.cycles += 1
@@ -510,11 +496,11 @@ class Bench:
                 faulty.now_s = ph.time_s
         return self.fc_up
 
-    def _send(self, s: Any, fresh: frozenset[str], send_range: bool, fc_up: bool) -> None:
+    def _send(self, t_us: int, s: list[float], fresh: frozenset[str], send_range: bool, fc_up: bool) -> None:
         """Everything the FC takes into this cycle, HIL_SENSOR last: the ground station's
-        queue, the CAN nodes' statuses (echoed by the hub before HIL_SENSOR is written), and
-        the HIL link's frames of this period."""
-        t_us, tm = s.time_us, self.timing
+        queue, the CAN nodes' statuses (in the FC's socket before HIL_SENSOR is written), and
+        the HIL link's frames of this period, from the sensor row `s` as faults left it."""
+        tm = self.timing
         self.vehicle.on_period(t_us)
         if self.can_nodes is not None:
             tc = time.perf_counter()
@@ -540,7 +526,7 @@ class Bench:
         msgs, self._queue = self._queue, []
         if msgs:
             self._said(msgs)
-        msgs += self._period_messages(s, fresh, send_range)
+        msgs += self._period_messages(t_us, s, fresh, send_range)
         assert self.endpoint is not None
         try:
             if fc_up:
@@ -548,10 +534,11 @@ class Bench:
         except LinkClosedError as exc:
             raise self._fc_error(t_us, str(exc)) from exc
 
-    def _period_messages(self, s: Any, fresh: frozenset[str], send_range: bool) -> list:
+    def _period_messages(self, t_us: int, s: list[float], fresh: frozenset[str], send_range: bool) -> list:
         """The HIL link's schedule: HEARTBEAT at 1 Hz, the rangefinder, the wheel encoders and
-        the power module at their rates, and HIL_SENSOR every period, last."""
-        t_us, cyc = s.time_us, self._cycle
+        the power module at their rates, and HIL_SENSOR every period, last. `s` is the plant's
+        sensor row (sim_server/plant.py SENSOR_LAYOUT)."""
+        cyc = self._cycle
         msgs: list = []
         if t_us >= self._next_heartbeat_us:
             self._next_heartbeat_us = t_us + 1_000_000
@@ -559,27 +546,26 @@ class Bench:
                                       mavlink.MAV_STATE_ACTIVE))
         if cyc % self._range_div == 0 and send_range:
             rp = self.params.sensors.rangefinder
-            msgs.append(hil.distance_sensor(t_us, s.range_m, rp.min_m, rp.max_m))
+            msgs.append(hil.distance_sensor(t_us, None if math.isnan(s[13]) else s[13], rp.min_m, rp.max_m))
         if cyc % self._enc_div == 0:
-            msgs.append(hil.wheel_distance(t_us, s.wheel_distance_m))
+            msgs.append(hil.wheel_distance(t_us, (s[14], s[15])))
         if cyc % self._batt_div == 0:  # the power module: what the FC's battery monitor reads
-            ps, cells = self.power.sample, self.params.battery.cells
+            ps, cells = self.plant.power, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
-        msgs.append(hil.hil_sensor(t_us, s.accel_frd_m_s2, s.gyro_frd_rad_s, s.mag_frd_gauss,
-                                   s.abs_pressure_hpa, s.pressure_alt_m, s.temperature_c, hil.fields_updated(fresh)))
+        msgs.append(hil.hil_sensor(t_us, (s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9]),
+                                   s[10], s[11], s[12], hil.fields_updated(fresh)))
         return msgs
 
-    def _record(self, s: Any) -> None:
+    def _record(self, t_us: int, sensed: list[float]) -> None:
         """While the FC computes its cycle: what is pending (frames sent and received, last
-        period's actuators), the sensors, and the ground truth they saw."""
+        period's actuators), the sensors as sent, and the ground truth they saw."""
         rec = self.recorder
         if rec is None:
             return
-        t_us = s.time_us
         t_ns = t_us * 1000
-        self._pending.append(("sensors", t_ns, _sensor_values(s)))
+        self._pending.append(("sensors", t_ns, sensed))
         self._flush_pending()
-        gt_flat = self.physics.ground_truth_vector()
+        gt_flat = self.plant.ground_truth_vector()
         rec.proto_flat("ground_truth", t_ns, gt_flat)
         if self._cycle % self._tf_div == 0:
             rec.frame_transforms(t_ns, self._transforms(ground_truth_from_vector(gt_flat)))
@@ -622,21 +608,15 @@ class Bench:
 
     def _apply(self, t_us: int, controls: PlantControls, hil_controls: list[float]) -> None:
         """Controls -> actuator set-points: a sagging pack gives less thrust; actuator faults."""
-        ph = self.physics
-        cmd = self.actuator_map.command(controls, self.power.voltage_v)
-        cmd = self.actuator_faults.apply(cmd, ph.tilt_setpoint_rad)
-        ph.apply(cmd)
-        if self.recorder is not None:
-            self._pending.append(("actuators", t_us * 1000, [t_us * 1e-6, *cmd.thrust_n, *cmd.tilt_rad,  # ACTUATORS_LAYOUT
-                                                             *cmd.wheel_voltage_v, *hil_controls[:6]]))
+        cmd = self.plant.actuate(controls)
+        if self.recorder is not None:  # ACTUATORS_LAYOUT
+            self._pending.append(("actuators", t_us * 1000, [t_us * 1e-6, *cmd, *hil_controls[:6]]))
 
     def _physics_step(self, t_us: int) -> None:
         """One control period of physics (substeps in one call), then the power model over it."""
-        ph = self.physics
-        ph.step()
-        ps = self.power.step(t_us * 1e-6, *ph.power_inputs(), ph.control_period_s)
+        power_row = self.plant.step(t_us * 1e-6)
         if self.recorder is not None:
-            self._pending.append(("power", t_us * 1000, _power_values(ps)))
+            self._pending.append(("power", t_us * 1000, power_row))
 
     def _after_step(self) -> None:
         self._cycle += 1

@@ -97,12 +97,11 @@ class ActuatorFault(Fault):
             raise ValueError(f"actuator fault: servo_stuck must be two flags, got {self.servo_stuck!r}")
 
     def start(self, bench: "Bench") -> None:
-        bench.actuator_faults.thrust_scale = (float(self.thrust_scale[0]), float(self.thrust_scale[1]))
-        bench.actuator_faults.servo_stuck = (bool(self.servo_stuck[0]), bool(self.servo_stuck[1]))
+        bench.plant.set_actuator_faults((float(self.thrust_scale[0]), float(self.thrust_scale[1])),
+                                        (bool(self.servo_stuck[0]), bool(self.servo_stuck[1])))
 
     def end(self, bench: "Bench") -> None:
-        bench.actuator_faults.thrust_scale = (1.0, 1.0)
-        bench.actuator_faults.servo_stuck = (False, False)
+        bench.plant.set_actuator_faults()
 
 
 @dataclass

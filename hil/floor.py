@@ -7,24 +7,11 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import mujoco
 
 import hil_core
-from sim_server.physics import DoubleBeePhysics
-
-
-def libmujoco_path() -> Path:
-    """The C library the mujoco wheel ships, next to the module (the one Python has loaded)."""
-    here = Path(mujoco.__file__).parent
-    exact = here / f"libmujoco.so.{mujoco.__version__}"
-    if exact.exists():
-        return exact
-    found = sorted(here.glob("libmujoco.so*"))
-    if not found:
-        raise FileNotFoundError(f"{here}: no libmujoco.so* next to the mujoco module")
-    return found[0]
+from sim_server.physics import DoubleBeePhysics, libmujoco_path
 
 
 def lockstep_floor(physics: DoubleBeePhysics, periods: int = 4000, reply_timeout_s: float = 2.0) -> dict:

@@ -77,7 +77,7 @@ def period_s(bench: "Bench") -> float:
 def truth(bench: "Bench") -> "GroundTruth":
     """The robot's true state now, from the sim (not what the FC believes): `position_m`,
     `velocity_m_s` (world NWU), `quat_wxyz` (body FLU -> world), ... (docs/frames.md)."""
-    return bench.physics.ground_truth()
+    return bench.plant.ground_truth()
 
 
 def pitch_deg(bench: "Bench") -> float:

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from sim_server.power import usable_energy_wh
+
 from .bench import Bench, BenchConfig
 from .scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
 
@@ -131,7 +133,7 @@ def replay_scenario(path: Path, fc: str = "loopback", out: Path = Path("runs/rep
     with bench:
         runner = ScenarioRunner(bench, sc)
         results = runner.run()
-    usable = bench.power.usable_energy_wh()
+    usable = usable_energy_wh(bench.params)
     failures = check_expectations(sc, results)
     endurance = endurance_by_mode(results, usable)
     write_outputs(run_dir, sc.name, results, runner.trace, failures, endurance, usable)
@@ -205,10 +207,10 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
                 i += 1
             ts = bench.physics.time_s
             bench.step()
-            s = bench.power.sample
+            s = bench.plant.power
             t.append(ts), pw.append(s.total_w), vv.append(s.voltage_v), ee.append(s.energy_wh), qq.append(s.consumed_mah)
             modes.append(bench.vehicle.mode)  # type: ignore[attr-defined]
-            truth = bench.physics.ground_truth()
+            truth = bench.plant.ground_truth()
             trace.append((ts, s.total_w, truth.position_m[2], math.degrees(truth.pitch_rad), s.voltage_v))
     dt = bench.physics.control_period_s
     mode_at = lambda ti: (modes[min(len(modes) - 1, int(round(ti / dt)))] or Mode.IDLE).name if modes else "?"
@@ -219,7 +221,7 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
     original = [r.row() for r in phase_stats(list(p.get("time_s", [])), list(p.get("total_w", [])),
                                              list(p.get("voltage_v", [])), list(p.get("energy_wh", [])),
                                              list(p.get("consumed_mah", [])), phases, orig_mode, dt)]
-    usable = bench.power.usable_energy_wh()
+    usable = usable_energy_wh(bench.params)
     endurance = endurance_by_mode(results, usable)
     write_outputs(out / name, f"replay of {path}", results, trace, [], endurance, usable, original)
     _print_table(results, [], endurance, usable, say, original)

@@ -229,21 +229,21 @@ class ScenarioRunner:
             if b.physics.held:
                 b.release()
         t0 = b.physics.time_s
-        e0, q0 = b.power.sample.energy_wh, b.power.sample.consumed_mah
+        e0, q0 = b.plant.power.energy_wh, b.plant.power.consumed_mah
         powers, volts = [], []
         in_band_since: float | None = None
         while (t := b.physics.time_s - t0) < ph.duration_s - 1e-9:
             s = self._sticks(ph, t)
             if ph.pilot_altitude_m is not None and pilot is not None:
-                truth = b.physics.ground_truth()
+                truth = b.plant.ground_truth()
                 s.update(pilot.stop_drift(truth))
                 s["throttle"] = pilot.throttle(truth, self._value(ph.pilot_altitude_m, t, ph))
             v.set_sticks(**s)
             b.step()
-            ps = b.power.sample
+            ps = b.plant.power
             powers.append(ps.total_w)
             volts.append(ps.voltage_v)
-            now_s, truth = b.physics.time_s, b.physics.ground_truth()
+            now_s, truth = b.physics.time_s, b.plant.ground_truth()
             pitch_deg = math.degrees(truth.pitch_rad)
             self.trace.append((now_s, ps.total_w, truth.position_m[2], pitch_deg, ps.voltage_v))
             if ph.until_mode is not None and v.mode == ph.until_mode:
@@ -261,8 +261,8 @@ class ScenarioRunner:
         dur = b.physics.time_s - t0
         mode = v.mode.name if v.mode is not None else "?"
         return PhaseResult(ph.name, ph.label, mode, t0, dur, sum(powers) / max(1, len(powers)),
-                           max(powers, default=math.nan), b.power.sample.energy_wh - e0,
-                           b.power.sample.consumed_mah - q0, min(volts, default=math.nan))
+                           max(powers, default=math.nan), b.plant.power.energy_wh - e0,
+                           b.plant.power.consumed_mah - q0, min(volts, default=math.nan))
 
     @staticmethod
     def _value(x: float | tuple[float, float], t: float, ph: Phase) -> float:

@@ -141,15 +141,15 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
 
     `--fc sitl-json[:HOST[:PORT]]`, default 127.0.0.1:9002. SITL paces the physics: one step per
     servo frame, so there is no clock here."""
-    from sim_server.physics import DoubleBeePhysics
-    from sim_server.sensors import SensorSuite
+    from sim_server.plant import Plant
     from hil.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
     from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")
     host = host or "127.0.0.1"
-    ph = DoubleBeePhysics(load_vehicle(cfg.vehicle_path or DEFAULT_VEHICLE))
-    srv = SitlJsonServer(ph, SensorSuite(ph, cfg.seed), ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP),
+    plant = Plant(load_vehicle(cfg.vehicle_path or DEFAULT_VEHICLE), cfg.seed)
+    ph = plant.physics
+    srv = SitlJsonServer(plant, ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP),
                          host=host, port=int(port or 9002), initial_pitch_rad=math.radians(cfg.pitch_deg))
 
     say(f"hil serve: JSON SITL physics on udp {host}:{srv.port}; run: sim_vehicle.py -v ArduCopter "

@@ -20,10 +20,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim_server.actuators import ActuatorMap, PlantControls
-from sim_server.power import PowerModel
-from sim_server.physics import DoubleBeePhysics
-from sim_server.sensors import SensorSuite
+from sim_server.actuators import PlantControls
+from sim_server.plant import Plant
 from sim_server.vehicle import ConfigError
 
 MAGIC_16, MAGIC_32 = 18458, 29569
@@ -85,11 +83,9 @@ class SitlStats:
 
 
 class SitlJsonServer:
-    def __init__(self, physics: DoubleBeePhysics, sensors: SensorSuite, servo_map: ServoMap,
-                 host: str = "127.0.0.1", port: int = 9002, initial_pitch_rad: float = 0.0) -> None:
-        self.physics, self.sensors, self.servo_map = physics, sensors, servo_map
-        self.actuator_map = ActuatorMap(physics.params)
-        self.power = PowerModel(physics.params)
+    def __init__(self, plant: Plant, servo_map: ServoMap, host: str = "127.0.0.1", port: int = 9002,
+                 initial_pitch_rad: float = 0.0) -> None:
+        self.plant, self.physics, self.servo_map = plant, plant.physics, servo_map
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.port = self.sock.getsockname()[1]
@@ -98,7 +94,7 @@ class SitlJsonServer:
         self._last_frame: int | None = None
         self._last_reply = b""
         self._step_remainder = 0.0
-        physics.place_on_wheels(initial_pitch_rad)
+        self.physics.place_on_wheels(initial_pitch_rad)
 
     def close(self) -> None:
         self.sock.close()
@@ -123,34 +119,30 @@ class SitlJsonServer:
                 return self._last_reply
             if frame_count < self._last_frame:  # the SITL restarted: so does the world
                 st.resets += 1
-                self.physics.reset()
+                self.plant.reset()  # a restarted SITL starts on a fresh pack too
                 self.physics.place_on_wheels(self.initial_pitch_rad)
-                self.power.reset()  # a restarted SITL starts on a fresh pack
                 self._step_remainder = 0.0
             elif frame_count > self._last_frame + 1:
                 st.lost += frame_count - self._last_frame - 1
         self._last_frame = frame_count
         st.frames += 1
-        self.physics.apply(self.actuator_map.command(self.servo_map.plant_controls(tuple(pwm)), self.power.voltage_v))
-        dt = 1.0 / max(1, frame_rate)
-        self._advance(dt)
-        self.power.step(self.physics.time_s, *self.physics.power_inputs(), dt)
+        self.plant.actuate(self.servo_map.plant_controls(tuple(pwm)))
+        self._advance(1.0 / max(1, frame_rate))
         self._last_reply = self._state_json()
         return self._last_reply
 
     def _advance(self, dt_s: float) -> None:
-        """Physics steps for one SITL frame; fractions carry over, so time never drifts."""
-        import mujoco
+        """Physics steps for one SITL frame, then the power model over it; fractions of a step
+        carry over, so time never drifts."""
         h = self.physics.model.opt.timestep
         self._step_remainder += dt_s
         n = int(self._step_remainder / h + 1e-9)
         self._step_remainder -= n * h
-        if n:
-            mujoco.mj_step(self.physics.model, self.physics.data, nstep=n)
+        self.plant.advance(n, dt_s, self.physics.time_s)
 
     def _state_json(self) -> bytes:
-        s = self.sensors.sample()
-        gt = self.physics.ground_truth()
+        s = self.plant.sample()
+        gt = self.plant.ground_truth()
         w, x, y, z = gt.quat_wxyz  # FLU -> NWU; FRD -> NED flips y and z
         px, py, pz = gt.position_m
         vx, vy, vz = gt.velocity_m_s
@@ -162,7 +154,7 @@ class SitlJsonServer:
             "velocity": [vx, -vy, -vz],
             "quaternion": [w, x, -y, -z],
             "rng_1": s.range_m if s.range_m is not None else rp.max_m + 1.0,
-            "battery": {"voltage": self.power.voltage_v, "current": self.power.battery.current_a},  # V, A
+            "battery": {"voltage": self.plant.voltage_v, "current": self.plant.battery.current_a},  # V, A
         }
         return (json.dumps(state, separators=(",", ":")) + "\n").encode()
 

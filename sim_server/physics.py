@@ -1,7 +1,8 @@
 """The physics layer: MuJoCo model and data of one DoubleBee, with named getters.
 
 Physics knows nothing of flight controllers, links or plans (dm_control's Physics/Task
-split). Frames: world NWU (x north, y west, z up), body FLU; see docs/frames.md.
+split). It is stepped, with the actuators, power and sensors, by sim_server/plant.py (natively).
+Frames: world NWU (x north, y west, z up), body FLU; see docs/frames.md.
 """
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -61,6 +63,31 @@ def ground_truth_from_vector(v: typing.Sequence[float]) -> GroundTruth:
     return GroundTruth(**out)
 
 
+def libmujoco_path() -> Path:
+    """The C library the mujoco wheel ships, next to the module (the one Python has loaded)."""
+    here = Path(mujoco.__file__).parent
+    exact = here / f"libmujoco.so.{mujoco.__version__}"
+    if exact.exists():
+        return exact
+    found = sorted(here.glob("libmujoco.so*"))
+    if not found:
+        raise FileNotFoundError(f"{here}: no libmujoco.so* next to the mujoco module")
+    return found[0]
+
+
+@dataclass(frozen=True)
+class Indices:
+    """Where each actuator and joint sits in mjData's arrays, (left, right) each."""
+    act_thrust: tuple[int, int]     # actuator ids: ctrl, actuator_force
+    act_tilt: tuple[int, int]
+    act_wheel: tuple[int, int]
+    actadr_thrust: tuple[int, int]  # the thrust motors' lag states in act
+    qadr_wheel: tuple[int, int]
+    dadr_wheel: tuple[int, int]
+    qadr_tilt: tuple[int, int]
+    dadr_tilt: tuple[int, int]
+
+
 def pitch_from_rotation(r: np.ndarray | list) -> float:
     """Pitch of the body z-axis from vertical about the axle, in the paper's sign.
 
@@ -71,7 +98,8 @@ def pitch_from_rotation(r: np.ndarray | list) -> float:
 
 
 class DoubleBeePhysics:
-    """One MuJoCo DoubleBee. Step it with apply() + step(); read it with the getters."""
+    """One MuJoCo DoubleBee: set it up, hold it, read it with the getters. sim_server/plant.py
+    steps it."""
 
     def __init__(self, params: VehicleParams) -> None:
         self.params = params
@@ -80,27 +108,26 @@ class DoubleBeePhysics:
         m = self.model
         act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)
         jnt = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
-        self._act_thrust = [act(n) for n in mjcf.THRUSTS]
-        self._act_tilt = [act(n) for n in mjcf.TILTS]
-        self._act_wheel = [act(n) for n in mjcf.WHEELS]
-        self._qadr_wheel = [int(m.jnt_qposadr[jnt(n)]) for n in mjcf.WHEELS]
-        self._dadr_wheel = [int(m.jnt_dofadr[jnt(n)]) for n in mjcf.WHEELS]
-        self._qadr_tilt = [int(m.jnt_qposadr[jnt(n)]) for n in mjcf.TILTS]
-        self._dadr_tilt = [int(m.jnt_dofadr[jnt(n)]) for n in mjcf.TILTS]
+        pair = lambda f: (f(0), f(1))
+        thrust = pair(lambda i: act(mjcf.THRUSTS[i]))
+        self.indices = Indices(
+            act_thrust=thrust, act_tilt=pair(lambda i: act(mjcf.TILTS[i])), act_wheel=pair(lambda i: act(mjcf.WHEELS[i])),
+            actadr_thrust=pair(lambda i: int(m.actuator_actadr[thrust[i]])),
+            qadr_wheel=pair(lambda i: int(m.jnt_qposadr[jnt(mjcf.WHEELS[i])])),
+            dadr_wheel=pair(lambda i: int(m.jnt_dofadr[jnt(mjcf.WHEELS[i])])),
+            qadr_tilt=pair(lambda i: int(m.jnt_qposadr[jnt(mjcf.TILTS[i])])),
+            dadr_tilt=pair(lambda i: int(m.jnt_dofadr[jnt(mjcf.TILTS[i])])))
         self.chassis_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, mjcf.CHASSIS)
         self._hand_mocap = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, mjcf.HAND)]
         self._weld = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, mjcf.HAND)
-        self._actadr_thrust = [int(m.actuator_actadr[i]) for i in self._act_thrust]
         self.substeps = params.physics.substeps
         self.control_period_s = self.substeps * m.opt.timestep
-        self._tilt_setpoint = [0.0, 0.0]
-        self._tilt_slew_rad = params.servo.rate_max_rad_s * self.control_period_s
+        self.mujoco_version = mujoco.mj_version()
         self.reset()
 
     # --- state set-up (used by tasks and plans) -------------------------------------------
     def reset(self) -> None:
         mujoco.mj_resetData(self.model, self.data)
-        self._tilt_setpoint = [0.0, 0.0]
         mujoco.mj_forward(self.model, self.data)
 
     def place_on_wheels(self, pitch_rad: float) -> None:
@@ -127,23 +154,6 @@ class DoubleBeePhysics:
     def held(self) -> bool:
         return bool(self.data.eq_active[self._weld])
 
-    # --- stepping -------------------------------------------------------------------------
-    def apply(self, cmd: ActuatorCommand) -> None:
-        """Set the actuator set-points for the next control period."""
-        ctrl = self.data.ctrl
-        for i in range(2):
-            ctrl[self._act_thrust[i]] = cmd.thrust_n[i]
-            ctrl[self._act_wheel[i]] = cmd.wheel_voltage_v[i]
-            # servo rate limit, applied to the set-point once per control period
-            sp = self._tilt_setpoint[i]
-            sp += max(-self._tilt_slew_rad, min(self._tilt_slew_rad, cmd.tilt_rad[i] - sp))
-            self._tilt_setpoint[i] = sp
-            ctrl[self._act_tilt[i]] = sp
-
-    def step(self) -> None:
-        """Advance one control period (an exact number of physics steps)."""
-        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
-
     # --- named getters --------------------------------------------------------------------
     @property
     def time_s(self) -> float:
@@ -157,39 +167,8 @@ class DoubleBeePhysics:
         return pitch_from_rotation(self.rotation())
 
     def wheel_angle_rad(self) -> tuple[float, float]:
-        q = self.data.qpos
-        return float(q[self._qadr_wheel[0]]), float(q[self._qadr_wheel[1]])
-
-    def ground_truth_vector(self) -> list[float]:
-        """The ground truth as flat floats in GROUND_TRUTH_LAYOUT order (cheap to record)."""
-        d = self.data
-        q, v = d.qpos.tolist(), d.qvel.tolist()  # one conversion, then plain floats
-        act, force = d.act.tolist(), d.actuator_force.tolist()
-        r = d.xmat[self.chassis_id].tolist()
-        gear = self.params.wheel_motor.gear_ratio
-        qw, dw, qt, at, aw = self._qadr_wheel, self._dadr_wheel, self._qadr_tilt, self._actadr_thrust, self._act_wheel
-        return [float(d.time), *q[0:7], *v[0:6], math.atan2(-r[6], r[8]),
-                q[qw[0]], q[qw[1]], v[dw[0]], v[dw[1]], q[qt[0]], q[qt[1]],
-                act[at[0]], act[at[1]], force[aw[0]] * gear, force[aw[1]] * gear]
-
-    @property
-    def tilt_setpoint_rad(self) -> tuple[float, float]:
-        """The servos' rate-limited set-points as applied last period."""
-        return (self._tilt_setpoint[0], self._tilt_setpoint[1])
-
-    def power_inputs(self) -> tuple[tuple[float, float], ...]:
-        """What the power model needs of this instant: thrust (N, actual), wheel joint torque
-        (N m) and speed (rad/s, relative to the chassis), servo torque (N m) and speed (rad/s)."""
-        d = self.data
-        act, force, v = d.act, d.actuator_force, d.qvel
-        gear = self.params.wheel_motor.gear_ratio
-        at, aw, ats = self._actadr_thrust, self._act_wheel, self._act_tilt
-        dw, dt = self._dadr_wheel, self._dadr_tilt
-        return ((float(act[at[0]]), float(act[at[1]])),
-                (float(force[aw[0]]) * gear, float(force[aw[1]]) * gear),
-                (float(v[dw[0]]), float(v[dw[1]])),
-                (float(force[ats[0]]), float(force[ats[1]])),
-                (float(v[dt[0]]), float(v[dt[1]])))
+        q, qw = self.data.qpos, self.indices.qadr_wheel
+        return float(q[qw[0]]), float(q[qw[1]])
 
     def child_frames(self) -> dict[str, tuple[float, float, float]]:
         """Where the tilting pods and the wheels sit on the chassis (body FLU, m): the origins
@@ -216,6 +195,3 @@ class DoubleBeePhysics:
                         "size": [float(x) for x in m.geom_size[g]], "pos": [float(x) for x in m.geom_pos[g]],
                         "quat_wxyz": [float(x) for x in m.geom_quat[g]], "rgba": [float(x) for x in m.geom_rgba[g]]})
         return out
-
-    def ground_truth(self) -> GroundTruth:
-        return ground_truth_from_vector(self.ground_truth_vector())

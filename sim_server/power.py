@@ -15,6 +15,10 @@ V = OCV - I R for the pack current I that delivers the total power (the root of
 R I^2 - OCV I + P = 0); SOC integrates the coulombs. A low pack is felt: propeller thrust
 scales with (V / V_ref)^2 (sim_server/actuators.py), as rotor speed follows the ESC's duty
 times the pack voltage.
+
+The arithmetic of each period is native (native/src/plant.rs, `hil_core.PowerModel` and
+`hil_core.Battery`, stepped by sim_server/plant.py); this module builds them from the vehicle
+file and keeps the figures derived from the file alone.
 """
 from __future__ import annotations
 
@@ -23,7 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import hil_core
+
 from .vehicle import VehicleParams
+
+Battery = hil_core.Battery   # Battery(cells, capacity_ah, resistance_ohm, ocv_soc, ocv_cell_v, soc=1.0)
 
 
 @dataclass
@@ -47,112 +55,37 @@ POWER_LAYOUT = [("time_s", 1), ("propeller_w", 2), ("wheel_w", 2), ("servo_w", 2
                 ("energy_wh", 1)]
 
 
-@dataclass
-class Battery:
-    """A LiPo pack: open-circuit voltage over SOC, internal resistance, coulomb counting."""
-    cells: int
-    capacity_ah: float
-    resistance_ohm: float
-    ocv_soc: np.ndarray
-    ocv_cell_v: np.ndarray
-    soc: float = 1.0
-    consumed_ah: float = 0.0
-    energy_wh: float = 0.0
-    current_a: float = 0.0
-    voltage_v: float = 0.0
-
-    def __post_init__(self) -> None:
-        self.voltage_v = self.ocv_v()
-
-    def ocv_v(self) -> float:
-        return self.cells * float(np.interp(self.soc, self.ocv_soc, self.ocv_cell_v))
-
-    def draw(self, power_w: float, dt_s: float) -> None:
-        """Deliver power_w for dt_s: the current, the sagged voltage, the charge used."""
-        ocv, r = self.ocv_v(), self.resistance_ohm
-        disc = ocv * ocv - 4.0 * r * power_w
-        if disc < 0.0:  # more than the pack can give (P > OCV^2 / 4R): it delivers its maximum
-            disc = 0.0
-        i = (ocv - math.sqrt(disc)) / (2.0 * r)
-        self.current_a = i
-        self.voltage_v = ocv - i * r
-        self.consumed_ah += i * dt_s / 3600.0
-        self.energy_wh += self.voltage_v * i * dt_s / 3600.0
-        self.soc = min(1.0, max(0.0, self.soc - i * dt_s / 3600.0 / self.capacity_ah))
+def power_model(params: VehicleParams) -> hil_core.PowerModel:
+    """The branches' power model of this vehicle file."""
+    p, wm = params.power, params.wheel_motor
+    # P_shaft = k T^1.5 with k = C_P / (C_T^1.5 sqrt(rho) D)
+    k_prop = p.power_coefficient / (p.thrust_coefficient ** 1.5 * math.sqrt(p.air_density_kg_m3) * params.propeller.diameter_m)
+    return hil_core.PowerModel({
+        "k_prop": k_prop, "eta_prop": p.motor_efficiency * p.esc_efficiency, "gear_ratio": wm.gear_ratio,
+        "kt_nm_per_a": wm.kt_nm_per_a, "ke_v_s_per_rad": wm.ke_v_s_per_rad, "resistance_ohm": wm.resistance_ohm,
+        "gearbox_efficiency": p.wheel_gearbox_efficiency, "no_load_current_a": p.wheel_no_load_current_a,
+        "driver_idle_w": p.wheel_driver_idle_w, "servo_idle_w": p.servo_idle_w, "servo_efficiency": p.servo_efficiency,
+        "avionics_w": p.avionics_w})
 
 
-class PowerModel:
-    """The branches' electrical power each control period, and the battery that supplies them."""
+def battery(params: VehicleParams) -> hil_core.Battery:
+    """This vehicle file's pack, at its initial SOC."""
+    b = params.battery
+    return hil_core.Battery(b.cells, b.capacity_mah / 1000.0, b.internal_resistance_ohm, list(b.ocv_soc),
+                            list(b.ocv_cell_v), b.soc_initial)
 
-    def __init__(self, params: VehicleParams) -> None:
-        p, b = params.power, params.battery
-        self.params = params
-        d = params.propeller.diameter_m
-        # P_shaft = k T^1.5 with k = C_P / (C_T^1.5 sqrt(rho) D)
-        self._k_prop = p.power_coefficient / (p.thrust_coefficient ** 1.5 * math.sqrt(p.air_density_kg_m3) * d)
-        self._eta_prop = p.motor_efficiency * p.esc_efficiency
-        wm = params.wheel_motor
-        self._gear, self._kt, self._ke, self._r = wm.gear_ratio, wm.kt_nm_per_a, wm.ke_v_s_per_rad, wm.resistance_ohm
-        self._eta_gear = p.wheel_gearbox_efficiency
-        self.battery = Battery(b.cells, b.capacity_mah / 1000.0, b.internal_resistance_ohm, np.array(b.ocv_soc),
-                               np.array(b.ocv_cell_v), soc=b.soc_initial)
-        self.reset()
 
-    def reset(self) -> None:
-        b = self.params.battery
-        self.battery.soc, self.battery.consumed_ah, self.battery.energy_wh = b.soc_initial, 0.0, 0.0
-        self.battery.current_a, self.battery.voltage_v = 0.0, self.battery.ocv_v()
-        self.sample = PowerSample(voltage_v=self.battery.voltage_v, soc=self.battery.soc)
+def usable_energy_wh(params: VehicleParams) -> float:
+    """A full pack's energy down to the critical voltage, at rest (the OCV table integrated)."""
+    b = params.battery
+    soc = np.linspace(0.0, 1.0, 1001)
+    ocv = b.cells * np.interp(soc, b.ocv_soc, b.ocv_cell_v)
+    usable = ocv >= b.voltage_critical_v
+    return float(np.trapezoid(np.where(usable, ocv, 0.0), soc) * b.capacity_mah / 1000.0)
 
-    @property
-    def voltage_v(self) -> float:
-        return self.battery.voltage_v
 
-    def propeller_w(self, thrust_n: float) -> float:
-        """Electrical power of one propeller branch at this static thrust."""
-        return self._k_prop * max(0.0, thrust_n) ** 1.5 / self._eta_prop
-
-    def wheel_w(self, joint_torque_nm: float, joint_speed_rad_s: float) -> float:
-        """Electrical power of one wheel motor (negative: braking, returned to the pack)."""
-        w_motor = joint_speed_rad_s * self._gear
-        driving = joint_torque_nm * joint_speed_rad_s >= 0.0
-        tau_motor = joint_torque_nm / self._gear / (self._eta_gear if driving else 1.0 / self._eta_gear)
-        i = tau_motor / self._kt
-        p = self.params.power
-        # the no-load current is friction the motor always overcomes: k_e |w| I_0, plus the driver's own draw
-        return i * i * self._r + self._ke * w_motor * i + self._ke * abs(w_motor) * p.wheel_no_load_current_a \
-            + p.wheel_driver_idle_w
-
-    def servo_w(self, torque_nm: float, speed_rad_s: float) -> float:
-        p = self.params.power
-        return p.servo_idle_w + abs(torque_nm * speed_rad_s) / p.servo_efficiency
-
-    def step(self, time_s: float, thrust_n: tuple[float, float], wheel_torque_nm: tuple[float, float],
-             wheel_speed_rad_s: tuple[float, float], servo_torque_nm: tuple[float, float],
-             servo_speed_rad_s: tuple[float, float], dt_s: float) -> PowerSample:
-        prop = (self.propeller_w(thrust_n[0]), self.propeller_w(thrust_n[1]))
-        wheel = (self.wheel_w(wheel_torque_nm[0], wheel_speed_rad_s[0]),
-                 self.wheel_w(wheel_torque_nm[1], wheel_speed_rad_s[1]))
-        servo = (self.servo_w(servo_torque_nm[0], servo_speed_rad_s[0]),
-                 self.servo_w(servo_torque_nm[1], servo_speed_rad_s[1]))
-        avionics = self.params.power.avionics_w
-        total = sum(prop) + sum(wheel) + sum(servo) + avionics
-        b = self.battery
-        b.draw(total, dt_s)
-        self.sample = PowerSample(time_s, prop, wheel, servo, avionics, total, b.voltage_v, b.current_a, b.soc,
-                                  b.consumed_ah * 1000.0, b.energy_wh)
-        return self.sample
-
-    def usable_energy_wh(self) -> float:
-        """A full pack's energy down to the critical voltage, at rest (the OCV table integrated)."""
-        b = self.params.battery
-        soc = np.linspace(0.0, 1.0, 1001)
-        ocv = b.cells * np.interp(soc, b.ocv_soc, b.ocv_cell_v)
-        usable = ocv >= b.voltage_critical_v
-        return float(np.trapezoid(np.where(usable, ocv, 0.0), soc) * b.capacity_mah / 1000.0)
-
-    def hover_estimate_w(self) -> float:
-        """Electrical power to hover the vehicle's mass (both propellers, the rest idle)."""
-        t = self.params.vehicle.mass_total_kg * 9.80665 / 2.0
-        p = self.params.power
-        return 2 * self.propeller_w(t) + 2 * p.servo_idle_w + 2 * p.wheel_driver_idle_w + p.avionics_w
+def hover_estimate_w(params: VehicleParams) -> float:
+    """Electrical power to hover the vehicle's mass (both propellers, the rest idle)."""
+    t = params.vehicle.mass_total_kg * 9.80665 / 2.0
+    p = params.power
+    return 2 * power_model(params).propeller_w(t) + 2 * p.servo_idle_w + 2 * p.wheel_driver_idle_w + p.avionics_w

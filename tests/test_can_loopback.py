@@ -107,7 +107,7 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
         b.run_for(1.0)  # idle: the FC commands 0 tilt; the real servo reports 0 + 0.3 rad
         b.run_until(lambda: 0 in b.can_nodes.measured_tilt_rad, 5.0, "a Status from the real node")
         b.run_for(0.5)
-        gt = b.physics.ground_truth()
+        gt = b.plant.ground_truth()
         assert b.can_nodes.measured_tilt_rad[0] == pytest.approx(0.3, abs=0.02)
         assert gt.tilt_rad[0] == pytest.approx(0.3, abs=0.05)   # the sim follows the measurement
         assert gt.tilt_rad[1] == pytest.approx(0.0, abs=0.02)   # the emulated right servo follows the FC

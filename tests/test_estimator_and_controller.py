@@ -9,9 +9,7 @@ from ci.estimator import MahonyFilter
 from ci.fc import FlightController
 from ci.params import ParamStore
 from hil.actuation import plant_controls
-from sim_server.actuators import ActuatorMap
-from sim_server.physics import DoubleBeePhysics
-from sim_server.sensors import SensorSuite
+from sim_server.plant import Plant
 from sim_server.vehicle import load_vehicle
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -44,8 +42,8 @@ def test_mahony_tracks_a_rotation_from_the_gyro():
 
 def _closed_loop(seconds, params=None):
     p = load_vehicle()
-    ph, am = DoubleBeePhysics(p), ActuatorMap(p)
-    s = SensorSuite(ph, seed=1)
+    plant = Plant(p, seed=1)  # actuators at the pack's voltage, physics, power, sensors
+    ph, s = plant.physics, plant
     fc = FlightController(params or ParamStore.defaults())
     ph.place_on_wheels(math.radians(-20))
     ph.hold(True)
@@ -61,8 +59,8 @@ def _closed_loop(seconds, params=None):
             fc.handle(hil.wheel_distance(x.time_us, x.wheel_distance_m))
         (reply, *_) = fc.handle(hil.hil_sensor(x.time_us, x.accel_frd_m_s2, x.gyro_frd_rad_s, x.mag_frd_gauss,
                                                x.abs_pressure_hpa, x.pressure_alt_m, x.temperature_c))
-        ph.apply(am.command(plant_controls(reply.controls)))
-        ph.step()
+        plant.actuate(plant_controls(reply.controls))
+        plant.step(ph.time_s)
         if i > 480:
             est_err.append(abs(fc.ahrs.pitch_paper_rad() - ph.pitch_rad()))
     return ph, fc, est_err

@@ -1,4 +1,6 @@
 """The emulated FC's failsafes, on its own (no bench): a silent GCS and a critical battery."""
+import math
+
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -126,44 +128,60 @@ def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():
 
 
 def test_actuator_faults_scale_thrust_and_hold_a_stuck_servo():
-    from sim_server.faults import ActuatorFaults
-    from sim_server.physics import ActuatorCommand
-    f = ActuatorFaults(thrust_scale=(0.5, 1.0), servo_stuck=(True, False))
-    cmd = f.apply(ActuatorCommand(thrust_n=(10.0, 10.0), tilt_rad=(0.3, 0.3)), last_tilt_rad=(0.1, 0.2))
-    assert cmd.thrust_n == (5.0, 10.0) and cmd.tilt_rad == (0.1, 0.3)
-    cmd = f.apply(ActuatorCommand(thrust_n=(10.0, 10.0), tilt_rad=(-0.4, -0.4)), last_tilt_rad=(0.1, -0.4))
-    assert cmd.tilt_rad == (0.1, -0.4)  # still where it stuck
-    f.servo_stuck = (False, False)
-    assert f.apply(ActuatorCommand(tilt_rad=(-0.4, -0.4)), (0.1, -0.4)).tilt_rad == (-0.4, -0.4)
+    from sim_server.actuators import PlantControls
+    from sim_server.plant import Plant
+    from sim_server.vehicle import load_vehicle
+    plant = Plant(load_vehicle(), seed=1)
+    rng = plant.params.servo.range_rad
+    plant.actuate(PlantControls(throttle=(0.5, 0.5), tilt_units=(0.01 / rng, 0.01 / rng)))
+    plant.step(0.0)
+    sp = plant.tilt_setpoint_rad
+    assert sp == pytest.approx((0.01, 0.01))  # within one period's slew
+    plant.set_actuator_faults(thrust_scale=(0.5, 1.0), servo_stuck=(True, False))
+    cmd = plant.actuate(PlantControls(throttle=(0.5, 0.5), tilt_units=(0.3 / rng, 0.3 / rng)))
+    v_ref, t_max = plant.params.power.thrust_reference_voltage_v, plant.params.propeller.thrust_max_n
+    free = t_max * (plant.voltage_v / v_ref) ** 2 * 0.25  # throttle 0.5 at the pack's voltage
+    assert cmd[0] == pytest.approx(0.5 * free) and cmd[1] == pytest.approx(free)
+    assert cmd[2] == sp[0] and cmd[3] == pytest.approx(0.3)  # the left servo holds its set-point
+    cmd = plant.actuate(PlantControls(tilt_units=(-0.4 / rng, -0.4 / rng)))
+    assert cmd[2] == sp[0] and plant.tilt_setpoint_rad[0] == sp[0]  # still where it stuck
+    assert plant.actuator_faults == ((0.5, 1.0), (True, False))
+    plant.set_actuator_faults()
+    assert plant.actuate(PlantControls(tilt_units=(-0.4 / rng, -0.4 / rng)))[2:4] == pytest.approx([-0.4, -0.4])
 
 
 def test_sensor_faults_off_stuck_noise_bias():
-    from dataclasses import replace
     from sim_server.faults import MEASUREMENTS, SensorFaults
-    from sim_server.sensors import SensorSample
-    s0 = SensorSample(0, (0.0, 0.0, -9.8), (0.01, 0.02, 0.03), (0.2, 0.0, 0.4), 1013.0, 0.0, 25.0, 0.13, (0.0, 0.0))
+    # the plant's sensor row: time, accel 3, gyro 3, mag 3, pressure, pressure alt, temperature, range, wheels 2
+    s0 = [0.0, 0.0, 0.0, -9.8, 0.01, 0.02, 0.03, 0.2, 0.0, 0.4, 1013.0, 0.0, 25.0, 0.13, 0.0, 0.0]
     f = SensorFaults(1)
     assert f.apply(s0) == (s0, MEASUREMENTS, True)
     f.set("range", "off")
     f.set("baro", "stuck")
-    s1 = replace(s0, abs_pressure_hpa=1012.0, gyro_frd_rad_s=(0.5, 0.5, 0.5))
+    s1 = list(s0)
+    s1[10], s1[4:7] = 1012.0, [0.5, 0.5, 0.5]
     out, fresh, send_range = f.apply(s1)
-    assert not send_range and out.abs_pressure_hpa == 1013.0 and out.gyro_frd_rad_s == (0.5, 0.5, 0.5)
+    assert not send_range and out[10] == 1013.0 and out[4:7] == [0.5, 0.5, 0.5]
     assert fresh == MEASUREMENTS  # stuck is sent as fresh: the FC has to notice
     f.set("imu", "off")
     out, fresh, _ = f.apply(s1)
-    assert fresh == MEASUREMENTS - {"accel", "gyro"} and out.gyro_frd_rad_s == (0.0, 0.0, 0.0)
+    assert fresh == MEASUREMENTS - {"accel", "gyro"} and out[4:7] == [0.0, 0.0, 0.0] and out[1:4] == [0.0] * 3
     f.set("baro", "off")
     assert f.apply(s1)[1] == {"mag", "temperature"}
     f.set("baro", None)
     f.set("imu", "bias", 0.1)
     out, fresh, _ = f.apply(s1)
-    assert out.gyro_frd_rad_s == pytest.approx((0.6, 0.6, 0.6)) and fresh == MEASUREMENTS
+    assert out[4:7] == pytest.approx([0.6, 0.6, 0.6]) and fresh == MEASUREMENTS
     f.set("mag", "noise", 0.01)
     out, _, _ = f.apply(s1)
-    assert out.mag_frd_gauss != s1.mag_frd_gauss
+    assert out[7:10] != s1[7:10] and out[10:] == s1[10:]
     f.set("mag", None)
-    assert f.apply(s1)[0].mag_frd_gauss == s1.mag_frd_gauss
+    assert f.apply(s1)[0][7:10] == s1[7:10]
+    assert s1 == [0.0, 0.0, 0.0, -9.8, 0.5, 0.5, 0.5, 0.2, 0.0, 0.4, 1012.0, 0.0, 25.0, 0.13, 0.0, 0.0]  # left alone
+    f.set("range", "bias", 0.5)
+    none = list(s1)
+    none[13] = math.nan  # no reading: nothing to bias
+    assert math.isnan(f.apply(none)[0][13])
 
 
 def _esc_status(node, errors, t_us):

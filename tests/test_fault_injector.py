@@ -22,13 +22,13 @@ def test_faults_start_and_end_at_their_sim_times_and_are_recorded_alike(make_ben
     t0 = b.physics.time_s
     noise = b.inject(SensorFault("imu", "noise", 0.02), at_s=t0 + 0.05, for_s=0.1)
     weak = b.inject(ActuatorFault(thrust_scale=(0.9, 1.0)))
-    assert b.actuator_faults.thrust_scale == (0.9, 1.0) and "imu" not in b.sensor_faults.active
+    assert b.plant.actuator_faults[0] == (0.9, 1.0) and "imu" not in b.sensor_faults.active
     b.run_until(lambda: "imu" in b.sensor_faults.active, 0.2, "the scheduled start")
     assert b.physics.time_s == pytest.approx(t0 + 0.05 + b.physics.control_period_s, abs=1e-6)
     b.run_until(lambda: "imu" not in b.sensor_faults.active, 0.2, "the scheduled end")
     assert noise not in b.faults.active and weak in b.faults.active
     b.end_fault(weak)
-    assert b.actuator_faults.thrust_scale == (1.0, 1.0)
+    assert b.plant.actuator_faults[0] == (1.0, 1.0)
     with pytest.raises(ValueError, match="not active"):
         b.end_fault(weak)
     recs = _faults(b)
@@ -55,7 +55,7 @@ def test_a_bad_fault_is_refused_at_once_and_changes_nothing(make_bench, fault, w
     ground_scenario(b, 0.05)
     with pytest.raises(ValueError, match=why):
         b.inject(fault)
-    assert not b.faults.active and not b.sensor_faults.active and b.actuator_faults.thrust_scale == (1.0, 1.0)
+    assert not b.faults.active and not b.sensor_faults.active and b.plant.actuator_faults[0] == (1.0, 1.0)
     assert b.fc_up
 
 

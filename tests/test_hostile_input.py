@@ -120,11 +120,9 @@ def test_dronecan_reassembly_survives_any_frames(frames):
 
 @pytest.fixture(scope="module")
 def sitl_server():
-    from sim_server.physics import DoubleBeePhysics
-    from sim_server.sensors import SensorSuite
+    from sim_server.plant import Plant
     from hil.sitl_json import ServoMap, SitlJsonServer
-    ph = DoubleBeePhysics(load_vehicle(DEFAULT_VEHICLE))
-    srv = SitlJsonServer(ph, SensorSuite(ph, 1), ServoMap.load(), port=0)
+    srv = SitlJsonServer(Plant(load_vehicle(DEFAULT_VEHICLE), 1), ServoMap.load(), port=0)
     yield srv
     srv.close()
 

@@ -1,24 +1,25 @@
-"""The power and battery model (sim_server/power.py) against hand-computed figures, and what
-the FC and a ground station see of it."""
+"""The power and battery model (native, built by sim_server/power.py) against hand-computed
+figures, and what the FC and a ground station see of it."""
 import math
 
 import pytest
 
-from sim_server.actuators import ActuatorMap, PlantControls
-from sim_server.power import Battery, PowerModel
+from sim_server.actuators import PlantControls
+from sim_server.plant import Plant
+from sim_server.power import Battery, hover_estimate_w, power_model
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 P = load_vehicle(DEFAULT_VEHICLE)
 
 
 def test_hover_power_in_the_momentum_theory_band():
-    m = PowerModel(P)
+    m = power_model(P)
     thrust = P.vehicle.mass_total_kg * 9.80665 / 2
     # ideal (momentum theory) power of one rotor, and the figure of merit the coefficients imply
     ideal = thrust ** 1.5 / math.sqrt(2 * P.power.air_density_kg_m3 * math.pi * (P.propeller.diameter_m / 2) ** 2)
     shaft = m.propeller_w(thrust) * P.power.motor_efficiency * P.power.esc_efficiency
     assert 0.55 < ideal / shaft < 0.8  # figure of merit of a small propeller
-    assert 520 <= m.hover_estimate_w() <= 700
+    assert 520 <= hover_estimate_w(P) <= 700
 
 
 def test_battery_ocv_sag_and_coulombs():
@@ -39,7 +40,7 @@ def test_battery_ocv_sag_and_coulombs():
 
 
 def test_wheel_motor_branch():
-    m = PowerModel(P)
+    m = power_model(P)
     wm, eta = P.wheel_motor, P.power.wheel_gearbox_efficiency
     tau = 0.5
     i = tau / wm.gear_ratio / eta / wm.kt_nm_per_a
@@ -54,11 +55,18 @@ def test_wheel_motor_branch():
 
 
 def test_a_low_pack_gives_less_thrust_headroom():
-    amap = ActuatorMap(P)
-    full = amap.command(PlantControls(throttle=(1.0, 1.0)), 24.6).thrust_n[0]
-    low = amap.command(PlantControls(throttle=(1.0, 1.0)), 20.0).thrust_n[0]
-    assert full == pytest.approx(P.propeller.thrust_max_n)
-    assert low == pytest.approx(full * (20.0 / 24.6) ** 2)
+    plant = Plant(P, seed=1)
+    v_full = plant.voltage_v
+    full = plant.actuate(PlantControls(throttle=(1.0, 1.0)))[0]
+    v_ref = P.power.thrust_reference_voltage_v
+    assert full == pytest.approx(P.propeller.thrust_max_n * (v_full / v_ref) ** 2)
+    for _ in range(400):  # 1 s at full throttle, held: the pack sags under ~1.5 kW
+        plant.actuate(PlantControls(throttle=(1.0, 1.0)))
+        plant.step(0.0)
+    v_low = plant.voltage_v
+    low = plant.actuate(PlantControls(throttle=(1.0, 1.0)))[0]
+    assert v_low < v_full - 0.5 and plant.power.current_a > 20
+    assert low == pytest.approx(full * (v_low / v_full) ** 2)
     hover = P.vehicle.mass_total_kg * 9.80665 / 2
     assert full / hover > 1.8 and low / hover < full / hover  # less margin above hover
 

@@ -2,7 +2,6 @@
 MAVSDK on the API port, as with PX4 SITL; Ctrl-C closes the recording cleanly."""
 import json
 import shutil
-import queue
 import signal
 import socket
 import subprocess
@@ -24,6 +23,38 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+class _Output:
+    """All of a process's output, read by one thread for its whole life (a pipe has one reader)."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.lines: list[str] = []
+        self._new = threading.Condition()
+        self._thread = threading.Thread(target=self._pump, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _pump(self, proc: subprocess.Popen) -> None:
+        for line in proc.stdout:
+            with self._new:
+                self.lines.append(line)
+                self._new.notify_all()
+        with self._new:
+            self.lines.append("")  # end of output
+            self._new.notify_all()
+
+    def wait_for(self, text: str, timeout_s: float) -> str:
+        """Everything up to the first line with `text` (or all of it, at its end or timeout)."""
+        deadline = time.monotonic() + timeout_s
+        with self._new:
+            while not any(text in line for line in self.lines) and "" not in self.lines:
+                if not self._new.wait(max(0.0, deadline - time.monotonic())):
+                    break
+            return "".join(self.lines)
+
+    def rest(self, timeout_s: float) -> str:
+        self._thread.join(timeout_s)
+        return "".join(self.lines)
+
+
 @pytest.fixture
 def served(tmp_path: Path):
     gcs, api = _free_udp_port(), _free_udp_port()
@@ -31,23 +62,12 @@ def served(tmp_path: Path):
     proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--fc", "loopback", "--out", str(out),
                              "--gcs", f"udpout:127.0.0.1:{gcs}", "--api", f"udpout:127.0.0.1:{api}"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output = _Output(proc)
     try:
-        banner: list[str] = []
-        lines: queue.Queue = queue.Queue()
-        deadline = time.monotonic() + 60.0  # a hang guard: the banner comes within seconds
-        while not any("recording:" in line for line in banner) and len(banner) < 30:
-            reader = threading.Thread(target=lambda: lines.put(proc.stdout.readline()), daemon=True)
-            reader.start()
-            try:
-                line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            if not line:
-                break
-            banner.append(line)
-        text = "".join(banner)
+        text = output.wait_for("recording:", 60.0)  # a hang guard: the banner comes within seconds
         assert "recording:" in text, f"no banner within 60 s (running: {proc.poll() is None}): {text!r}"
         assert f"udpin:127.0.0.1:{gcs}" in text and f"udpin://127.0.0.1:{api}" in text, text
+        proc.output = output
         yield proc, gcs, api, out
     finally:  # also when the banner is wrong: no server left running
         if proc.poll() is None:
@@ -57,7 +77,8 @@ def served(tmp_path: Path):
 
 def _stop(proc) -> str:
     proc.send_signal(signal.SIGINT)
-    rest, _ = proc.communicate(timeout=60)  # a hang guard: generous for a loaded machine
+    proc.wait(timeout=60)  # a hang guard: generous for a loaded machine
+    rest = proc.output.rest(10.0)
     assert proc.returncode == 0, rest
     return rest
 

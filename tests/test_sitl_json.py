@@ -9,16 +9,14 @@ import threading
 
 import pytest
 
-from sim_server.physics import DoubleBeePhysics
-from sim_server.sensors import SensorSuite
+from sim_server.plant import Plant
 from hil.sitl_json import MAGIC_16, MAGIC_32, ServoMap, SitlJsonServer, quaternion_is_unit
 from sim_server.vehicle import ConfigError, load_vehicle
 
 
 @pytest.fixture
 def server():
-    ph = DoubleBeePhysics(load_vehicle())
-    srv = SitlJsonServer(ph, SensorSuite(ph, seed=1), ServoMap.load(), port=0, initial_pitch_rad=-math.pi / 2)
+    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), ServoMap.load(), port=0, initial_pitch_rad=-math.pi / 2)
     stop = threading.Event()
 
     def loop():
@@ -79,7 +77,7 @@ def test_32_channel_packets_and_the_servo_map(server):
     pwm = [1000, 1000, 1900, 1100, 1500, 1500] + [1500] * 26
     for k in range(200):
         _send(sock, k, pwm, channels=32)
-    gt = server.physics.ground_truth()
+    gt = server.plant.ground_truth()
     rng = server.physics.params.servo.range_rad
     assert gt.tilt_rad[0] == pytest.approx(0.8 * rng, abs=0.05) and gt.tilt_rad[1] == pytest.approx(-0.8 * rng, abs=0.05)
 

@@ -4,7 +4,7 @@
 //! - the real-time floor: an empty 400 Hz loop on absolute deadlines.
 //!
 //! `Deadlines` and `PeriodStats` are meant for reuse by a native real-time bench loop.
-use std::ffi::{CStr, CString};
+use std::ffi::CStr;
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Write};
 use std::os::fd::AsRawFd;
@@ -15,6 +15,8 @@ use std::process::{Child, Command, Stdio};
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyTimeoutError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
+
+use crate::mj::Mujoco;
 
 // ---------------------------------------------------------------- clock, deadlines, stats
 
@@ -197,7 +199,6 @@ enum FloorError {
     Os(String),
     Timeout(String),
     Runtime(String),
-    Value(String),
 }
 
 impl From<FloorError> for PyErr {
@@ -206,7 +207,6 @@ impl From<FloorError> for PyErr {
             FloorError::Os(m) => PyOSError::new_err(m),
             FloorError::Timeout(m) => PyTimeoutError::new_err(m),
             FloorError::Runtime(m) => PyRuntimeError::new_err(m),
-            FloorError::Value(m) => PyValueError::new_err(m),
         }
     }
 }
@@ -505,47 +505,6 @@ fn floor_echo_peer(py: Python<'_>, pty_path: &str, idle_timeout_s: f64, max_repl
     Ok(py.detach(move || echo_loop(&path, idle_ns, max_replies))?)
 }
 
-// ---------------------------------------------------------------- MuJoCo through dlopen
-
-type MjStep = unsafe extern "C" fn(*const c_void, *mut c_void);
-type MjVersion = unsafe extern "C" fn() -> c_int;
-
-struct Lib(*mut c_void);
-
-impl Drop for Lib {
-    fn drop(&mut self) {
-        // SAFETY: a handle from dlopen; the mujoco module's own reference keeps it loaded.
-        unsafe { libc::dlclose(self.0) };
-    }
-}
-
-fn dlerror_string() -> String {
-    // SAFETY: dlerror returns null or a C string valid until the next dl* call.
-    unsafe {
-        let e = libc::dlerror();
-        if e.is_null() { "unknown error".into() } else { CStr::from_ptr(e).to_string_lossy().into_owned() }
-    }
-}
-
-fn load_mujoco(path: &str) -> FResult<(Lib, MjStep, c_int)> {
-    let c = CString::new(path).map_err(|_| FloorError::Value(format!("{path:?}: NUL in libmujoco path")))?;
-    // SAFETY: dlopen/dlsym with valid C strings; the symbols' C signatures are mujoco.h's.
-    unsafe {
-        let h = libc::dlopen(c.as_ptr(), libc::RTLD_NOW | libc::RTLD_LOCAL);
-        if h.is_null() {
-            return Err(FloorError::Os(format!("{path}: cannot load libmujoco: {}", dlerror_string())));
-        }
-        let lib = Lib(h);
-        let step = libc::dlsym(h, c"mj_step".as_ptr());
-        let version = libc::dlsym(h, c"mj_version".as_ptr());
-        if step.is_null() || version.is_null() {
-            return Err(FloorError::Os(format!("{path}: no mj_step/mj_version in it: {}", dlerror_string())));
-        }
-        let version: MjVersion = std::mem::transmute(version);
-        Ok((lib, std::mem::transmute::<*mut c_void, MjStep>(step), version()))
-    }
-}
-
 // ---------------------------------------------------------------- the lockstep floor
 
 struct LockstepResult {
@@ -568,7 +527,8 @@ fn lockstep_run(
     reply_timeout_ns: i64,
     startup_timeout_ns: i64,
 ) -> FResult<LockstepResult> {
-    let (_lib, mj_step, mujoco_version) = load_mujoco(lib_path)?;
+    let lib = Mujoco::open(lib_path).map_err(FloorError::Os)?;
+    let (mj_step, mujoco_version) = (lib.mj_step, lib.version);
     let (mut master, pty) = open_pty()?;
     // raw before the peer exists, so nothing is ever echoed or mapped; held open until the
     // peer has opened its end (a pty with no slave open reads EIO on the master)

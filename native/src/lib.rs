@@ -5,7 +5,9 @@ mod dronecan;
 mod floor;
 mod hub;
 mod mavlink;
+mod mj;
 mod pacer;
+mod plant;
 mod recorder;
 
 #[pymodule]
@@ -16,6 +18,7 @@ fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     hub::register(m)?;
     mavlink::register(m)?;
     pacer::register(m)?;
+    plant::register(m)?;
     recorder::register(m)?;
     Ok(())
 }

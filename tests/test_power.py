@@ -98,3 +98,36 @@ def test_the_fc_reports_the_pack_it_is_fed(make_bench):
     assert last.voltage_battery / 1000 == pytest.approx(pw["voltage_v"][k], abs=0.02)
     assert last.battery_remaining == round(pw["soc"][k] * 100) or abs(last.battery_remaining - pw["soc"][k] * 100) <= 1
     assert any(x.get_type() == "BATTERY_STATUS" for _, x in msgs)
+
+
+def test_the_native_ocv_table_is_numpys_interp_exactly():
+    """The pack's OCV lookup (native) against np.interp: knots, between them, beyond both ends."""
+    import numpy as np
+    b = P.battery
+    socs = [-0.1, 0.0, 1.0, 1.2, *b.ocv_soc, *np.linspace(0.0, 1.0, 257).tolist()]
+    for soc in socs:
+        pack = Battery(b.cells, 5.0, 0.02, list(b.ocv_soc), list(b.ocv_cell_v), soc)
+        assert pack.ocv_v() == b.cells * float(np.interp(soc, b.ocv_soc, b.ocv_cell_v)), soc
+
+
+def test_a_bad_battery_or_plant_wiring_is_refused_naming_it():
+    import hil_core
+    with pytest.raises(ValueError, match="SOC rising"):
+        Battery(6, 5.0, 0.02, [0.0, 0.5, 0.4], [3.3, 3.8, 4.2])
+    with pytest.raises(ValueError, match="capacity_ah > 0"):
+        Battery(6, 0.0, 0.02, [0.0, 1.0], [3.3, 4.2])
+    with pytest.raises(ValueError, match='missing "eta_prop"'):
+        hil_core.PowerModel({"k_prop": 1.0})
+    plant = Plant(P, seed=1)
+    d = plant.physics.data
+    arrays = {k: getattr(d, k) for k in ("qpos", "qvel", "act", "ctrl", "sensordata", "xmat", "actuator_force")}
+    addr = {k: a.ctypes.data for k, a in arrays.items()}
+    size = {k: a.size for k, a in arrays.items()}
+    from sim_server.physics import libmujoco_path
+    with pytest.raises(ValueError, match=r'index "ctrl_thrust" = \[0, 99\] is not two places in mjData.ctrl'):
+        hil_core.Plant(str(libmujoco_path()), plant.physics.model._address, d._address, addr, size,
+                       {"ctrl_thrust": [0, 99]}, 3, {}, {}, power_model(P), Battery(6, 5.0, 0.02, [0.0, 1.0], [3.3, 4.2]),
+                       lambda: b"")
+    with pytest.raises(ValueError, match="cannot load libmujoco"):
+        hil_core.Plant("/nonexistent/libmujoco.so", 1, 1, addr, size, {}, 3, {}, {}, power_model(P),
+                       Battery(6, 5.0, 0.02, [0.0, 1.0], [3.3, 4.2]), lambda: b"")

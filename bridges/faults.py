@@ -77,7 +77,7 @@ class FaultyLink(Link):
     def read(self, timeout_s: float | None) -> bytes:
         """As Link.read, with delayed data released when due (latency and jitter)."""
         if not self._delayed and not (self.faults.latency_s or self.faults.jitter_s):
-            return super().read(timeout_s)
+            return self._filter(self.inner.read(timeout_s))
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             now = time.monotonic()
@@ -88,7 +88,7 @@ class FaultyLink(Link):
             wait = None if deadline is None else max(0.0, deadline - now)
             if self._delayed:
                 wait = self._delayed[0][0] - now if wait is None else min(wait, self._delayed[0][0] - now)
-            data = super().read(wait)  # comes back through _read_ready, which queues it
+            data = self._filter(self.inner.read(wait))  # delayed data is queued, not returned
             if data:
                 return data
             if deadline is not None and time.monotonic() >= deadline and not (
@@ -99,7 +99,11 @@ class FaultyLink(Link):
         return self.faults.blackout_from_s <= self.now_s < self.faults.blackout_until_s
 
     def _read_ready(self) -> bytes:
-        data = self.inner._read_ready()
+        return self._filter(self.inner._read_ready())
+
+    def _filter(self, data: bytes) -> bytes:
+        """What the faults let through of data read from the inner link (its own waiting:
+        a real-time link's bytes come from its native reader, not from select on its fd)."""
         f = self.faults
         if "rx" not in f.directions or not data:
             return data

@@ -3,11 +3,14 @@
 - `LockstepPacing`: sim time advances only when the FC has answered. The bench writes the
   period's frames at once and waits for HIL_ACTUATOR_CONTROLS(time_usec) of this period.
 - `RealtimePacing`: sim time follows the wall clock, as real hardware runs. A native thread
-  (`hil_core.DeadlineWriter`, native/src/pacer.rs) writes each period's frames at the
-  period's absolute deadline, without the GIL: the bench prepares them ahead (sensors, frames,
-  recording), so a pause of the Python process shorter than that slack leaves no trace on
-  the wire. The bench then waits up to `reply_window_s` after the write for this period's
-  reply and otherwise goes on with the latest command, as firmware that does not wait would.
+  (`hil_core.DeadlineWriter`, native/src/pacer.rs) owns the HIL link: it writes each period's
+  frames at the period's absolute deadline, without the GIL, and reads whatever the FC sends
+  as it arrives, timestamping each HIL_ACTUATOR_CONTROLS. The bench prepares a period ahead
+  (sensors, frames, recording), so a pause of the Python process shorter than that slack
+  leaves no trace on the wire, and then waits, in one native call, until this period's reply
+  has come or `reply_window_s` after the write has passed; without it, it goes on with the
+  latest command, as firmware that does not wait would. Round trips are the native thread's
+  stamps (write to arrival), not the moment Python got round to reading.
   A period found more than a period late before it starts (the machine paused the bench)
   is not caught up with a burst of old frames: the schedule moves on to the next deadline
   and sim time goes on from where it was, so a pause costs real-time factor, never a burst
@@ -103,7 +106,8 @@ class LockstepPacing(Pacing):
 
 class DeadlineLink(Link):
     """A link whose writes go out from the native deadline thread at the current period's
-    deadline (or at once, before the clock starts); reads are the inner link's."""
+    deadline (or at once, before the clock starts), and whose reads are what that thread has
+    read: the fd is the thread's alone."""
 
     def __init__(self, inner: Link, writer: "hil_core.DeadlineWriter") -> None:
         self.inner = inner
@@ -115,8 +119,14 @@ class DeadlineLink(Link):
     def fileno(self) -> int:
         return self.inner.fileno()
 
+    def read(self, timeout_s: float | None) -> bytes:
+        try:
+            return self.writer.read(1e9 if timeout_s is None else timeout_s)
+        except OSError as exc:
+            raise LinkClosedError(str(exc)) from exc
+
     def _read_ready(self) -> bytes:
-        return self.inner._read_ready()
+        return self.read(0.0)
 
     def write(self, data: bytes) -> None:
         self.last_seq = self.writer.submit(data, self.deadline_ns)
@@ -126,11 +136,11 @@ class DeadlineLink(Link):
 
 
 class RealtimePacing(Pacing):
-    """The wall clock; frames written at absolute deadlines by a native thread."""
+    """The wall clock; frames written at absolute deadlines, and replies timestamped as they
+    arrive, by a native thread."""
 
     lockstep = False
     PERIOD_THREAD_PRIORITY = 40
-    IDLE_SPIN_S = 0.0003   # stop reading replies this long before the deadline: the write needs no Python
     WRITE_TIMEOUT_S = 2.0  # the deadline thread must have written by then, or the link is stuck
 
     def __init__(self, bench: "Bench") -> None:
@@ -143,10 +153,9 @@ class RealtimePacing(Pacing):
         self.errors_s: list[float] = []   # write time minus deadline, per period
         self.missed_deadlines = 0         # written a whole period or more late, or passed by (below)
         self.passed_deadlines = 0         # deadlines the schedule moved past after a pause
-        self.rtt_s: list[float] = []      # HIL_SENSOR written -> its reply read
+        self.rtt_s: list[float] = []      # HIL_SENSOR written -> its reply read (native stamps)
         self.stale_commands = 0           # periods that went on with an older period's command
-        self._sent_at: dict[int, float | None] = {}  # time_usec -> write time; None: not known yet
-        self._answered_at: dict[int, float] = {}     # replies read before their write time was known
+        self._sent_ns: dict[int, int] = {}  # time_usec -> when its frames were written
         # stall detection: since when the FC has left frames unanswered. It starts at the first
         # write after the last reply, so a pause of the bench itself (nothing written) is no stall
         self._unanswered_since: float | None = None
@@ -168,7 +177,8 @@ class RealtimePacing(Pacing):
             fd = inner.fileno()
         except (OSError, ValueError) as exc:
             raise LinkError(f"link {inner.url}: real time needs a file descriptor to write at deadlines ({exc})") from exc
-        self.writer = hil_core.DeadlineWriter(fd, self.period_s, name=inner.url)
+        reply = (_HIL_ACTUATOR_CONTROLS, mavlink.MAVLink_hil_actuator_controls_message.crc_extra)
+        self.writer = hil_core.DeadlineWriter(fd, self.period_s, reply, name=inner.url)
         self.link = DeadlineLink(inner, self.writer)
         b.endpoint.link = self.link
         # the period's Python (sensors, physics, encoding) must be ready by the deadline, so it
@@ -201,15 +211,9 @@ class RealtimePacing(Pacing):
         link, writer = self.link, self.writer
         assert link is not None and writer is not None
         seq = link.last_seq if link.last_seq is not None else writer.submit(b"", self._deadline_ns)  # pace alone
-        if fc_up:
-            self._sent_at.setdefault(t_us, None)  # its reply may be read before wait() says when it left
-        # until the write, read what arrives (late replies of earlier periods): round trips stay true
-        while fc_up and (left := (self._deadline_ns - hil_core.monotonic_ns()) * 1e-9) > self.IDLE_SPIN_S:
-            self._read_replies(left - self.IDLE_SPIN_S, t_us)
-        if not fc_up and (left := (self._deadline_ns - hil_core.monotonic_ns()) * 1e-9) > 0:
-            time.sleep(left)  # nobody to read from
-        try:
-            _, written_ns = writer.wait(seq, self.WRITE_TIMEOUT_S)
+        try:  # one wait: the write at the deadline, then this period's reply or the window's end
+            _, written_ns, _ = writer.wait_reply(seq, self.WRITE_TIMEOUT_S, t_us if fc_up else None,
+                                                 b.config.reply_window_s)
         except (OSError, TimeoutError) as exc:
             raise b._fc_error(t_us, str(exc)) from exc
         self.errors_s += writer.take_errors()
@@ -217,61 +221,33 @@ class RealtimePacing(Pacing):
         link.deadline_ns = 0  # writes outside a period (a restart's hello) go at once
         if not fc_up:
             return list(NO_CONTROLS)
-        sent = written_ns * 1e-9
-        if (answered := self._answered_at.pop(t_us, None)) is not None:
-            self.rtt_s.append(answered - sent)
-        elif self._sent_at.get(t_us) is None:
-            self._sent_at[t_us] = sent
+        self._sent_ns[t_us] = written_ns
         if self._unanswered_since is None:
-            self._unanswered_since = sent
-        return self._latest(t_us, sent + b.config.reply_window_s)
+            self._unanswered_since = written_ns * 1e-9
+        return self._latest(t_us)
 
-    def _read_replies(self, timeout_s: float, t_us: int) -> None:
-        b = self.bench
-        assert b.endpoint is not None
-        try:
-            frames = b.endpoint.receive(timeout_s)
-        except LinkClosedError as exc:
-            raise b._fc_error(t_us, str(exc)) from exc
-        self._take(frames)
-
-    def _take(self, frames: list) -> None:
-        now = time.monotonic()
-        b = self.bench
-        for f in frames:
-            msg = f.msg
-            if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
-                if msg.time_usec in self._sent_at:
-                    sent = self._sent_at.pop(msg.time_usec)
-                    if sent is None:  # read while controls() still waits to learn when it was written
-                        self._answered_at[msg.time_usec] = now
-                    else:
-                        self.rtt_s.append(now - sent)
-                self.last_controls = list(msg.controls)
-                self._unanswered_since = None
-            elif b.gcs is None:
-                b._hear([f])
-
-    def _latest(self, t_us: int, until: float) -> list[float]:
-        """The latest reply in hand: this period's if it comes by `until` (wall), as a
+    def _latest(self, t_us: int) -> list[float]:
+        """The latest reply in hand: this period's if it came within the window, as a
         firmware's fast loop answers within its period; late, the previous command stands."""
         b = self.bench
-        assert b.endpoint is not None
+        assert b.endpoint is not None and self.writer is not None
         try:
-            self._take(b.endpoint.drain())
-            while t_us in self._sent_at and (left := until - time.monotonic()) > 0:
-                self._take(b.endpoint.receive(left))
+            answered = self._take(b.endpoint.drain(), t_us)  # what the native thread read: no syscall
         except LinkClosedError as exc:
             raise b._fc_error(t_us, str(exc)) from exc
-        now = time.monotonic()
-        if t_us in self._sent_at:
+        for time_usec, arrived_ns in self.writer.take_replies():
+            sent = self._sent_ns.pop(time_usec, None)
+            if sent is not None:
+                self.rtt_s.append((arrived_ns - sent) * 1e-9)
+        if not answered:
             self.stale_commands += 1
         if t_us >= self._next_stats_us:
             self._next_stats_us = t_us + 1_000_000
             b._pending.append(("realtime", t_us * 1000, self.stats()))
-        if len(self._sent_at) > 1000:  # replies that never came: keep the map bounded
-            for k in sorted(self._sent_at)[:-1000]:
-                del self._sent_at[k]
+        if len(self._sent_ns) > 1000:  # replies that never came: keep the map bounded
+            for k in sorted(self._sent_ns)[:-1000]:
+                del self._sent_ns[k]
+        now = time.monotonic()
         since = self._unanswered_since
         if since is not None and now - since > b.config.stall_timeout_s:
             raise b._fc_error(t_us, f"stalled: no reply for {now - since:.3f} s of frames written "
@@ -280,6 +256,21 @@ class RealtimePacing(Pacing):
         if reason:
             raise b._fc_error(t_us, reason)
         return self.last_controls
+
+    def _take(self, frames: list, t_us: int) -> bool:
+        """The FC's frames: its commands (the latest stands), the rest to the ground station
+        when it shares this link. Whether this period's reply was among them."""
+        b = self.bench
+        answered = False
+        for f in frames:
+            msg = f.msg
+            if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
+                self.last_controls = list(msg.controls)
+                self._unanswered_since = None
+                answered = answered or msg.time_usec == t_us
+            elif b.gcs is None:
+                b._hear([f])
+        return answered
 
     def stats(self) -> dict:
         """Jitter since the last call: period error (write minus deadline), sensor-to-actuator
@@ -295,9 +286,10 @@ class RealtimePacing(Pacing):
                 "missed_deadlines": self.missed_deadlines - m0, "stale_commands": self.stale_commands - s0}
 
     def reset_replies(self) -> None:
-        self._answered_at.clear()
         self._unanswered_since = None  # stall detection starts again with the next write
-        self._sent_at.clear()
+        self._sent_ns.clear()
+        if self.writer is not None:
+            self.writer.take_replies()
 
     def close(self) -> None:
         if self.writer is not None:

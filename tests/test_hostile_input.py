@@ -215,15 +215,18 @@ def test_link_faults_reorder_duplicate_and_delay_on_real_sockets():
 
 
 def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
-    """2 ms (+0-1 ms jitter) on every reply in real time: the round trip grows by about that,
-    commands are older, and the balance loop copes."""
+    """2 ms (+0-1 ms jitter) on every reply in real time, inside the bench (after the native
+    reader's stamp, so the wire's round trip is unchanged): every reply reaches the bench after
+    its 0.5 ms window, so each period goes on with an older command, and the balance loop copes."""
     from bridges.faults import LinkFaults
     from hil.pilot import stand_up_and_arm
     b = make_bench("latency", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S,
                    hil_link_faults=LinkFaults(latency_s=0.002, jitter_s=0.001, directions=("rx",)))
     stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(2.0)
-    rtt = sorted(b.pacing.rtt_s)
+    stale0, n0 = b.pacing.stale_commands, len(b.pacing.errors_s)
+    b.run_for(1.0)
     assert b.faulty_link.stats.chunks_delayed > 100
-    assert rtt[len(rtt) // 2] >= 0.002  # the delay is in the round trip
+    periods = len(b.pacing.errors_s) - n0
+    assert b.pacing.stale_commands - stale0 == periods  # a delay longer than the window: never this period's
     assert abs(math.degrees(b.physics.pitch_rad())) < 10

@@ -41,11 +41,11 @@ class _Output:
             self.lines.append("")  # end of output
             self._new.notify_all()
 
-    def wait_for(self, text: str, timeout_s: float) -> str:
-        """Everything up to the first line with `text` (or all of it, at its end or timeout)."""
+    def wait_for(self, texts: list[str], timeout_s: float) -> str:
+        """Everything read once all of `texts` have appeared (or all of it, at its end or timeout)."""
         deadline = time.monotonic() + timeout_s
         with self._new:
-            while not any(text in line for line in self.lines) and "" not in self.lines:
+            while not all(t in "".join(self.lines) for t in texts) and "" not in self.lines:
                 if not self._new.wait(max(0.0, deadline - time.monotonic())):
                     break
             return "".join(self.lines)
@@ -64,9 +64,9 @@ def served(tmp_path: Path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     output = _Output(proc)
     try:
-        text = output.wait_for("recording:", 60.0)  # a hang guard: the banner comes within seconds
-        assert "recording:" in text, f"no banner within 60 s (running: {proc.poll() is None}): {text!r}"
-        assert f"udpin:127.0.0.1:{gcs}" in text and f"udpin://127.0.0.1:{api}" in text, text
+        expected = [f"udpin:127.0.0.1:{gcs}", f"udpin://127.0.0.1:{api}", "recording:"]
+        text = output.wait_for(expected, 60.0)  # a hang guard: the banner comes within seconds
+        assert all(t in text for t in expected), f"banner within 60 s (running: {proc.poll() is None}): {text!r}"
         proc.output = output
         yield proc, gcs, api, out
     finally:  # also when the banner is wrong: no server left running

@@ -23,7 +23,6 @@ a killed bench loses at most the open chunk.
 from __future__ import annotations
 
 import json
-import struct
 from pathlib import Path
 from typing import Any
 
@@ -138,41 +137,19 @@ def _foxglove_descriptor_set(cls: type) -> bytes:
 
 
 class FixedDoubles:
-    """Protobuf wire encoding of one of our all-double messages, every field present.
-
-    Written by hand because building a protobuf message object in Python costs ~20 us, and
-    the bench writes several per 2.5 ms period; one struct.pack of a fixed layout is a tenth
-    of that. The layout is fixed (every field always written; repeated fields packed, as proto3
-    does), so the bytes are valid protobuf that any decoder reads: tested against the
-    protobuf classes in tests/test_recorder_codec.py.
+    """One of our all-double messages: its layout, flattened from named fields, and packed by
+    the native encoder (`hil_core.DoublesLayout`: protobuf's wire format, every field present,
+    repeated fields packed as proto3 does), so the bytes are valid protobuf that any decoder
+    reads: tested against the protobuf classes in tests/test_recorder_codec.py. A protobuf
+    message object in Python costs ~20 us to build, and the bench writes several per period.
     """
 
     def __init__(self, layout: list[tuple[str, int]]) -> None:
         self.layout = layout
-        self.width = sum(n for _, n in layout)
-        fmt, plan = "<", []
-        for number, (_, n) in enumerate(layout, start=1):
-            if n == 1:
-                fmt += "Bd"
-                plan.append(((number << 3) | 1,))              # wire type 1: 64-bit
-            else:
-                fmt += "BB" + "d" * n
-                plan.append(((number << 3) | 2, 8 * n))        # wire type 2: packed, length in bytes
-        assert len(layout) < 16 and all(8 * n < 128 for _, n in layout), "one-byte tags and lengths only"
-        self._struct = struct.Struct(fmt)
-        self._plan = [(prefix, n) for prefix, (_, n) in zip(plan, layout)]
+        self.native = hil_core.DoublesLayout([n for _, n in layout])
+        self.width = self.native.width
 
-    def pack(self, values: list[float] | tuple[float, ...]) -> bytes:
-        """values: the flat doubles in layout order."""
-        args: list[float] = []
-        i = 0
-        for prefix, n in self._plan:
-            args += prefix
-            args += values[i:i + n]
-            i += n
-        return self._struct.pack(*args)
-
-    def pack_fields(self, fields: dict[str, Any]) -> bytes:
+    def flatten(self, fields: dict[str, Any]) -> list[float]:
         flat: list[float] = []
         for name, n in self.layout:
             v = fields[name]
@@ -180,7 +157,14 @@ class FixedDoubles:
                 flat.append(v)
             else:
                 flat += v
-        return self.pack(flat)
+        return flat
+
+    def pack(self, values: list[float] | tuple[float, ...]) -> bytes:
+        """values: the flat doubles in layout order."""
+        return self.native.pack(values)
+
+    def pack_fields(self, fields: dict[str, Any]) -> bytes:
+        return self.native.pack(self.flatten(fields))
 
 
 def proto_classes() -> dict[str, type]:
@@ -251,11 +235,17 @@ class McapRecorder:
                                         f"{self._w.flushed_ns * 1e-9:.3f} s") from exc
 
     def proto(self, key: str, t_ns: int, fields: dict[str, Any]) -> None:
-        self.raw(key, t_ns, self._proto[key].pack_fields(fields))
+        self.proto_flat(key, t_ns, self._proto[key].flatten(fields))
 
     def proto_flat(self, key: str, t_ns: int, values: list[float]) -> None:
-        """The same from the flat doubles in layout order (the cheapest path, per period)."""
-        self.raw(key, t_ns, self._proto[key].pack(values))
+        """The same from the flat doubles in layout order (the cheapest path, per period):
+        packed and queued by the native writer in one call."""
+        if self.failed is not None:
+            return
+        try:
+            self._w.write_doubles(self._ch[key], t_ns, self._proto[key].native, values)
+        except OSError as exc:
+            self._fail(exc)
 
     def json(self, key: str, t_ns: int, obj: dict) -> None:
         self.raw(key, t_ns, json.dumps(obj, separators=(",", ":")).encode())

@@ -26,3 +26,17 @@ def test_fixed_layout_bytes_decode_with_protobuf(name):
               zip(layout, [sum(m for _, m in layout[:k]) for k in range(len(layout))])}
     again = proto_classes()[name].FromString(codec.pack_fields(fields))
     assert again.SerializeToString() == msg.SerializeToString()  # (NaN != NaN, so compare the bytes)
+
+
+def test_a_wrong_layout_or_a_short_record_is_refused_naming_it(tmp_path):
+    import hil_core
+    with pytest.raises(ValueError, match="1-15 fields"):
+        hil_core.DoublesLayout([1, 16])
+    layout = FixedDoubles(PROTO_MESSAGES["Power"])
+    with pytest.raises(ValueError, match="13 values for a layout of 14"):
+        layout.pack([0.0] * 13)
+    w = hil_core.McapWriter(str(tmp_path / "x.mcap"), 1024, "test")
+    w.add_channel(0, 0, "/sim/power", "protobuf")
+    with pytest.raises(ValueError, match=r"x.mcap: MCAP channel 0: 15 values"):
+        w.write_doubles(0, 0, layout.native, [0.0] * 15)
+    w.close()

@@ -17,6 +17,7 @@ use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, Compression, McapError, WriteOptions, Writer};
 use pyo3::exceptions::{PyOSError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyBytes;
 
 enum Cmd {
     Schema { id: u16, name: String, encoding: String, data: Vec<u8> },
@@ -209,6 +210,20 @@ impl McapWriter {
         self.send(Cmd::Message { channel_id, sequence, time_ns, data: data.to_vec() }, false)
     }
 
+    /// A message of flat doubles, packed here by `layout` (no Python bytes in between).
+    fn write_doubles(&mut self, channel_id: u16, time_ns: u64, layout: PyRef<'_, DoublesLayout>, values: Vec<f64>)
+        -> PyResult<()> {
+        let mut data = Vec::new();
+        layout.pack_into(&values, &mut data)
+            .map_err(|e| PyValueError::new_err(format!("{}: MCAP channel {channel_id}: {e}", self.path)))?;
+        let Some(seq) = self.sequence.get_mut(channel_id as usize) else {
+            return Err(PyValueError::new_err(format!("{}: MCAP channel {channel_id} was never added", self.path)));
+        };
+        let sequence = *seq;
+        *seq = sequence.wrapping_add(1);
+        self.send(Cmd::Message { channel_id, sequence, time_ns, data }, false)
+    }
+
     /// Close the open chunk (queued like a message): at most what follows it can be lost.
     fn flush(&mut self, time_ns: u64) -> PyResult<()> {
         self.send(Cmd::Flush { time_ns }, true)
@@ -252,7 +267,65 @@ impl Drop for McapWriter {
     }
 }
 
+/// The protobuf wire encoding of one of the recording's all-double messages, every field
+/// present (hil/recorder.py PROTO_MESSAGES): field k (from 1) of width 1 is tag (k<<3)|1 and a
+/// little-endian double; wider fields are packed, as proto3 writes repeated doubles: tag
+/// (k<<3)|2, the length in bytes, the doubles. Any protobuf decoder reads it
+/// (tests/test_recorder_codec.py checks against protobuf's own).
+#[pyclass(module = "hil_core", frozen)]
+pub struct DoublesLayout {
+    widths: Vec<usize>,
+    #[pyo3(get)]
+    width: usize,
+}
+
+impl DoublesLayout {
+    fn pack_into(&self, values: &[f64], out: &mut Vec<u8>) -> Result<(), String> {
+        if values.len() != self.width {
+            return Err(format!("{} values for a layout of {}", values.len(), self.width));
+        }
+        out.reserve(self.width * 8 + 2 * self.widths.len());
+        let mut i = 0;
+        for (k, &n) in self.widths.iter().enumerate() {
+            let number = (k + 1) as u8;
+            if n == 1 {
+                out.push((number << 3) | 1);
+            } else {
+                out.extend_from_slice(&[(number << 3) | 2, (8 * n) as u8]);
+            }
+            for v in &values[i..i + n] {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            i += n;
+        }
+        Ok(())
+    }
+}
+
+#[pymethods]
+impl DoublesLayout {
+    /// `widths`: the number of doubles of each field, in field-number order.
+    #[new]
+    fn new(widths: Vec<usize>) -> PyResult<Self> {
+        // one-byte tags and lengths: field numbers below 16, fields below 16 doubles
+        if widths.is_empty() || widths.len() >= 16 || widths.iter().any(|&n| n == 0 || 8 * n >= 128) {
+            return Err(PyValueError::new_err(format!(
+                "DoublesLayout: need 1-15 fields of 1-15 doubles each, got {widths:?}")));
+        }
+        let width = widths.iter().sum();
+        Ok(DoublesLayout { widths, width })
+    }
+
+    /// The message's bytes from its flat doubles, in field order.
+    fn pack<'py>(&self, py: Python<'py>, values: Vec<f64>) -> PyResult<Bound<'py, PyBytes>> {
+        let mut out = Vec::new();
+        self.pack_into(&values, &mut out).map_err(|e| PyValueError::new_err(format!("DoublesLayout: {e}")))?;
+        Ok(PyBytes::new(py, &out))
+    }
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<McapWriter>()?;
+    m.add_class::<DoublesLayout>()?;
     Ok(())
 }

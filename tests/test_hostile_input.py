@@ -115,7 +115,11 @@ def test_dronecan_reassembly_survives_any_frames(frames):
     for can_id, data, err in frames:
         codec.feed(can.Message(arbitration_id=can_id, data=data, is_extended_id=True, is_error_frame=err))
     s = codec.stats
-    assert s.frames_rx + s.error_frames >= 0 and s.bad_transfers >= 0
+    # every frame is counted once, as an error frame or a data frame, and none is taken for a
+    # transfer it cannot be: a transfer needs at least its tail byte
+    assert s.error_frames == sum(err for _, _, err in frames)
+    assert s.frames_rx == len(frames) - s.error_frames
+    assert s.transfers_rx <= sum(1 for _, d, err in frames if d and not err)
 
 
 @pytest.fixture(scope="module")

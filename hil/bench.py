@@ -31,6 +31,7 @@ from devices.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import ground_truth_from_vector
 from sim_server.faults import SensorFaults
 from sim_server.plant import Plant
+from sim_server.sensors import Row
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .actuation import plant_controls
@@ -458,6 +459,7 @@ class Bench:
         self.faults.tick()
         fc_up = self._fc_life()
         t_us = self.time_us
+        assert round(self.physics.time_s * 1e6) == t_us, f"plant time {self.physics.time_s} s != bench clock {t_us} us"
         sensed = self.plant.sense(t_us)
         s, fresh, send_range = self.sensor_faults.apply(sensed)
         t1 = pc()
@@ -546,14 +548,15 @@ class Bench:
                                       mavlink.MAV_STATE_ACTIVE))
         if cyc % self._range_div == 0 and send_range:
             rp = self.params.sensors.rangefinder
-            msgs.append(hil.distance_sensor(t_us, None if math.isnan(s[13]) else s[13], rp.min_m, rp.max_m))
+            rng = s[Row.RANGE]
+            msgs.append(hil.distance_sensor(t_us, None if math.isnan(rng) else rng, rp.min_m, rp.max_m))
         if cyc % self._enc_div == 0:
-            msgs.append(hil.wheel_distance(t_us, (s[14], s[15])))
+            msgs.append(hil.wheel_distance(t_us, s[Row.WHEELS]))
         if cyc % self._batt_div == 0:  # the power module: what the FC's battery monitor reads
             ps, cells = self.plant.power, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
-        msgs.append(hil.hil_sensor(t_us, (s[1], s[2], s[3]), (s[4], s[5], s[6]), (s[7], s[8], s[9]),
-                                   s[10], s[11], s[12], hil.fields_updated(fresh)))
+        msgs.append(hil.hil_sensor(t_us, s[Row.ACCEL], s[Row.GYRO], s[Row.MAG], s[Row.PRESSURE][0],
+                                   s[Row.PRESSURE_ALT][0], s[Row.TEMPERATURE], hil.fields_updated(fresh)))
         return msgs
 
     def _record(self, t_us: int, sensed: list[float]) -> None:

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .sensors import Row
+
 SENSORS = ("imu", "mag", "baro", "range")
 KINDS = ("off", "stuck", "noise", "bias")
 # The measurements a sample can carry fresh (the rangefinder aside: it either sends a reading
@@ -26,10 +28,9 @@ KINDS = ("off", "stuck", "noise", "bias")
 MEASUREMENTS = frozenset({"accel", "gyro", "mag", "abs_pressure", "pressure_alt", "temperature"})
 _MEASURES = {"imu": frozenset({"accel", "gyro"}), "mag": frozenset({"mag"}),
              "baro": frozenset({"abs_pressure", "pressure_alt"})}
-# each sensor's fields in the plant's sensor row (sim_server/plant.py SENSOR_LAYOUT): slices,
-# in the order their extra noise is drawn
-_FIELDS = {"imu": (slice(1, 4), slice(4, 7)), "mag": (slice(7, 10),), "baro": (slice(10, 11), slice(11, 12)),
-           "range": (slice(13, 14),)}
+# each sensor's fields in the plant's sensor row, in the order their extra noise is drawn
+_FIELDS = {"imu": (Row.ACCEL, Row.GYRO), "mag": (Row.MAG,), "baro": (Row.PRESSURE, Row.PRESSURE_ALT),
+           "range": (slice(Row.RANGE, Row.RANGE + 1),)}
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,19 @@ from dataclasses import dataclass
 from typing import Sequence
 
 
+class Row:
+    """Where each measurement sits in the plant's flat sensor row (sim_server/plant.py
+    SENSOR_LAYOUT): time_s, then these."""
+    ACCEL = slice(1, 4)         # m/s^2, body FRD
+    GYRO = slice(4, 7)          # rad/s, body FRD
+    MAG = slice(7, 10)          # gauss, body FRD
+    PRESSURE = slice(10, 11)    # hPa, absolute
+    PRESSURE_ALT = slice(11, 12)  # m
+    TEMPERATURE = 12            # deg C
+    RANGE = 13                  # m; NaN: no ground within range
+    WHEELS = slice(14, 16)      # m, left and right
+
+
 @dataclass(frozen=True)
 class SensorSample:
     time_us: int
@@ -27,5 +40,6 @@ class SensorSample:
     @classmethod
     def from_row(cls, time_us: int, r: Sequence[float]) -> "SensorSample":
         """From the plant's flat row (sim_server/plant.py SENSOR_LAYOUT; range NaN: none)."""
-        return cls(time_us, (r[1], r[2], r[3]), (r[4], r[5], r[6]), (r[7], r[8], r[9]), r[10], r[11], r[12],
-                   None if math.isnan(r[13]) else r[13], (r[14], r[15]))
+        rng = r[Row.RANGE]
+        return cls(time_us, tuple(r[Row.ACCEL]), tuple(r[Row.GYRO]), tuple(r[Row.MAG]), r[Row.PRESSURE][0],
+                   r[Row.PRESSURE_ALT][0], r[Row.TEMPERATURE], None if math.isnan(rng) else rng, tuple(r[Row.WHEELS]))

@@ -6,7 +6,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -24,49 +23,43 @@ def _free_udp_port() -> int:
 
 
 class _Output:
-    """All of a process's output, read by one thread for its whole life (a pipe has one reader)."""
+    """A process's output, in a file (no pipe and no reader thread between it and the test)."""
 
-    def __init__(self, proc: subprocess.Popen) -> None:
-        self.lines: list[str] = []
-        self._new = threading.Condition()
-        self._thread = threading.Thread(target=self._pump, args=(proc,), daemon=True)
-        self._thread.start()
+    def __init__(self, path: Path) -> None:
+        self.path = path
 
-    def _pump(self, proc: subprocess.Popen) -> None:
-        for line in proc.stdout:
-            with self._new:
-                self.lines.append(line)
-                self._new.notify_all()
-        with self._new:
-            self.lines.append("")  # end of output
-            self._new.notify_all()
+    def text(self) -> str:
+        return self.path.read_text(errors="replace") if self.path.exists() else ""
 
-    def wait_for(self, texts: list[str], timeout_s: float) -> str:
-        """Everything read once all of `texts` have appeared (or all of it, at its end or timeout)."""
+    def wait_for(self, proc: subprocess.Popen, texts: list[str], timeout_s: float) -> str:
+        """The output once all of `texts` have appeared, the process ended, or timeout_s passed."""
         deadline = time.monotonic() + timeout_s
-        with self._new:
-            while not all(t in "".join(self.lines) for t in texts) and "" not in self.lines:
-                if not self._new.wait(max(0.0, deadline - time.monotonic())):
-                    break
-            return "".join(self.lines)
-
-    def rest(self, timeout_s: float) -> str:
-        self._thread.join(timeout_s)
-        return "".join(self.lines)
+        while not all(t in (text := self.text()) for t in texts) and proc.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return self.text()
 
 
 @pytest.fixture
 def served(tmp_path: Path):
     gcs, api = _free_udp_port(), _free_udp_port()
     out = tmp_path / "serve"
-    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--fc", "loopback", "--out", str(out),
-                             "--gcs", f"udpout:127.0.0.1:{gcs}", "--api", f"udpout:127.0.0.1:{api}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    output = _Output(proc)
+    output = _Output(tmp_path / "serve.out")
+    with open(output.path, "w") as sink:  # -X faulthandler: a SIGABRT below dumps where it hangs
+        proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "hil.cli", "serve", "--fc", "loopback",
+                                 "--out", str(out), "--gcs", f"udpout:127.0.0.1:{gcs}",
+                                 "--api", f"udpout:127.0.0.1:{api}"],
+                                stdin=subprocess.DEVNULL, stdout=sink, stderr=subprocess.STDOUT)
     try:
         expected = [f"udpin:127.0.0.1:{gcs}", f"udpin://127.0.0.1:{api}", "recording:"]
-        text = output.wait_for(expected, 60.0)  # a hang guard: the banner comes within seconds
-        assert all(t in text for t in expected), f"banner within 60 s (running: {proc.poll() is None}): {text!r}"
+        text = output.wait_for(proc, expected, 60.0)  # a hang guard: the banner comes within seconds
+        if not all(t in text for t in expected):
+            running = proc.poll() is None
+            if running:
+                proc.send_signal(signal.SIGABRT)
+                proc.wait(10)
+            fc_log = "".join(p.read_text(errors="replace") for p in out.glob("*.log"))
+            pytest.fail(f"no banner within 60 s (running: {running}); output: {output.text()!r}; FC log: {fc_log!r}")
         proc.output = output
         yield proc, gcs, api, out
     finally:  # also when the banner is wrong: no server left running
@@ -78,7 +71,7 @@ def served(tmp_path: Path):
 def _stop(proc) -> str:
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=60)  # a hang guard: generous for a loaded machine
-    rest = proc.output.rest(10.0)
+    rest = proc.output.text()
     assert proc.returncode == 0, rest
     return rest
 

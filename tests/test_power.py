@@ -108,6 +108,8 @@ def test_the_native_ocv_table_is_numpys_interp_exactly():
     for soc in socs:
         pack = Battery(b.cells, 5.0, 0.02, list(b.ocv_soc), list(b.ocv_cell_v), soc)
         assert pack.ocv_v() == b.cells * float(np.interp(soc, b.ocv_soc, b.ocv_cell_v)), soc
+    nan = Battery(b.cells, 5.0, 0.02, list(b.ocv_soc), list(b.ocv_cell_v), math.nan)
+    assert math.isnan(nan.ocv_v()) and math.isnan(np.interp(math.nan, b.ocv_soc, b.ocv_cell_v))
 
 
 def test_a_bad_battery_or_plant_wiring_is_refused_naming_it():

@@ -23,6 +23,9 @@ const NOISE_COLS: usize = 11; // accel 3, gyro 3, mag 3, baro, range (sim_server
 /// np.interp for one x (numpy's own rules: clamped at the ends, an exact knot gives its value).
 fn interp(x: f64, xp: &[f64], fp: &[f64]) -> f64 {
     let n = xp.len();
+    if x.is_nan() {
+        return f64::NAN;
+    }
     if x < xp[0] {
         return fp[0];
     }

@@ -132,6 +132,8 @@ class DeadlineLink(Link):
         self.last_seq = self.writer.submit(data, self.deadline_ns)
 
     def close(self) -> None:
+        # the thread first: it polls the fd, whose number a later open could give another file
+        self.writer.close()
         self.inner.close()
 
 

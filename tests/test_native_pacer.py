@@ -12,7 +12,7 @@ import pytest
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridges.link import PtyLink
+from bridges.link import LinkClosedError, PtyLink
 
 PERIOD_S = 0.0025
 REPLY = (mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, mavlink.MAVLink_hil_actuator_controls_message.crc_extra)
@@ -155,3 +155,25 @@ def test_a_peer_that_closes_its_end_is_a_read_error_naming_the_link():
     finally:
         w.close()
         link.close()
+
+
+def test_closing_the_deadline_link_stops_its_thread_before_its_fd_closes():
+    """The thread polls the fd; closed after it, a reused fd number is never read."""
+    from hil.pacing import DeadlineLink
+    link = PtyLink()
+    peer = os.open(link.slave_path, os.O_RDWR | os.O_NOCTTY)
+    w = hil_core.DeadlineWriter(link.fileno(), PERIOD_S, REPLY, name=link.url)
+    dl = DeadlineLink(link, w)
+    try:
+        os.write(peer, b"before")
+        got, end = b"", time.monotonic() + 5.0
+        while got != b"before" and time.monotonic() < end:
+            got += dl.read(0.5)
+        assert got == b"before"
+        dl.close()
+        with pytest.raises(LinkClosedError, match=f"link {link.url}: closed"):
+            dl.read(0.1)
+        with pytest.raises(OSError, match="closed"):
+            w.submit(b"x")
+    finally:
+        os.close(peer)

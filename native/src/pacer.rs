@@ -63,6 +63,7 @@ struct Shared {
     arrived: Condvar,
     wake_fd: i32, // eventfd: a submit or a close wakes the thread from ppoll
     stop: AtomicBool,
+    link_gone: AtomicBool, // the fd was closed under the thread: its number may be another file's now
     reply_msgid: u32,
     reply_crc_extra: u8,
 }
@@ -155,6 +156,10 @@ fn read_available(shared: &Shared, fd: i32) -> bool {
             match err.raw_os_error() {
                 Some(libc::EINTR) => continue,
                 Some(libc::EAGAIN) => return true,
+                Some(libc::EBADF) => {
+                    shared.link_gone.store(true, Ordering::Relaxed); // see serve_rx: never read it again
+                    "link closed".to_string()
+                }
                 _ => format!("peer closed ({err})"), // EIO: a pty whose other side closed
             }
         };
@@ -172,6 +177,9 @@ fn read_available(shared: &Shared, fd: i32) -> bool {
 /// the first bytes read. A closed peer is looked at again every 2 ms (a restarted FC reopens
 /// its end of the pty) instead of being polled in a busy loop.
 fn serve_rx(shared: &Shared, fd: i32, until_ns: i64, closed_until: &mut i64) {
+    if shared.link_gone.load(Ordering::Relaxed) {
+        *closed_until = i64::MAX;
+    }
     let now = now_ns();
     let left = (until_ns - now).max(0);
     let watch_link = now >= *closed_until;
@@ -184,7 +192,7 @@ fn serve_rx(shared: &Shared, fd: i32, until_ns: i64, closed_until: &mut i64) {
     // SAFETY: valid pollfds and timespec; no signal mask change.
     let r = unsafe { libc::ppoll(fds.as_mut_ptr(), n, &ts, std::ptr::null()) };
     if r <= 0 {
-        if !watch_link && now_ns() >= *closed_until {
+        if !watch_link && *closed_until != i64::MAX && now_ns() >= *closed_until {
             if !read_available(shared, fd) {
                 *closed_until = now_ns() + 2_000_000;
             }
@@ -195,6 +203,15 @@ fn serve_rx(shared: &Shared, fd: i32, until_ns: i64, closed_until: &mut i64) {
         let mut v: u64 = 0;
         // SAFETY: an 8-byte read of our own eventfd clears it.
         unsafe { libc::read(shared.wake_fd, &mut v as *mut u64 as *mut libc::c_void, 8) };
+    }
+    if watch_link && fds[1].revents & libc::POLLNVAL != 0 {
+        // the fd was closed under us (the link closed first): never touch that number again,
+        // a later open may reuse it for another file
+        shared.rx.lock().unwrap().closed.get_or_insert_with(|| "link closed".to_string());
+        shared.link_gone.store(true, Ordering::Relaxed);
+        shared.arrived.notify_all();
+        *closed_until = i64::MAX;
+        return;
     }
     if watch_link && fds[1].revents != 0 && !read_available(shared, fd) {
         *closed_until = now_ns() + 2_000_000;
@@ -324,6 +341,7 @@ impl DeadlineWriter {
             arrived: Condvar::new(),
             wake_fd,
             stop: AtomicBool::new(false),
+            link_gone: AtomicBool::new(false),
             reply_msgid: reply.0,
             reply_crc_extra: reply.1,
         });
@@ -427,6 +445,13 @@ impl DeadlineWriter {
     /// The bytes read from the link since the last call, waiting up to `timeout_s` (without the
     /// GIL) for some; b"" when none came. A closed peer with nothing left raises OSError.
     fn read<'py>(&self, py: Python<'py>, timeout_s: f64) -> PyResult<Bound<'py, PyBytes>> {
+        if self.thread.is_none() {
+            let rest = std::mem::take(&mut self.shared.rx.lock().unwrap().buf);
+            if rest.is_empty() {
+                return Err(PyOSError::new_err(format!("link {}: closed", self.name)));
+            }
+            return Ok(PyBytes::new(py, &rest));
+        }
         let shared = self.shared.clone();
         let until = now_ns() + (timeout_s.max(0.0) * 1e9) as i64;
         let got = py.detach(move || {

@@ -555,18 +555,18 @@ class Bench:
         if cyc % self._batt_div == 0:  # the power module: what the FC's battery monitor reads
             ps, cells = self.plant.power, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
-        msgs.append(hil.hil_sensor(t_us, s[Row.ACCEL], s[Row.GYRO], s[Row.MAG], s[Row.PRESSURE][0],
-                                   s[Row.PRESSURE_ALT][0], s[Row.TEMPERATURE], hil.fields_updated(fresh)))
+        msgs.append(hil.hil_sensor(t_us, s[Row.ACCEL], s[Row.GYRO], s[Row.MAG], s[Row.PRESSURE],
+                                   s[Row.PRESSURE_ALT], s[Row.TEMPERATURE], hil.fields_updated(fresh)))
         return msgs
 
-    def _record(self, t_us: int, sensed: list[float]) -> None:
+    def _record(self, t_us: int, sent: list[float]) -> None:
         """While the FC computes its cycle: what is pending (frames sent and received, last
         period's actuators), the sensors as sent, and the ground truth they saw."""
         rec = self.recorder
         if rec is None:
             return
         t_ns = t_us * 1000
-        self._pending.append(("sensors", t_ns, sensed))
+        self._pending.append(("sensors", t_ns, sent))
         self._flush_pending()
         gt_flat = self.plant.ground_truth_vector()
         rec.proto_flat("ground_truth", t_ns, gt_flat)

@@ -29,8 +29,9 @@ MEASUREMENTS = frozenset({"accel", "gyro", "mag", "abs_pressure", "pressure_alt"
 _MEASURES = {"imu": frozenset({"accel", "gyro"}), "mag": frozenset({"mag"}),
              "baro": frozenset({"abs_pressure", "pressure_alt"})}
 # each sensor's fields in the plant's sensor row, in the order their extra noise is drawn
-_FIELDS = {"imu": (Row.ACCEL, Row.GYRO), "mag": (Row.MAG,), "baro": (Row.PRESSURE, Row.PRESSURE_ALT),
-           "range": (slice(Row.RANGE, Row.RANGE + 1),)}
+_one = lambda i: slice(i, i + 1)
+_FIELDS = {"imu": (Row.ACCEL, Row.GYRO), "mag": (Row.MAG,), "baro": (_one(Row.PRESSURE), _one(Row.PRESSURE_ALT)),
+           "range": (_one(Row.RANGE),)}
 
 
 @dataclass(frozen=True)

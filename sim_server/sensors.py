@@ -18,8 +18,8 @@ class Row:
     ACCEL = slice(1, 4)         # m/s^2, body FRD
     GYRO = slice(4, 7)          # rad/s, body FRD
     MAG = slice(7, 10)          # gauss, body FRD
-    PRESSURE = slice(10, 11)    # hPa, absolute
-    PRESSURE_ALT = slice(11, 12)  # m
+    PRESSURE = 10               # hPa, absolute
+    PRESSURE_ALT = 11           # m
     TEMPERATURE = 12            # deg C
     RANGE = 13                  # m; NaN: no ground within range
     WHEELS = slice(14, 16)      # m, left and right
@@ -41,5 +41,5 @@ class SensorSample:
     def from_row(cls, time_us: int, r: Sequence[float]) -> "SensorSample":
         """From the plant's flat row (sim_server/plant.py SENSOR_LAYOUT; range NaN: none)."""
         rng = r[Row.RANGE]
-        return cls(time_us, tuple(r[Row.ACCEL]), tuple(r[Row.GYRO]), tuple(r[Row.MAG]), r[Row.PRESSURE][0],
-                   r[Row.PRESSURE_ALT][0], r[Row.TEMPERATURE], None if math.isnan(rng) else rng, tuple(r[Row.WHEELS]))
+        return cls(time_us, tuple(r[Row.ACCEL]), tuple(r[Row.GYRO]), tuple(r[Row.MAG]), r[Row.PRESSURE],
+                   r[Row.PRESSURE_ALT], r[Row.TEMPERATURE], None if math.isnan(rng) else rng, tuple(r[Row.WHEELS]))

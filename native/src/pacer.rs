@@ -52,7 +52,6 @@ struct Rx {
     scan: Vec<u8>,              // the tail not yet scanned for replies (a frame cut by a read)
     replies: Vec<(u64, i64)>,   // (time_usec, arrival_ns) of each HIL_ACTUATOR_CONTROLS, until taken
     closed: Option<String>,     // the peer's end is closed (EOF, EIO, HUP); cleared when bytes flow again
-    bytes: u64,
 }
 
 struct Shared {
@@ -137,7 +136,6 @@ fn read_available(shared: &Shared, fd: i32) -> bool {
             let data = &chunk[..n as usize];
             rx.buf.extend_from_slice(data);
             rx.scan.extend_from_slice(data);
-            rx.bytes += n as u64;
             rx.closed = None;
             let mut found = Vec::new();
             let Rx { scan, .. } = &mut *rx;
@@ -481,11 +479,7 @@ impl DeadlineWriter {
         std::mem::take(&mut self.shared.rx.lock().unwrap().replies)
     }
 
-    /// Bytes read from the link so far.
-    #[getter]
-    fn bytes_read(&self) -> u64 {
-        self.shared.rx.lock().unwrap().bytes
-    }
+
 
     /// Block (without the GIL) until item `seq` is written; (deadline_ns, written_ns). A failed
     /// write raises OSError naming the link; no write within timeout_s raises TimeoutError.

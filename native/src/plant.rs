@@ -266,7 +266,6 @@ struct Arrays {
     sensordata: *mut f64,
     xmat: *mut f64,
     actuator_force: *mut f64,
-    len: HashMap<String, usize>,
 }
 
 impl Arrays {
@@ -336,12 +335,11 @@ impl Plant {
             }
         };
         let a = Arrays { qpos: addr("qpos")?, qvel: addr("qvel")?, act: addr("act")?, ctrl: addr("ctrl")?,
-                         sensordata: addr("sensordata")?, xmat: addr("xmat")?, actuator_force: addr("actuator_force")?,
-                         len: lengths };
+                         sensordata: addr("sensordata")?, xmat: addr("xmat")?, actuator_force: addr("actuator_force")? };
         // every index checked against its array once, so the period reads without checks
         let pair = |k: &str, array: &str| -> PyResult<[usize; 2]> {
             let v = index.get(k).ok_or_else(|| PyValueError::new_err(format!("plant: missing index {k:?}")))?;
-            let n = *a.len.get(array).ok_or_else(|| PyValueError::new_err(format!("plant: no length for mjData.{array}")))?;
+            let n = *lengths.get(array).ok_or_else(|| PyValueError::new_err(format!("plant: no length for mjData.{array}")))?;
             if v.len() != 2 || v.iter().any(|&i| i >= n) {
                 return Err(PyValueError::new_err(format!("plant: index {k:?} = {v:?} is not two places in mjData.{array} (length {n})")));
             }
@@ -349,7 +347,7 @@ impl Plant {
         };
         let one = |k: &str, array: &str, width: usize| -> PyResult<usize> {
             let v = index.get(k).ok_or_else(|| PyValueError::new_err(format!("plant: missing index {k:?}")))?;
-            let n = *a.len.get(array).ok_or_else(|| PyValueError::new_err(format!("plant: no length for mjData.{array}")))?;
+            let n = *lengths.get(array).ok_or_else(|| PyValueError::new_err(format!("plant: no length for mjData.{array}")))?;
             if v.len() != 1 || v[0] + width > n {
                 return Err(PyValueError::new_err(format!("plant: index {k:?} = {v:?} does not fit mjData.{array} (length {n})")));
             }
@@ -364,7 +362,7 @@ impl Plant {
             xmat_chassis: one("xmat_chassis", "xmat", 9)?, sensor_accel: one("sensor_accel", "sensordata", 3)?,
             sensor_gyro: one("sensor_gyro", "sensordata", 3)?, sensor_range: one("sensor_range", "sensordata", 1)?,
         };
-        if *a.len.get("qpos").unwrap_or(&0) < 7 || *a.len.get("qvel").unwrap_or(&0) < 6 {
+        if *lengths.get("qpos").unwrap_or(&0) < 7 || *lengths.get("qvel").unwrap_or(&0) < 6 {
             return Err(PyValueError::new_err("plant: the chassis needs a free joint first (qpos 7, qvel 6)"));
         }
         let c = |k: &str| field(&constants, "plant", k);

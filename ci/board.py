@@ -33,16 +33,6 @@ from .params import ParamStore
 FC_LOOP_PRIORITY = 45
 
 
-def _can_drain(bus: can.BusABC, codec: dc.DroneCanCodec) -> list:
-    """Every complete transfer readable now, without waiting."""
-    out = []
-    while (msg := bus.recv(0.0)) is not None:
-        r = codec.feed(msg)
-        if r is not None:
-            out.append(r)
-    return out
-
-
 def _gcs_send(g: hil.MavlinkEndpoint, msgs: list, lockstep: bool) -> None:
     """In real time a ground station may not be listening yet (hil serve); in lockstep the bench
     is the listener, and its going away ends the run."""
@@ -139,7 +129,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     hil_out.extend(fc.handle(f.msg))
                     if is_sensor and can_bus is not None:
                         tc = time.perf_counter()
-                        can_out.extend(fc.can_cycle(_can_drain(can_bus, can_codec), f.msg.time_usec,
+                        can_out.extend(fc.can_cycle(can_codec.drain(can_bus), f.msg.time_usec,
                                                     can_codec.stats.error_frames))
                         can_s += time.perf_counter() - tc
             common = fc.take_broadcast()
@@ -158,10 +148,10 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     _gcs_send(g, out, lockstep)  # before the HIL reply: the bench reads it after that reply
             tc = time.perf_counter()
             if can_bus is not None:
-                frames = [f for node in fc.can.take_info_requests()  # GetNodeInfo to each new node
-                          for f in can_codec.encode_service(dc.uavcan.protocol.GetNodeInfo.Request(), node, request=True)]
-                frames += [f for payload in can_out for f in can_codec.encode(payload)]
-                send_frames(can_bus, frames)  # before the HIL reply: the bench reads CAN after that reply
+                send_frames(can_bus, [f for node in fc.can.take_info_requests()  # GetNodeInfo to each new node
+                                      for f in can_codec.encode_service(dc.uavcan.protocol.GetNodeInfo.Request(), node,
+                                                                        request=True)])
+                can_codec.send(can_bus, can_out)  # before the HIL reply: the bench reads CAN after that reply
             can_s += time.perf_counter() - tc
             t1 = time.perf_counter()
             if (hil_out or common) and not sent_early:
@@ -206,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="GCS link, repeatable (default udpout:127.0.0.1:14550, where ground stations listen; "
                          "add udpout:127.0.0.1:14540 for MAVSDK); 'none' for none")
     ap.add_argument("--can", help="CAN bus for the servos and wheel drivers, python-can keywords: "
-                                  "interface=socketcand,channel=can0,host=127.0.0.1,port=N (default: none)")
+                                  "interface=hil_hub,channel=can0,host=127.0.0.1,port=N for the bench's hub (default: none)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="override a parameter")
     ap.add_argument("--stats", type=Path, help="write timing statistics as JSON here on exit")
     ap.add_argument("--realtime", action="store_true", help="no lockstep flag in HIL_ACTUATOR_CONTROLS")

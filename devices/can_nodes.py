@@ -15,7 +15,6 @@ the bench's own hub (bridges/can/hub.py) a send returns once every client has it
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import can
@@ -85,8 +84,9 @@ class ActuatorNodes:
         self.rx = dc.DroneCanCodec(0)          # decoding side, shared by all emulated nodes
         self.tilt_units = [0.0, 0.0]           # last ArrayCommand per servo, -1..1
         self.wheel_duty = [0.0, 0.0]           # last RawCommand per wheel driver, -1..1
-        self.frames_rx: list[can.Message] = []  # for the recorder, taken by the bench
-        self.frames_tx: list[can.Message] = []
+        # every frame read and sent, as recorded (dc.frame_record), taken by the bench
+        self.frames_rx: list[bytes] = []
+        self.frames_tx: list[bytes] = []
         self._queued: list[can.Message] = []      # service responses, sent at the next period start
         self._tilt_range = params.servo.range_rad
         self._volt = params.wheel_motor.voltage_max_v
@@ -183,7 +183,7 @@ class ActuatorNodes:
             for p in payloads:
                 sent += n.codec.encode(p)
         send_frames(self.bus, sent)
-        self.frames_tx.extend(sent)
+        self.frames_tx += [dc.frame_record(m) for m in sent]
 
     def _status(self, n: "_Node", gt) -> dc.ActuatorStatus | dc.EscStatus:
         i = n.spec.index
@@ -215,45 +215,39 @@ class ActuatorNodes:
         nodes are bus-off the FC's frames are still read (lockstep needs them) but nobody hears them."""
         self._now_us = t_us
         live = self._live()
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            wait = max(0.0, deadline - time.monotonic()) if block else 0.0
-            msg = self.bus.recv(wait)
-            if msg is not None and msg.is_error_frame:
-                self.rx.feed(msg)  # counted
-                continue
-            if msg is None and not block:
-                self._watchdog(t_us)
-                return
-            if msg is None:
-                raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
-                                 f"within {self.timeout_s} s on {self.bus.channel_info}; last CAN transfer: {self.last_rx}")
-            self.frames_rx.append(msg)
-            r = self.rx.feed(msg)
-            if r is not None and r.source_node_id in self.real:
-                if r.data_type_id == dc.DTID_ACTUATOR_STATUS:
-                    self.measured_tilt_rad[self.real[r.source_node_id].index] = float(r.payload.position)
-                continue
-            if r is None or r.source_node_id != self.fc_node_id:
-                continue
-            if r.service:
-                if r.request and r.data_type_id == dc.DTID_GET_NODE_INFO:
-                    self._answer_node_info(r, t_us)
-                continue
-            self.last_rx = f"type {r.data_type_id} transfer {r.transfer_id}"
-            if r.data_type_id == dc.DTID_ARRAY_COMMAND:
-                for c in r.payload.commands:
-                    if ("servo", c.actuator_id) in live:
-                        self.tilt_units[c.actuator_id] = max(-1.0, min(1.0, c.command_value))
-            elif r.data_type_id == dc.DTID_RAW_COMMAND:
-                cmd = list(r.payload.cmd)
-                for i in (0, 1):
-                    if i < len(cmd) and ("esc", i) in live:
-                        self.wheel_duty[i] = max(-1.0, min(1.0, cmd[i] / 8191.0))
-                        self._last_cmd_us[i] = t_us
-                if block:
-                    self._watchdog(t_us)
-                    return
+        until = (self.fc_node_id, dc.DTID_RAW_COMMAND) if block else None
+        transfers, frames, found = self.rx.take(self.bus, until, self.timeout_s if block else 0.0)
+        self.frames_rx += frames
+        for r in transfers:
+            self._on_transfer(r, t_us, live)
+        if block and not found:
+            raise CanTimeout(f"CAN: no esc.RawCommand from FC node {self.fc_node_id} for time_usec={t_us} "
+                             f"within {self.timeout_s} s on {self.bus.channel_info}; last CAN transfer: {self.last_rx}")
+        self._watchdog(t_us)
+
+    def _on_transfer(self, r: dc.Received, t_us: int, live: set[tuple[str, int]]) -> None:
+        """One transfer from the bus: a real node's status, a GetNodeInfo request, the FC's commands."""
+        if r.source_node_id in self.real:
+            if r.data_type_id == dc.DTID_ACTUATOR_STATUS:
+                self.measured_tilt_rad[self.real[r.source_node_id].index] = float(r.payload.position)
+            return
+        if r.source_node_id != self.fc_node_id:
+            return
+        if r.service:
+            if r.request and r.data_type_id == dc.DTID_GET_NODE_INFO:
+                self._answer_node_info(r, t_us)
+            return
+        self.last_rx = f"type {r.data_type_id} transfer {r.transfer_id}"
+        if r.data_type_id == dc.DTID_ARRAY_COMMAND:
+            for c in r.payload.commands:
+                if ("servo", c.actuator_id) in live:
+                    self.tilt_units[c.actuator_id] = max(-1.0, min(1.0, c.command_value))
+        elif r.data_type_id == dc.DTID_RAW_COMMAND:
+            cmd = list(r.payload.cmd)
+            for i in (0, 1):
+                if i < len(cmd) and ("esc", i) in live:
+                    self.wheel_duty[i] = max(-1.0, min(1.0, cmd[i] / 8191.0))
+                    self._last_cmd_us[i] = t_us
 
     def _watchdog(self, t_us: int) -> None:
         """A driver that is off drives nothing; one that has heard no command for

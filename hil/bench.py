@@ -45,11 +45,6 @@ from .tlog import TlogWriter
 from .vehicle import GcsPeer, make_client
 
 
-def _can_bytes(m: "can.Message") -> bytes:
-    """A CAN frame as recorded: u32 little-endian id (bit 31 = extended) then the data bytes."""
-    return (m.arbitration_id | (0x80000000 if m.is_extended_id else 0)).to_bytes(4, "little") + bytes(m.data)
-
-
 BATTERY_STATUS_HZ = 10.0   # the power module's report to the FC, as a battery monitor samples
 TF_RATE_HZ = 100.0   # /tf, foxglove.FrameTransforms: enough for a 3-D view, a quarter of the control rate
 _PROTO_KEYS = {"fc_state", "setpoints", "sticks"}
@@ -600,8 +595,8 @@ class Bench:
             wheel_duty=(nodes.wheel_duty[0], nodes.wheel_duty[1]))
         t_ns = t_us * 1000
         if self.recorder is not None:
-            self._pending += [("can_rx", t_ns, _can_bytes(m)) for m in nodes.frames_rx]
-            self._pending += [("can_tx", t_ns, _can_bytes(m)) for m in nodes.frames_tx]
+            self._pending += [("can_rx", t_ns, f) for f in nodes.frames_rx]
+            self._pending += [("can_tx", t_ns, f) for f in nodes.frames_tx]
         nodes.frames_rx.clear()
         nodes.frames_tx.clear()
         if t_us >= self._next_can_stats_us and self.recorder is not None:

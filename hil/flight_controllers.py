@@ -165,8 +165,7 @@ class LoopbackFc(FcTarget):
         except (ValueError, OSError) as exc:
             raise FcTargetError(f"loopback CAN hub: hub_scale={self.hub_scale}: {exc}" if self.hub_scale
                                 else f"loopback CAN hub: {exc}") from exc
-        return {"interface": "socketcand", "channel": "can0", "host": self.hub.host, "port": self.hub.port,
-                "tcp_tune": True}
+        return {"interface": "hil_hub", "channel": "can0", "host": self.hub.host, "port": self.hub.port}
 
     def open(self) -> FcLinks:
         self.workdir.mkdir(parents=True, exist_ok=True)

@@ -15,6 +15,7 @@ import can
 from can.interfaces.socketcand.socketcand import SocketCanDaemonBus, convert_can_message_to_ascii_message
 
 from .hub import HubBus
+from .hub_client import HubClientBus
 
 
 class CanConfigError(ValueError):
@@ -67,7 +68,7 @@ def _socketcand_batch(bus: SocketCanDaemonBus, frames: Sequence[can.Message]) ->
 
 # buses that can take several frames in one write: on loopback TCP each write costs ~40 us
 _BATCH_SENDERS: dict[type, Callable[[Any, Sequence[can.Message]], None]] = {
-    SocketCanDaemonBus: _socketcand_batch, HubBus: HubBus.send_many}
+    SocketCanDaemonBus: _socketcand_batch, HubBus: HubBus.send_many, HubClientBus: HubClientBus.send_many}
 
 
 def send_frames(bus: can.BusABC, frames: Sequence[can.Message]) -> None:

@@ -12,13 +12,18 @@ which most python-can buses lack, and passes a timeout in ms where python-can wa
 """
 from __future__ import annotations
 
-from typing import Any
+import time
+from typing import Any, Callable
 
 import can
 import dronecan
 import hil_core
 from dronecan.dsdl import CompoundType
 from dronecan.transport import bits_from_bytes, bytes_from_bits
+
+from .bus import send_frames
+from .hub import HubBus
+from .hub_client import HubClientBus
 
 uavcan = dronecan.uavcan
 
@@ -43,6 +48,17 @@ DTID_GET_NODE_INFO = 1     # service
 # types framed natively whose DSDL the dronecan package packs: (dtid, service) -> type
 _COLD_TYPES = {(DTID_GET_NODE_INFO, True): dronecan.DATATYPES[(DTID_GET_NODE_INFO, CompoundType.KIND_SERVICE)]}
 _COLD_CRCS = {key: t.base_crc for key, t in _COLD_TYPES.items()}
+
+
+# buses that frame and reassemble natively: a cycle's CAN is one call each way
+_NATIVE_DRAIN: dict[type, Callable[[Any, hil_core.Codec], list[Received]]] = {HubClientBus: HubClientBus.drain}
+_NATIVE_SEND: dict[type, Callable[[Any, hil_core.Codec, list[Any]], int]] = {HubClientBus: HubClientBus.send_payloads}
+_NATIVE_TAKE: dict[type, Callable[..., tuple[list[Received], list[bytes], bool]]] = {HubBus: HubBus.take}
+
+
+def frame_record(m: can.Message) -> bytes:
+    """A CAN frame as recorded: u32 little-endian id (bit 31 = extended) then the data bytes."""
+    return (m.arbitration_id | (0x80000000 if m.is_extended_id else 0)).to_bytes(4, "little") + bytes(m.data)
 
 
 def _frames(raw: list[tuple[int, bytes]]) -> list[can.Message]:
@@ -80,14 +96,64 @@ class DroneCanCodec:
     def feed(self, msg: can.Message) -> Received | None:
         """Add one frame; return the transfer it completes, if any."""
         r = self._native.feed(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame)
-        if r is not None and r.service:
-            value = _COLD_TYPES[(r.data_type_id, True)](_mode="request" if r.request else "response")
-            try:
-                value._unpack(bits_from_bytes(r.payload), True)
-            except (ValueError, IndexError) as exc:
-                self._native_error(f"service {r.data_type_id} from node {r.source_node_id}: {exc}")
-                return None
-            r.payload = value
+        return r if r is None or not r.service else self._service(r)
+
+    def drain(self, bus: can.BusABC) -> list[Received]:
+        """The transfers completed by every frame readable on bus now, without waiting."""
+        native = _NATIVE_DRAIN.get(type(bus))
+        if native is None:
+            out = []
+            while (msg := bus.recv(0.0)) is not None:
+                if (r := self.feed(msg)) is not None:
+                    out.append(r)
+            return out
+        done = native(bus, self._native)
+        if any(r.service for r in done):
+            done = [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
+        return done
+
+    def take(self, bus: can.BusABC, until: tuple[int, int] | None,
+             timeout_s: float) -> tuple[list[Received], list[bytes], bool]:
+        """Read bus up to and including the first broadcast of data type until[1] from node
+        until[0], waiting up to timeout_s for it (until None: every frame there now). Returns
+        the transfers completed, every frame read as recorded (`frame_record`), and whether
+        `until` came. Frames after it stay on the bus for the next read."""
+        native = _NATIVE_TAKE.get(type(bus))
+        if native is not None:
+            done, frames, found = native(bus, self._native, until, timeout_s)
+            if any(r.service for r in done):
+                done = [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
+            return done, frames, found
+        deadline = time.monotonic() + timeout_s
+        done, frames = [], []
+        while (msg := bus.recv(max(0.0, deadline - time.monotonic()))) is not None:
+            if not msg.is_error_frame:
+                frames.append(frame_record(msg))
+            r = self.feed(msg)
+            if r is None:
+                continue
+            done.append(r)
+            if until is not None and not r.service and (r.source_node_id, r.data_type_id) == until:
+                return done, frames, True
+        return done, frames, False
+
+    def send(self, bus: can.BusABC, payloads: list[Any]) -> None:
+        """Native payloads as this node's broadcasts, in order, in one write where the bus allows."""
+        native = _NATIVE_SEND.get(type(bus))
+        if native is None:
+            send_frames(bus, [f for p in payloads for f in self.encode(p)])
+        elif payloads:
+            native(bus, self._native, payloads)
+
+    def _service(self, r: Received) -> Received | None:
+        """A service transfer's DSDL decoded by dronecan; None (counted) if it does not decode."""
+        value = _COLD_TYPES[(r.data_type_id, True)](_mode="request" if r.request else "response")
+        try:
+            value._unpack(bits_from_bytes(r.payload), True)
+        except (ValueError, IndexError) as exc:
+            self._native_error(f"service {r.data_type_id} from node {r.source_node_id}: {exc}")
+            return None
+        r.payload = value
         return r
 
     def _native_error(self, text: str) -> None:

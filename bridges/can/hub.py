@@ -103,6 +103,12 @@ class HubBus(can.BusABC):
         return can.Message(timestamp=time.time(), arbitration_id=can_id, data=data, is_extended_id=extended,
                            is_error_frame=error, channel=self.channel_info), False
 
+    def take(self, codec: hil_core.Codec, until: tuple[int, int] | None,
+             timeout_s: float) -> tuple[list[hil_core.Received], list[bytes], bool]:
+        """A period's read in one native call (CanHub.local_take): the transfers up to and
+        including `until` (node id, data type id), every frame as recorded, whether it came."""
+        return self.hub.local_take(codec, until, timeout_s)
+
     def pump(self) -> None:
         """Serve the hub once without waiting: take new clients, relay between them."""
         self.hub.pump(0.0)

@@ -722,6 +722,18 @@ impl Codec {
         tid
     }
 
+    /// One broadcast of a native payload: its frames, the transfer id advanced and counted.
+    pub(crate) fn encode_frames(&mut self, payload: &Bound<'_, PyAny>) -> PyResult<Vec<(u32, Vec<u8>)>> {
+        let hot = Hot::from_py(payload)?;
+        let dtid = hot.dtid();
+        let tid = self.next_tid(dtid as i64);
+        let frames = transfer_frames(message_can_id(self.priority, dtid, self.node_id), tid,
+                                     hot_base_crc(dtid).unwrap_or(0), &hot.pack());
+        self.stats.frames_tx += frames.len() as u64;
+        self.stats.transfers_tx += 1;
+        Ok(frames)
+    }
+
     fn frames_out<'py>(&mut self, py: Python<'py>, frames: Vec<(u32, Vec<u8>)>) -> PyResult<Bound<'py, PyList>> {
         self.stats.frames_tx += frames.len() as u64;
         self.stats.transfers_tx += 1;
@@ -755,12 +767,8 @@ impl Codec {
 
     /// One broadcast of a native payload: [(29-bit id, data)], its transfer id advanced.
     fn encode<'py>(&mut self, py: Python<'py>, payload: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyList>> {
-        let hot = Hot::from_py(payload)?;
-        let dtid = hot.dtid();
-        let tid = self.next_tid(dtid as i64);
-        let frames = transfer_frames(message_can_id(self.priority, dtid, self.node_id), tid,
-                                     hot_base_crc(dtid).unwrap_or(0), &hot.pack());
-        self.frames_out(py, frames)
+        let frames = self.encode_frames(payload)?;
+        PyList::new(py, frames.into_iter().map(|(id, d)| (id, PyBytes::new(py, &d))))
     }
 
     /// One broadcast of a payload packed elsewhere (dronecan's DSDL), with its signature CRC.
@@ -796,7 +804,7 @@ impl Codec {
     /// Add one received frame; return the transfer it completes, if any. Bad frames and
     /// transfers are counted in stats and skipped.
     #[pyo3(signature = (arbitration_id, data, extended=true, error_frame=false))]
-    fn feed(&mut self, py: Python<'_>, arbitration_id: u32, data: &[u8], extended: bool, error_frame: bool)
+    pub(crate) fn feed(&mut self, py: Python<'_>, arbitration_id: u32, data: &[u8], extended: bool, error_frame: bool)
             -> PyResult<Option<Received>> {
         if error_frame {
             self.stats.error_frames += 1;

@@ -38,6 +38,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyBytes;
 
 use crate::dronecan::{self, Hot, Reassembler, DTID_ARRAY_COMMAND, DTID_RAW_COMMAND};
 
@@ -712,6 +713,51 @@ impl CanHub {
                 Some(LocalRx::Error { class }) => return Ok(Some((class, Vec::new(), true, true))),
                 None if deadline.is_some_and(|d| Instant::now() >= d) => return Ok(None),
                 None => py.check_signals()?,
+            }
+        }
+    }
+
+    /// The local end's read of a control period, in one call: frames from the bus into `codec`,
+    /// serving the hub meanwhile, up to and including the first broadcast of data type
+    /// `until.1` from node `until.0` (waiting up to `timeout_s`), or, with `until` None, every
+    /// frame there now. Frames after it stay for the next read. Returns the transfers
+    /// completed, every frame read as recorded (u32 little-endian id, bit 31 = extended, then
+    /// the data; error frames are counted by the codec, not recorded), and whether `until` came.
+    #[pyo3(signature = (codec, until, timeout_s))]
+    fn local_take<'py>(&self, py: Python<'py>, codec: &Bound<'py, dronecan::Codec>, until: Option<(u8, u16)>,
+                       timeout_s: f64) -> PyResult<(Vec<dronecan::Received>, Vec<Bound<'py, PyBytes>>, bool)> {
+        let deadline = Instant::now() + duration(timeout_s)?;
+        let (mut transfers, mut frames) = (Vec::new(), Vec::new());
+        loop {
+            let got = self.with_local(py, |srv| {
+                let local = srv.local.as_mut().expect("checked by with_local");
+                if let Some(rx) = local.inbox.pop_front() {
+                    return Some(rx);
+                }
+                srv.serve_once(deadline.saturating_duration_since(Instant::now()).min(SLICE));
+                srv.local.as_mut().expect("checked by with_local").inbox.pop_front()
+            })?;
+            let done = match got {
+                Some(LocalRx::Frame { can_id, data, extended }) => {
+                    let mut rec = Vec::with_capacity(4 + data.len());
+                    rec.extend_from_slice(&(can_id | if extended { 0x8000_0000 } else { 0 }).to_le_bytes());
+                    rec.extend_from_slice(&data);
+                    frames.push(PyBytes::new(py, &rec));
+                    codec.borrow_mut().feed(py, can_id, &data, extended, false)?
+                }
+                Some(LocalRx::Error { class }) => codec.borrow_mut().feed(py, class, &[], true, true)?,
+                None if Instant::now() >= deadline => return Ok((transfers, frames, false)),
+                None => {
+                    py.check_signals()?;
+                    continue;
+                }
+            };
+            if let Some(r) = done {
+                let hit = until.is_some_and(|(node, dtid)| !r.service && r.source_node_id == node && r.data_type_id == dtid);
+                transfers.push(r);
+                if hit {
+                    return Ok((transfers, frames, true));
+                }
             }
         }
     }

@@ -1,6 +1,7 @@
 //! hil_core: the native parts of the bench's control period.
 use pyo3::prelude::*;
 
+mod canclient;
 mod dronecan;
 mod floor;
 mod hub;
@@ -13,6 +14,7 @@ mod recorder;
 #[pymodule]
 fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    canclient::register(m)?;
     dronecan::register(m)?;
     floor::register(m)?;
     hub::register(m)?;

@@ -14,7 +14,9 @@ import random
 import time
 from dataclasses import dataclass, field
 
-from .link import Link
+import hil_core
+
+from .link import Link, Wait
 
 
 @dataclass
@@ -74,10 +76,10 @@ class FaultyLink(Link):
     def fileno(self) -> int:
         return self.inner.fileno()
 
-    def read(self, timeout_s: float | None) -> bytes:
+    def read(self, timeout_s: float | None, wait: Wait = hil_core.wait_readable) -> bytes:
         """As Link.read, with delayed data released when due (latency and jitter)."""
         if not self._delayed and not (self.faults.latency_s or self.faults.jitter_s):
-            return self._filter(self.inner.read(timeout_s))
+            return self._filter(self.inner.read(timeout_s, wait))
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             now = time.monotonic()

@@ -14,7 +14,17 @@ import tty
 from abc import ABC, abstractmethod
 from typing import Callable, ClassVar
 
+import hil_core
 import serial  # pyserial
+
+
+# A lockstep wait (the bench for the FC's reply, the FC for the next HIL_SENSOR) spins this
+# long before it sleeps, while the machine has CPU to spare: the peer's frame is usually there
+# within a few hundred µs, and a sleep costs a wake-up and cold caches (hil_core.Waiter,
+# native/src/wait.rs; docs/benchmark.md).
+LOCKSTEP_SPIN_S = 0.001
+
+Wait = Callable[[int, "float | None"], bool]  # (fd, timeout_s) -> readable
 
 
 class LinkError(OSError):
@@ -87,10 +97,11 @@ class Link(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
-    def read(self, timeout_s: float | None) -> bytes:
-        """Bytes available within timeout_s (b'' on timeout)."""
+    def read(self, timeout_s: float | None, wait: Wait = hil_core.wait_readable) -> bytes:
+        """Bytes available within timeout_s (b'' on timeout). `wait(fd, timeout_s)` waits for
+        them: a poll, or a lockstep waiter's spin-then-poll (native/src/wait.rs)."""
         try:
-            ready, _, _ = select.select((self.fileno(),), (), (), timeout_s)
+            ready = wait(self.fileno(), timeout_s)
         except (OSError, ValueError) as exc:
             raise LinkClosedError(f"link {self.url}: {exc}") from exc
         if not ready:

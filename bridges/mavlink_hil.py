@@ -16,7 +16,7 @@ from typing import Callable, Iterable, Union
 import hil_core
 from pymavlink.dialects.v20 import common as mavlink
 
-from .link import Link
+from .link import Link, Wait
 from .signing import SigningConfig, sim_signing_timestamp
 
 # HIL_ACTUATOR_CONTROLS.controls[] channel map (docs/wire.md)
@@ -177,11 +177,12 @@ class MavlinkEndpoint:
         st.frames_tx += frames
         st.bytes_tx += len(data)
 
-    def receive(self, timeout_s: float | None) -> list[RxFrame]:
-        """Frames that arrive within timeout_s; bad frames are counted and kept in `bad`."""
+    def receive(self, timeout_s: float | None, wait: Wait = hil_core.wait_readable) -> list[RxFrame]:
+        """Frames that arrive within timeout_s, waited for by `wait` (Link.read); bad frames are
+        counted and kept in `bad`."""
         st = self.stats
         t0 = perf_counter()
-        data = self.link.read(timeout_s)
+        data = self.link.read(timeout_s, wait)
         t1 = perf_counter()
         st.read_s += t1 - t0
         if not data:

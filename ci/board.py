@@ -17,13 +17,14 @@ import time
 from pathlib import Path
 
 import can
+import hil_core
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges import sched
 from bridges.can import dronecan_codec as dc
 from bridges.can.bus import CanConfigError, open_bus, parse_bus_spec, send_frames
-from bridges.link import LinkClosedError, LinkError, PeerUnreachable, open_link
+from bridges.link import LOCKSTEP_SPIN_S, LinkClosedError, LinkError, PeerUnreachable, open_link
 from bridges.signing import SigningConfig, SigningError
 
 from .fc import FlightController
@@ -74,6 +75,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
     last_sensor_wall = 0.0
     announced = time.monotonic()  # the hello below
     fds = [link.fileno()] + list(by_fd)
+    waiter = hil_core.Waiter(LOCKSTEP_SPIN_S)  # lockstep: spins for the next HIL_SENSOR while that pays
     if clock_us:  # a reboot within a run: lockstep signing timestamps go on from the clock at
         for e in (ep, *gcss):  # boot (MAVLink spec: a rebooted node's timestamps must not go back)
             e.sync_signing_clock(clock_us)
@@ -86,7 +88,10 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
             # lockstep, once the clock runs: GCS input is taken only with a HIL_SENSOR (below), so
             # how datagrams and sensor frames happen to group into wake-ups leaves no trace
             clocked = lockstep and fc.last_time_us is not None
-            ready, _, _ = select.select(fds[:1] if clocked else fds, (), (), 0.05 if not lockstep else 1.0)
+            if clocked:  # only the HIL link: spin, then sleep, as the bench waits for the reply
+                ready = fds[:1] if waiter.wait(fds[0], 1.0) else []
+            else:
+                ready, _, _ = select.select(fds, (), (), 0.05 if not lockstep else 1.0)
             if not lockstep and fc.armed and last_sensor_wall and \
                     time.monotonic() - last_sensor_wall > params.FS_HIL_TIMEOUT:
                 fc.hil_lost()  # real hardware would see its sensor feed stop: it disarms
@@ -181,6 +186,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                 "gcs_parse_s": first.parse_s if first else 0.0, "gcs_read_s": first.read_s if first else 0.0,
                 "gcs_pack_s": first.pack_s if first else 0.0, "gcs_write_s": first.write_s if first else 0.0,
                 "bad_frames": ep.stats.bad_frames, "can": can_codec.stats.as_dict(),
+                "waits_spun_pct": 100.0 * waiter.waits_spun / max(1, waiter.waits_spun + waiter.waits_slept),
                 "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx,
                 # MAVLink signing: frames rejected, all links, and [unsigned, badly signed] per GCS link
                 "unsigned_rejected": ep.stats.unsigned_rejected + sum(g.stats.unsigned_rejected for g in gcss),

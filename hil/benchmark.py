@@ -21,8 +21,10 @@ import tty
 import time
 from pathlib import Path
 
+import hil_core
 import mujoco
 
+from bridges.link import LOCKSTEP_SPIN_S
 from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
@@ -65,6 +67,7 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         view = convert(b.mcap_path, out / "run.rrd")
         # after the bench's runs, not during them: on the same model, from a copy of its final state
         floor = lockstep_floor(b.physics, FLOOR_PERIODS)
+        floor_spin = lockstep_floor(b.physics, FLOOR_PERIODS, spin_s=LOCKSTEP_SPIN_S)
     tm, ls = b.timing, b.endpoint.stats
     n = tm.cycles
     per = lambda s: s / n * 1e6
@@ -88,7 +91,17 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         "floor_periods": floor["periods"], "floor_period_us": floor["period_us_mean"],
         "floor_period_p50_us": floor["period_us_p50"], "floor_period_p99_us": floor["period_us_p99"],
         "floor_physics_us": floor["physics_us_mean"], "floor_link_us": floor["link_us_mean"],
+        "rtf_floor_spin": floor_spin["rtf"], "floor_ratio_spin": b.real_time_factor / floor_spin["rtf"],
+        "floor_spin_period_us": floor_spin["period_us_mean"], "floor_spin_link_us": floor_spin["link_us_mean"],
+        "spin_s": LOCKSTEP_SPIN_S, "bench_waits_spun_pct": _spun_pct(b.pacing.waiter),
+        "fc_waits_spun_pct": b.fc_stats.get("waits_spun_pct", math.nan),
     }
+
+
+def _spun_pct(waiter: "hil_core.Waiter") -> float:
+    """Of a lockstep waiter's waits, the share that spun before sleeping."""
+    n = waiter.waits_spun + waiter.waits_slept
+    return 100.0 * waiter.waits_spun / n if n else math.nan
 
 
 def format_report(r: dict) -> str:
@@ -119,6 +132,10 @@ def format_report(r: dict) -> str:
         f"  native floor of this machine, same model, same run ({r['floor_periods']} periods, no Python): "
         f"{r['floor_period_us']:.1f} us a period (p50 {r['floor_period_p50_us']:.1f}, p99 {r['floor_period_p99_us']:.1f}): "
         f"physics {r['floor_physics_us']:.1f} us + pty round trip to an echo process {r['floor_link_us']:.1f} us",
+        f"  lockstep waits spin up to {r['spin_s'] * 1e6:.0f} us before they sleep, while that pays "
+        f"(spun: bench {r['bench_waits_spun_pct']:.0f} %, FC {r['fc_waits_spun_pct']:.0f} % of waits); the floor with "
+        f"the same spin: {r['floor_spin_period_us']:.1f} us a period (pty round trip {r['floor_spin_link_us']:.1f} us), "
+        f"rtf_floor_spin={r['rtf_floor_spin']:.1f} floor_ratio_spin={r['floor_ratio_spin']:.4f}",
         f"recording_overhead_pct={100 * (r['period_us'] / r['period_norec_us'] - 1):.1f} "
         f"ratio={r['rtf_full'] / r['rtf_physics']:.4f}",
         f"rtf_full={r['rtf_full']:.2f} rtf_physics={r['rtf_physics']:.1f} rtf_floor={r['rtf_floor']:.1f} "

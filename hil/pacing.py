@@ -30,7 +30,7 @@ import hil_core
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import sched
-from bridges.link import Link, LinkClosedError, LinkError
+from bridges.link import LOCKSTEP_SPIN_S, Link, LinkClosedError, LinkError, Wait
 
 if TYPE_CHECKING:
     from .bench import Bench
@@ -69,6 +69,10 @@ class LockstepPacing(Pacing):
 
     lockstep = True
 
+    def __init__(self, bench: "Bench") -> None:
+        super().__init__(bench)
+        self.waiter = hil_core.Waiter(LOCKSTEP_SPIN_S)  # spins for the reply while that pays
+
     def begin(self, sim_time_s: float) -> None:
         return None
 
@@ -81,7 +85,7 @@ class LockstepPacing(Pacing):
         while True:
             now = time.perf_counter()
             try:
-                frames = b.endpoint.receive(min(0.1, max(0.0, deadline - now)))
+                frames = b.endpoint.receive(min(0.1, max(0.0, deadline - now)), self.waiter.wait)
             except LinkClosedError as exc:
                 raise b._fc_error(t_us, str(exc)) from exc
             if frames:
@@ -119,7 +123,8 @@ class DeadlineLink(Link):
     def fileno(self) -> int:
         return self.inner.fileno()
 
-    def read(self, timeout_s: float | None) -> bytes:
+    def read(self, timeout_s: float | None, wait: Wait = hil_core.wait_readable) -> bytes:
+        """What the writer's thread has read (it does the waiting, natively)."""
         try:
             return self.writer.read(1e9 if timeout_s is None else timeout_s)
         except OSError as exc:

@@ -31,7 +31,7 @@ class _Sink:
     def write(self, data: bytes) -> None:
         self.data += data
 
-    def read(self, timeout_s) -> bytes:
+    def read(self, timeout_s, wait=None) -> bytes:
         return self.queue.pop(0) if self.queue else b""
 
 

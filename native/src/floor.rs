@@ -289,22 +289,33 @@ enum ReadErr {
 /// Fill `buf` from `f` by `deadline_ns`. `idle` runs every `IDLE_SLICE_MS` with nothing to read.
 const IDLE_SLICE_MS: i64 = 100;
 
+/// With `spin_ns` > 0 it first polls without blocking (yielding the CPU between polls) for up
+/// to that long, as the bench's and the FC's lockstep waits do (native/src/wait.rs).
 fn read_exact_by(
     f: &mut File,
     buf: &mut [u8],
     deadline_ns: i64,
     idle: &mut dyn FnMut() -> FResult<()>,
+    spin_ns: i64,
 ) -> Result<(), ReadErr> {
     let mut got = 0;
+    let spin_until_ns = now_ns() + spin_ns;
     while got < buf.len() {
-        let left_ns = deadline_ns - now_ns();
+        let now = now_ns();
+        let left_ns = deadline_ns - now;
         if left_ns <= 0 {
             return Err(ReadErr::Timeout);
         }
-        let slice_ms = ((left_ns + 999_999) / 1_000_000).min(IDLE_SLICE_MS);
+        let spinning = now < spin_until_ns;
+        let slice_ms = if spinning { 0 } else { ((left_ns + 999_999) / 1_000_000).min(IDLE_SLICE_MS) };
         let mut pfd = libc::pollfd { fd: f.as_raw_fd(), events: libc::POLLIN, revents: 0 };
         // SAFETY: one valid pollfd.
         let rc = unsafe { libc::poll(&mut pfd, 1, slice_ms as c_int) };
+        if rc == 0 && spinning {
+            // SAFETY: sched_yield has no preconditions
+            unsafe { libc::sched_yield() };
+            continue;
+        }
         if rc < 0 {
             let e = std::io::Error::last_os_error();
             if e.kind() == std::io::ErrorKind::Interrupted {
@@ -442,13 +453,14 @@ impl Drop for Peer {
     }
 }
 
-fn spawn_peer(python_exe: &str, pty: &str) -> FResult<Peer> {
+fn spawn_peer(python_exe: &str, pty: &str, spin_ns: i64) -> FResult<Peer> {
     // argv, not string interpolation, for the path; no fork of this (Python) process:
     // std's Command uses posix_spawn here.
     let child = Command::new(python_exe)
         .arg("-c")
-        .arg("import sys, hil_core; hil_core.floor_echo_peer(sys.argv[1])")
+        .arg("import sys, hil_core; hil_core.floor_echo_peer(sys.argv[1], spin_s=float(sys.argv[2]))")
         .arg(pty)
+        .arg(format!("{}", spin_ns as f64 * 1e-9))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -459,7 +471,7 @@ fn spawn_peer(python_exe: &str, pty: &str) -> FResult<Peer> {
 
 /// The peer's loop: read each request frame from the pty slave, check it, write a reply.
 /// Returns the frames answered when the caller closes the pty.
-fn echo_loop(path: &str, idle_timeout_ns: i64, max_replies: Option<u64>) -> FResult<u64> {
+fn echo_loop(path: &str, idle_timeout_ns: i64, max_replies: Option<u64>, spin_ns: i64) -> FResult<u64> {
     let mut f = open_raw(path)?;
     let mut rep = [0u8; REP_LEN];
     build_frame(&mut rep, REP_MSGID, REP_CRC_EXTRA, HELLO_INDEX);
@@ -467,7 +479,7 @@ fn echo_loop(path: &str, idle_timeout_ns: i64, max_replies: Option<u64>) -> FRes
     let mut req = [0u8; REQ_LEN];
     let mut answered = 0u64;
     loop {
-        match read_exact_by(&mut f, &mut req, now_ns() + idle_timeout_ns, &mut || Ok(())) {
+        match read_exact_by(&mut f, &mut req, now_ns() + idle_timeout_ns, &mut || Ok(()), spin_ns) {
             Ok(()) => {}
             Err(ReadErr::Closed) => return Ok(answered),
             Err(ReadErr::Timeout) => {
@@ -495,14 +507,18 @@ fn echo_loop(path: &str, idle_timeout_ns: i64, max_replies: Option<u64>) -> FRes
 
 /// The echo peer's entry point, run in the separate process `lockstep_floor` starts.
 #[pyfunction]
-#[pyo3(signature = (pty_path, idle_timeout_s = 5.0, max_replies = None))]
-fn floor_echo_peer(py: Python<'_>, pty_path: &str, idle_timeout_s: f64, max_replies: Option<u64>) -> PyResult<u64> {
+#[pyo3(signature = (pty_path, idle_timeout_s = 5.0, max_replies = None, spin_s = 0.0))]
+fn floor_echo_peer(py: Python<'_>, pty_path: &str, idle_timeout_s: f64, max_replies: Option<u64>, spin_s: f64)
+                   -> PyResult<u64> {
     if !(idle_timeout_s > 0.0 && idle_timeout_s.is_finite()) {
         return Err(PyValueError::new_err(format!("idle_timeout_s must be > 0, got {idle_timeout_s}")));
     }
+    if !(0.0..=0.1).contains(&spin_s) {
+        return Err(PyValueError::new_err(format!("spin_s must be in 0..0.1 s, got {spin_s}")));
+    }
     let idle_ns = (idle_timeout_s * 1e9) as i64;
     let path = pty_path.to_string();
-    Ok(py.detach(move || echo_loop(&path, idle_ns, max_replies))?)
+    Ok(py.detach(move || echo_loop(&path, idle_ns, max_replies, (spin_s * 1e9) as i64))?)
 }
 
 // ---------------------------------------------------------------- the lockstep floor
@@ -526,6 +542,7 @@ fn lockstep_run(
     python_exe: &str,
     reply_timeout_ns: i64,
     startup_timeout_ns: i64,
+    spin_ns: i64,
 ) -> FResult<LockstepResult> {
     let lib = Mujoco::open(lib_path).map_err(FloorError::Os)?;
     let (mj_step, mujoco_version) = (lib.mj_step, lib.version);
@@ -533,9 +550,9 @@ fn lockstep_run(
     // raw before the peer exists, so nothing is ever echoed or mapped; held open until the
     // peer has opened its end (a pty with no slave open reads EIO on the master)
     let slave = open_raw(&pty)?;
-    let mut peer = spawn_peer(python_exe, &pty)?;
+    let mut peer = spawn_peer(python_exe, &pty, spin_ns)?;
     let mut rep = [0u8; REP_LEN];
-    let res = read_exact_by(&mut master, &mut rep, now_ns() + startup_timeout_ns, &mut || peer.check_alive());
+    let res = read_exact_by(&mut master, &mut rep, now_ns() + startup_timeout_ns, &mut || peer.check_alive(), 0);
     let who = peer.who();
     match res {
         Ok(()) => {}
@@ -574,7 +591,7 @@ fn lockstep_run(
         if let Err(e) = master.write_all(&req) {
             return Err(FloorError::Os(format!("{pty} (master): write of frame {i}: {e} ({who}: {})", peer.end())));
         }
-        match read_exact_by(&mut master, &mut rep, now_ns() + reply_timeout_ns, &mut || peer.check_alive()) {
+        match read_exact_by(&mut master, &mut rep, now_ns() + reply_timeout_ns, &mut || peer.check_alive(), spin_ns) {
             Ok(()) => {}
             Err(ReadErr::Timeout) => {
                 let why = peer.end();
@@ -637,7 +654,7 @@ fn lockstep_run(
 /// `control_period_s` of sim time, for the real-time factor. `data` is stepped: pass a copy.
 #[pyfunction]
 #[pyo3(signature = (libmujoco_path, model_addr, data_addr, substeps, periods, python_exe, control_period_s,
-                    reply_timeout_s = 2.0, startup_timeout_s = 10.0))]
+                    reply_timeout_s = 2.0, startup_timeout_s = 10.0, spin_s = 0.0))]
 #[allow(clippy::too_many_arguments)]
 fn lockstep_floor<'py>(
     py: Python<'py>,
@@ -650,7 +667,11 @@ fn lockstep_floor<'py>(
     control_period_s: f64,
     reply_timeout_s: f64,
     startup_timeout_s: f64,
+    spin_s: f64,
 ) -> PyResult<Bound<'py, PyDict>> {
+    if !(0.0..=0.1).contains(&spin_s) {
+        return Err(PyValueError::new_err(format!("spin_s must be in 0..0.1 s, got {spin_s}")));
+    }
     if model_addr == 0 || data_addr == 0 {
         return Err(PyValueError::new_err("model_addr and data_addr must be live mjModel/mjData addresses, got 0"));
     }
@@ -666,7 +687,7 @@ fn lockstep_floor<'py>(
     let (lib, exe) = (libmujoco_path.to_string(), python_exe.to_string());
     let r = py.detach(move || {
         lockstep_run(&lib, model_addr, data_addr, substeps, periods, &exe,
-                     (reply_timeout_s * 1e9) as i64, (startup_timeout_s * 1e9) as i64)
+                     (reply_timeout_s * 1e9) as i64, (startup_timeout_s * 1e9) as i64, (spin_s * 1e9) as i64)
     })?;
     let us = |ns: f64| ns * 1e-3;
     let d = PyDict::new(py);
@@ -688,6 +709,7 @@ fn lockstep_floor<'py>(
     d.set_item("peer_pid", r.peer_pid)?;
     d.set_item("pty", r.pty)?;
     d.set_item("mujoco_version", r.mujoco_version)?;
+    d.set_item("spin_s", spin_s)?;
     Ok(d)
 }
 

@@ -10,6 +10,7 @@ mod mj;
 mod pacer;
 mod plant;
 mod recorder;
+mod wait;
 
 #[pymodule]
 fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -22,5 +23,6 @@ fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     pacer::register(m)?;
     plant::register(m)?;
     recorder::register(m)?;
+    wait::register(m)?;
     Ok(())
 }

@@ -79,12 +79,18 @@ class LinkStats:
     bad_bytes: int = 0           # their bytes
     unsigned_rejected: int = 0   # with signing on: unsigned frames rejected
     badsig_rejected: int = 0     # with signing on: frames with a wrong signature (key or timestamp)
-    last_rx: str = "nothing yet"
+    last_msg: "Message | None" = None  # the last good frame's message, for error messages
     # wall time spent, for benchmarks: packing, writing, waiting + reading, parsing
     pack_s: float = 0.0
     write_s: float = 0.0
     read_s: float = 0.0
     parse_s: float = 0.0
+
+    @property
+    def last_rx(self) -> str:
+        """The last good frame received, briefly (formatted when asked: not in the period)."""
+        m = self.last_msg
+        return "nothing yet" if m is None else f"{m.get_type()} {_brief(m)}"
 
 
 Message = Union[mavlink.MAVLink_message, hil_core.HilSensor, hil_core.HilActuatorControls]
@@ -206,8 +212,7 @@ class MavlinkEndpoint:
             out.append(RxFrame(msg, raw))
         if out:
             st.frames_rx += len(out)
-            last = out[-1].msg
-            st.last_rx = f"{last.get_type()} {_brief(last)}"
+            st.last_msg = out[-1].msg
         return out
 
     def drain(self) -> list[RxFrame]:

@@ -215,12 +215,15 @@ def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE
             peer.kill()
             peer.wait()
     floor = realtime_floor(1.0 / b.physics.control_period_s, sim_s)
+    # the CPU floor of a period thread that sleeps to each deadline: one wake-up, no work
+    wake = realtime_floor(1.0 / b.physics.control_period_s, min(sim_s, 5.0), spin_s=0.0)
     errors = pacing.errors_s[n0:]
     return {"periods": len(errors), "bench_cpu_us": cpu[len(cpu) // 2] * 1e6 if cpu else math.nan,
             "bench_cpu_p99_us": cpu[min(len(cpu) - 1, int(0.99 * len(cpu)))] * 1e6 if cpu else math.nan,
             "period_err_p50_ms": _quantile_ms(errors, 0.5), "period_err_p99_ms": _quantile_ms(errors, 0.99),
             "missed_deadlines": pacing.missed_deadlines - missed0, "rate_hz": 1.0 / b.physics.control_period_s,
-            "floor_p99_ms": floor["err_p99_ms"], "floor_missed": floor["missed"], "floor_policy": floor["policy"]}
+            "floor_p99_ms": floor["err_p99_ms"], "floor_missed": floor["missed"], "floor_policy": floor["policy"],
+            "wake_cpu_us": wake["cpu_us_per_period"]}
 
 
 def format_realtime_alone_report(r: dict) -> str:
@@ -230,6 +233,8 @@ def format_realtime_alone_report(r: dict) -> str:
         f"(sensors to actuators, recording included) p50 {r['bench_cpu_us']:.0f} us, p99 {r['bench_cpu_p99_us']:.0f} us",
         f"  period error p50 {r['period_err_p50_ms']:.3f} ms, p99 {r['period_err_p99_ms']:.3f} ms; native floor "
         f"({r['floor_policy']}) p99 {r['floor_p99_ms']:.3f} ms, {r['floor_missed']} missed",
+        f"  a native loop that only sleeps to each deadline takes {r['wake_cpu_us']:.1f} us of CPU a period here "
+        f"(its wake-ups): what the period thread, which sleeps once a period, pays for that sleep",
         f"bench_cpu_us={r['bench_cpu_us']:.0f} period_err_p99_ms={r['period_err_p99_ms']:.3f} "
         f"floor_p99_ms={r['floor_p99_ms']:.3f}",
     ])

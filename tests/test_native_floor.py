@@ -104,6 +104,16 @@ def test_realtime_floor_without_fifo_runs_sched_other() -> None:
     assert r["policy"] == "SCHED_OTHER" and r["periods"] >= 1
 
 
+def test_the_floors_own_cpu_is_its_spin_and_wake_ups() -> None:
+    """Spinning the last 1.5 ms to each 2.5 ms deadline costs the loop most of that in CPU a
+    period (less only by how late its sleeps end); sleeping all the way costs its wake-ups
+    alone (the CPU time of its own thread)."""
+    spun = realtime_floor(400.0, 0.25, spin_s=0.0015)
+    slept = realtime_floor(400.0, 0.25, spin_s=0.0)
+    assert 500.0 < spun["cpu_us_per_period"] < 2500.0
+    assert 0.0 < slept["cpu_us_per_period"] < spun["cpu_us_per_period"] - 300.0
+
+
 def test_realtime_floor_rejects_bad_arguments() -> None:
     with pytest.raises(ValueError, match="rate_hz"):
         hil_core.realtime_floor(0.0, 1.0)

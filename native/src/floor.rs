@@ -29,6 +29,15 @@ pub(crate) fn now_ns() -> i64 {
     ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
 }
 
+/// This thread's CPU time in nanoseconds.
+#[allow(clippy::unnecessary_cast)]
+fn thread_cpu_ns() -> i64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: ts is a valid out-pointer; CLOCK_THREAD_CPUTIME_ID always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
+}
+
 /// Sleep until `t_ns` on CLOCK_MONOTONIC (absolute, so a wake-up never drifts the schedule).
 pub(crate) fn sleep_until_ns(t_ns: i64) {
     let ts = libc::timespec {
@@ -747,18 +756,20 @@ struct RealtimeResult {
     policy: String,
     note: Option<String>,
     wall_ns: i64,
+    cpu_ns: i64,
 }
 
 fn realtime_run(period_ns: i64, n_deadlines: i64, spin_ns: i64, fifo: bool, priority: c_int) -> RealtimeResult {
     let (policy, note) = if fifo { set_fifo(priority) } else { (current_policy(), None) };
     let mut errors = PeriodStats::with_capacity(n_deadlines as usize);
     let start = now_ns();
+    let cpu0 = thread_cpu_ns();
     let mut deadlines = Deadlines::new(start + period_ns, period_ns);
     while deadlines.consumed() < n_deadlines {
         let w = deadlines.wait(spin_ns);
         errors.push(w.error_ns);
     }
-    RealtimeResult { errors, deadlines, policy, note, wall_ns: now_ns() - start }
+    RealtimeResult { errors, deadlines, policy, note, wall_ns: now_ns() - start, cpu_ns: thread_cpu_ns() - cpu0 }
 }
 
 /// The real-time floor: an empty loop at `rate_hz` on absolute CLOCK_MONOTONIC deadlines for
@@ -816,6 +827,8 @@ fn realtime_floor<'py>(
     d.set_item("late_1ms", r.errors.count_over(1_000_000))?;
     d.set_item("policy", r.policy)?;
     d.set_item("policy_note", r.note)?;
+    // the loop's own CPU a period: its wake-ups (and its spin, if any), nothing else
+    d.set_item("cpu_us_per_period", r.cpu_ns as f64 * 1e-3 / r.errors.len().max(1) as f64)?;
     Ok(d)
 }
 

@@ -4,8 +4,8 @@
 own configuration search (`~/.canrc`, `can.conf`, the `CAN_INTERFACE`, `CAN_CHANNEL`,
 `CAN_BITRATE` environment variables), because `can.Bus` does that itself. So `can0` on
 socketcan, slcan on a Cube Orange's second USB port (`interface=slcan,
-channel=/dev/ttyACM1`), gs_usb, pcan or the loopback hub (`interface=socketcand`) all open
-the same way.
+channel=/dev/ttyACM1`), gs_usb, pcan or the loopback hub (`interface=hil_hub`, or python-can's
+`socketcand`) all open the same way.
 """
 from __future__ import annotations
 

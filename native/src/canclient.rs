@@ -102,7 +102,7 @@ impl CanClient {
     fn fill(&mut self, wait: Option<Duration>) -> PyResult<bool> {
         let fd = self.sock()?.as_raw_fd();
         if wait != Some(Duration::ZERO) {
-            let ms = wait.map_or(-1, |w| w.as_millis().min(i32::MAX as u128) as i32);
+            let ms = wait.map_or(-1, |w| w.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32);
             let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
             // SAFETY: p is one valid pollfd
             let r = unsafe { libc::poll(&mut p, 1, ms) };
@@ -250,8 +250,11 @@ impl CanClient {
             }
             let wait = deadline.map(|d| d.saturating_duration_since(Instant::now()));
             let got = py.detach(|| self.fill(wait))?;
-            if !got && wait.is_some_and(|w| w.is_zero() || Instant::now() >= deadline.unwrap()) {
-                return Ok(None);
+            if !got {
+                if wait.is_some_and(|w| w.is_zero()) || deadline.is_some_and(|d| Instant::now() >= d) {
+                    return Ok(None);
+                }
+                py.check_signals()?; // a signal ended the poll early: Ctrl-C stops a wait for ever
             }
         }
     }

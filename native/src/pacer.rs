@@ -12,7 +12,7 @@
 //! round trip is the wire's, and Python waits for one event a period (its reply, or the end of
 //! the reply window) instead of polling the link.
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -60,7 +60,11 @@ struct Shared {
     written: Condvar,
     rx: Mutex<Rx>,
     arrived: Condvar,
-    wake_fd: i32, // eventfd: a submit or a close wakes the thread from ppoll
+    wake_fd: i32, // eventfd: a submit the thread would not see in time, or a close, wakes it
+    /// when the thread, with nothing queued, looks at the queue again of its own accord: a
+    /// submit whose deadline it would reach in time needs no wake-up (which costs the
+    /// submitting thread, the bench's period thread, a cross-CPU wake on every period)
+    looks_at_ns: AtomicI64,
     stop: AtomicBool,
     link_gone: AtomicBool, // the fd was closed under the thread: its number may be another file's now
     reply_msgid: u32,
@@ -251,18 +255,37 @@ fn set_fifo(priority: i32) -> Result<(), String> {
     if rc == 0 { Ok(()) } else { Err(std::io::Error::from_raw_os_error(rc).to_string()) }
 }
 
+/// A deadline this much earlier than the one the thread expects still needs no wake-up: its
+/// spin starts that much late (deadlines are computed from floats, and may differ by a few ns).
+const LOOK_SLACK_NS: i64 = 20_000;
+
 fn run(shared: Arc<Shared>, fd: i32, period_ns: i64, spin_ns: i64) {
     let mut closed_until = 0i64;
+    let mut last_deadline_ns = 0i64;
     loop {
         let item = loop {
             if let Some(it) = shared.queue.lock().unwrap().pop_front() {
+                // it looks again once this item is written: a later item needs no wake-up
+                shared.looks_at_ns.store(if it.deadline_ns > 0 { it.deadline_ns } else { now_ns() }, Ordering::SeqCst);
                 break it;
             }
             if shared.stop.load(Ordering::Relaxed) {
                 return;
             }
-            serve_rx(&shared, fd, now_ns() + 100_000_000, &mut closed_until);
+            // the next period's item is due at the next deadline: look for it when its spin
+            // starts, with the one timed wake-up a period it had anyway; anything due sooner
+            // (or an immediate write) wakes the thread
+            let look = if last_deadline_ns > 0 { last_deadline_ns + period_ns - spin_ns } else { 0 };
+            let until = if look > now_ns() { look } else { now_ns() + 100_000_000 };
+            shared.looks_at_ns.store(if look > now_ns() { look } else { i64::MAX }, Ordering::SeqCst);
+            if !shared.queue.lock().unwrap().is_empty() {
+                continue; // came in before the store: it may not have woken us
+            }
+            serve_rx(&shared, fd, until, &mut closed_until);
         };
+        if item.deadline_ns > 0 {
+            last_deadline_ns = item.deadline_ns;
+        }
         if item.deadline_ns > 0 {
             let wake = item.deadline_ns - spin_ns;
             while now_ns() < wake {
@@ -310,6 +333,7 @@ pub struct DeadlineWriter {
     policy: String,
     #[pyo3(get)]
     name: String,
+    spin_ns: i64,
 }
 
 #[pymethods]
@@ -338,6 +362,7 @@ impl DeadlineWriter {
             rx: Mutex::new(Rx::default()),
             arrived: Condvar::new(),
             wake_fd,
+            looks_at_ns: AtomicI64::new(i64::MAX),
             stop: AtomicBool::new(false),
             link_gone: AtomicBool::new(false),
             reply_msgid: reply.0,
@@ -363,7 +388,7 @@ impl DeadlineWriter {
             .map_err(|e| PyOSError::new_err(format!("DeadlineWriter {name}: cannot start its thread: {e}")))?;
         let policy = rx.recv().unwrap_or_else(|_| "unknown".to_string());
         Ok(DeadlineWriter { shared, thread: Some(thread), next_seq: 0, submitted: VecDeque::new(), policy,
-                           name: name.to_string() })
+                           name: name.to_string(), spin_ns })
     }
 
     /// Queue `data` to be written at `deadline_ns` (CLOCK_MONOTONIC, `monotonic_ns()`), or at
@@ -375,7 +400,11 @@ impl DeadlineWriter {
         }
         self.next_seq += 1;
         self.shared.queue.lock().unwrap().push_back(Item { seq: self.next_seq, deadline_ns, data });
-        self.shared.wake();
+        // wake the thread only if it would not look at the queue before this item's spin
+        let looks_at = self.shared.looks_at_ns.load(Ordering::SeqCst);
+        if deadline_ns == 0 || deadline_ns - self.spin_ns < looks_at - LOOK_SLACK_NS {
+            self.shared.wake();
+        }
         if self.submitted.len() == 16 {
             self.submitted.pop_front();
         }

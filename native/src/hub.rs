@@ -729,33 +729,47 @@ impl CanHub {
         let deadline = Instant::now() + duration(timeout_s)?;
         let (mut transfers, mut frames) = (Vec::new(), Vec::new());
         loop {
-            let got = self.with_local(py, |srv| {
+            // everything there now, in one pass without the GIL (serving the hub if nothing is)
+            let mut batch: VecDeque<LocalRx> = self.with_local(py, |srv| {
                 let local = srv.local.as_mut().expect("checked by with_local");
-                if let Some(rx) = local.inbox.pop_front() {
-                    return Some(rx);
+                if local.inbox.is_empty() {
+                    srv.serve_once(deadline.saturating_duration_since(Instant::now()).min(SLICE));
                 }
-                srv.serve_once(deadline.saturating_duration_since(Instant::now()).min(SLICE));
-                srv.local.as_mut().expect("checked by with_local").inbox.pop_front()
+                std::mem::take(&mut srv.local.as_mut().expect("checked by with_local").inbox)
             })?;
-            let done = match got {
-                Some(LocalRx::Frame { can_id, data, extended }) => {
-                    let mut rec = Vec::with_capacity(4 + data.len());
-                    rec.extend_from_slice(&(can_id | if extended { 0x8000_0000 } else { 0 }).to_le_bytes());
-                    rec.extend_from_slice(&data);
-                    frames.push(PyBytes::new(py, &rec));
-                    codec.borrow_mut().feed(py, can_id, &data, extended, false)?
+            if batch.is_empty() {
+                if Instant::now() >= deadline {
+                    return Ok((transfers, frames, false));
                 }
-                Some(LocalRx::Error { class }) => codec.borrow_mut().feed(py, class, &[], true, true)?,
-                None if Instant::now() >= deadline => return Ok((transfers, frames, false)),
-                None => {
-                    py.check_signals()?;
-                    continue;
-                }
-            };
-            if let Some(r) = done {
+                py.check_signals()?;
+                continue;
+            }
+            let mut codec = codec.borrow_mut();
+            while let Some(rx) = batch.pop_front() {
+                let done = match rx {
+                    LocalRx::Frame { can_id, data, extended } => {
+                        let mut rec = Vec::with_capacity(4 + data.len());
+                        rec.extend_from_slice(&(can_id | if extended { 0x8000_0000 } else { 0 }).to_le_bytes());
+                        rec.extend_from_slice(&data);
+                        frames.push(PyBytes::new(py, &rec));
+                        codec.feed(py, can_id, &data, extended, false)?
+                    }
+                    LocalRx::Error { class } => codec.feed(py, class, &[], true, true)?,
+                };
+                let Some(r) = done else { continue };
                 let hit = until.is_some_and(|(node, dtid)| !r.service && r.source_node_id == node && r.data_type_id == dtid);
                 transfers.push(r);
                 if hit {
+                    drop(codec);
+                    if !batch.is_empty() {
+                        // what came after it is the next read's: back to the front of the inbox
+                        self.with_local(py, |srv| {
+                            let inbox = &mut srv.local.as_mut().expect("checked by with_local").inbox;
+                            while let Some(rx) = batch.pop_back() {
+                                inbox.push_front(rx);
+                            }
+                        })?;
+                    }
                     return Ok((transfers, frames, true));
                 }
             }

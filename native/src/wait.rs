@@ -12,8 +12,9 @@
 //! thread's own run-queue delay says which case this is: the waiter reads it
 //! (/proc/thread-self/schedstat) every WINDOW_SPINNING waits while it spins, and a window with
 //! more than LOADED_NS of delay a wait stops the spinning for a number of WINDOW_SLEEPING
-//! windows that doubles with each failed try (up to MAX_BACKOFF), after which it tries again. Without that file it never spins. Real time
-//! never spins here: its waits are the deadline writer's (native/src/pacer.rs).
+//! windows that doubles with each failed try (up to MAX_BACKOFF), after which it tries again.
+//! Without that file it never spins. Real time never spins here: its waits are the deadline
+//! writer's (native/src/pacer.rs).
 use std::time::{Duration, Instant};
 
 use pyo3::exceptions::PyValueError;

@@ -59,15 +59,20 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
     with tempfile.TemporaryDirectory() as tmp:
         out = out_dir or Path(tmp)
         b = full_stack(vehicle_path, sim_s, out, fc)
+        # the floors on the same model, from a copy of its final state: right after the run and
+        # again at the end, as the machine's speed drifts from one minute to the next
+        floors = [(lockstep_floor(b.physics, FLOOR_PERIODS // 2),
+                   lockstep_floor(b.physics, FLOOR_PERIODS // 2, spin_s=LOCKSTEP_SPIN_S))]
         rtf_phys = physics_rtf(vehicle_path, sim_s)
         mcap_bytes = b.mcap_path.stat().st_size
         # the same run with the recorder off: what recording costs per period, measured here
         quiet = full_stack(vehicle_path, sim_s, out / "no_recording", fc, record=False)
         from .view import convert
         view = convert(b.mcap_path, out / "run.rrd")
-        # after the bench's runs, not during them: on the same model, from a copy of its final state
-        floor = lockstep_floor(b.physics, FLOOR_PERIODS)
-        floor_spin = lockstep_floor(b.physics, FLOOR_PERIODS, spin_s=LOCKSTEP_SPIN_S)
+        floors.append((lockstep_floor(b.physics, FLOOR_PERIODS // 2),
+                       lockstep_floor(b.physics, FLOOR_PERIODS // 2, spin_s=LOCKSTEP_SPIN_S)))
+        floor = _merged([f for f, _ in floors])
+        floor_spin = _merged([f for _, f in floors])
     tm, ls = b.timing, b.endpoint.stats
     n = tm.cycles
     per = lambda s: s / n * 1e6
@@ -91,11 +96,25 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         "floor_periods": floor["periods"], "floor_period_us": floor["period_us_mean"],
         "floor_period_p50_us": floor["period_us_p50"], "floor_period_p99_us": floor["period_us_p99"],
         "floor_physics_us": floor["physics_us_mean"], "floor_link_us": floor["link_us_mean"],
+        "floor_period_us_each": floor["period_us_each"],
         "rtf_floor_spin": floor_spin["rtf"], "floor_ratio_spin": b.real_time_factor / floor_spin["rtf"],
         "floor_spin_period_us": floor_spin["period_us_mean"], "floor_spin_link_us": floor_spin["link_us_mean"],
         "spin_s": LOCKSTEP_SPIN_S, "bench_waits_spun_pct": _spun_pct(b.pacing.waiter),
         "fc_waits_spun_pct": b.fc_stats.get("waits_spun_pct", math.nan),
     }
+
+
+def _merged(runs: list[dict]) -> dict:
+    """Lockstep floor runs taken as one: periods and wall time summed; means weighted by
+    periods; p50 and p99 the worst run's; each run's own period kept in `period_us_each`."""
+    n = sum(r["periods"] for r in runs)
+    wall = sum(r["wall_s"] for r in runs)
+    mean = lambda key: sum(r[key] * r["periods"] for r in runs) / n
+    period_s = runs[0]["control_period_s"]
+    return {"periods": n, "wall_s": wall, "rtf": n * period_s / wall, "period_us_mean": mean("period_us_mean"),
+            "physics_us_mean": mean("physics_us_mean"), "link_us_mean": mean("link_us_mean"),
+            "period_us_p50": max(r["period_us_p50"] for r in runs), "period_us_p99": max(r["period_us_p99"] for r in runs),
+            "period_us_each": [r["period_us_mean"] for r in runs]}
 
 
 def _spun_pct(waiter: "hil_core.Waiter") -> float:
@@ -129,7 +148,8 @@ def format_report(r: dict) -> str:
         f"(rtf {r['rtf_norec']:.2f}): recording costs {100 * (r['period_us'] / r['period_norec_us'] - 1):+.1f} % a period",
         f"  hil view of it: {r['view_rows']} rows in {r['view_s']:.2f} s "
         f"({r['sim_s'] / r['view_s']:.0f} s of sim per second of conversion)",
-        f"  native floor of this machine, same model, same run ({r['floor_periods']} periods, no Python): "
+        f"  native floor of this machine, same model, same run ({r['floor_periods']} periods, no Python, half right "
+        f"after the run and half at the end: {r['floor_period_us_each'][0]:.1f} and {r['floor_period_us_each'][1]:.1f} us): "
         f"{r['floor_period_us']:.1f} us a period (p50 {r['floor_period_p50_us']:.1f}, p99 {r['floor_period_p99_us']:.1f}): "
         f"physics {r['floor_physics_us']:.1f} us + pty round trip to an echo process {r['floor_link_us']:.1f} us",
         f"  lockstep waits spin up to {r['spin_s'] * 1e6:.0f} us before they sleep, while that pays "

@@ -71,6 +71,20 @@ def test_a_broken_vehicle_file_is_one_line_naming_file_and_field(tmp_path):
     assert r.returncode == 2 and r.stderr.strip() == f"hil: {bad}: wheel_motor.gear_ratio: expected a number, got 'x'"
 
 
+def test_hil_bench_prints_the_lockstep_figures_beside_both_floors():
+    r = _hil("bench", "--seconds", "1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = r.stdout.strip().splitlines()
+    figures = dict(kv.split("=") for kv in lines[-1].split())
+    assert list(figures) == ["rtf_full", "rtf_physics", "rtf_floor", "floor_ratio"]
+    assert all(float(v) > 0 for v in figures.values())
+    assert abs(float(figures["floor_ratio"]) - float(figures["rtf_full"]) / float(figures["rtf_floor"])) < 0.01
+    spin = next(line for line in lines if "lockstep waits spin" in line)
+    assert "rtf_floor_spin=" in spin and "floor_ratio_spin=" in spin
+    assert "half right after the run and half at the end" in r.stdout
+    assert "400 periods at 400 Hz" in r.stdout  # 1 s of sim, every period answered
+
+
 def test_paper_table_comes_from_the_report():
     from hil.paper_table import PAPER_CLAIMS, paper_table
     report = {"meta": {"fc": "loopback", "seed": 1}, "plans": [{"name": "ground_recovery", "measurements": [

@@ -34,6 +34,11 @@ from .params import ParamStore
 FC_LOOP_PRIORITY = 45
 
 
+def _seen_readable(fd: int, timeout_s: float | None) -> bool:
+    """A link's wait when the loop's own wait (the waiter, select) has just seen it readable."""
+    return True
+
+
 def _gcs_send(g: hil.MavlinkEndpoint, msgs: list, lockstep: bool) -> None:
     """In real time a ground station may not be listening yet (hil serve); in lockstep the bench
     is the listener, and its going away ends the run."""
@@ -120,7 +125,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                         gcs_out[fd].extend(fc.handle(f.msg))
             can_out: list = []
             if link.fileno() in ready:
-                for f in ep.receive(0.0):
+                for f in ep.receive(0.0, _seen_readable):
                     is_sensor = f.msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HIL_SENSOR
                     if is_sensor:
                         last_sensor_wall = time.monotonic()

@@ -34,7 +34,7 @@ from sim_server.plant import Plant
 from sim_server.sensors import Row
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
-from .actuation import plant_controls
+from .actuation import hil_throttle, plant_controls
 from .fault_injector import Fault, FaultInjector, LinkFault
 from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
 from .pacing import Pacing, make_pacing
@@ -588,7 +588,7 @@ class Bench:
         tilt_range = self.params.servo.range_rad
         measured = (nodes.measured_tilt_rad.get(0), nodes.measured_tilt_rad.get(1))
         controls = PlantControls(  # thrust from HIL; the servos and wheels from their CAN nodes
-            throttle=plant_controls(hil_controls).throttle,
+            throttle=hil_throttle(hil_controls),
             # a real servo's measured angle replaces the modelled servo's command
             tilt_units=(nodes.tilt_units[0] if measured[0] is None else measured[0] / tilt_range,
                         nodes.tilt_units[1] if measured[1] is None else measured[1] / tilt_range),

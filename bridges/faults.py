@@ -87,10 +87,10 @@ class FaultyLink(Link):
                 out = b"".join(d for t, d in self._delayed if t <= now)
                 self._delayed = [(t, d) for t, d in self._delayed if t > now]
                 return out
-            wait = None if deadline is None else max(0.0, deadline - now)
+            left_s = None if deadline is None else max(0.0, deadline - now)
             if self._delayed:
-                wait = self._delayed[0][0] - now if wait is None else min(wait, self._delayed[0][0] - now)
-            data = self._filter(self.inner.read(wait))  # delayed data is queued, not returned
+                left_s = self._delayed[0][0] - now if left_s is None else min(left_s, self._delayed[0][0] - now)
+            data = self._filter(self.inner.read(left_s, wait))  # delayed data is queued, not returned
             if data:
                 return data
             if deadline is not None and time.monotonic() >= deadline and not (

@@ -191,7 +191,7 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                 "gcs_parse_s": first.parse_s if first else 0.0, "gcs_read_s": first.read_s if first else 0.0,
                 "gcs_pack_s": first.pack_s if first else 0.0, "gcs_write_s": first.write_s if first else 0.0,
                 "bad_frames": ep.stats.bad_frames, "can": can_codec.stats.as_dict(),
-                "waits_spun_pct": 100.0 * waiter.waits_spun / max(1, waiter.waits_spun + waiter.waits_slept),
+                "waits_spun_pct": waiter.spun_pct,
                 "frames_rx": ep.stats.frames_rx, "frames_tx": ep.stats.frames_tx,
                 # MAVLink signing: frames rejected, all links, and [unsigned, badly signed] per GCS link
                 "unsigned_rejected": ep.stats.unsigned_rejected + sum(g.stats.unsigned_rejected for g in gcss),

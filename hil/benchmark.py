@@ -21,7 +21,6 @@ import tty
 import time
 from pathlib import Path
 
-import hil_core
 import mujoco
 
 from bridges.link import LOCKSTEP_SPIN_S
@@ -99,7 +98,7 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         "floor_period_us_each": floor["period_us_each"],
         "rtf_floor_spin": floor_spin["rtf"], "floor_ratio_spin": b.real_time_factor / floor_spin["rtf"],
         "floor_spin_period_us": floor_spin["period_us_mean"], "floor_spin_link_us": floor_spin["link_us_mean"],
-        "spin_s": LOCKSTEP_SPIN_S, "bench_waits_spun_pct": _spun_pct(b.pacing.waiter),
+        "spin_s": LOCKSTEP_SPIN_S, "bench_waits_spun_pct": b.pacing.waiter.spun_pct,
         "fc_waits_spun_pct": b.fc_stats.get("waits_spun_pct", math.nan),
     }
 
@@ -115,12 +114,6 @@ def _merged(runs: list[dict]) -> dict:
             "physics_us_mean": mean("physics_us_mean"), "link_us_mean": mean("link_us_mean"),
             "period_us_p50": max(r["period_us_p50"] for r in runs), "period_us_p99": max(r["period_us_p99"] for r in runs),
             "period_us_each": [r["period_us_mean"] for r in runs]}
-
-
-def _spun_pct(waiter: "hil_core.Waiter") -> float:
-    """Of a lockstep waiter's waits, the share that spun before sleeping."""
-    n = waiter.waits_spun + waiter.waits_slept
-    return 100.0 * waiter.waits_spun / n if n else math.nan
 
 
 def format_report(r: dict) -> str:

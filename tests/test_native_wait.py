@@ -18,7 +18,7 @@ def test_a_pipe_with_data_is_readable_at_once_and_an_empty_one_times_out():
         os.write(w, b"x")
         assert hil_core.wait_readable(r, 0.0) is True
         waiter = hil_core.Waiter(LOCKSTEP_SPIN_S)
-        assert waiter.spinning and waiter.wait(r, 1.0) is True and waiter.waits_spun == 1
+        assert waiter.spinning and waiter.wait(r, 1.0) is True and waiter.waits_spun == 1 and waiter.spun_pct == 100.0
     finally:
         os.close(r)
         os.close(w)
@@ -36,7 +36,7 @@ def test_a_waiter_spins_then_sleeps_until_the_peer_writes():
         t0 = time.monotonic()
         assert waiter.wait(r, 0.02) is False and time.monotonic() - t0 >= 0.02  # spin, then the rest asleep
         never = hil_core.Waiter(0.0)
-        assert never.spinning is False and never.wait(r, 0.0) is False and never.waits_spun == 0
+        assert never.spinning is False and never.wait(r, 0.0) is False and never.waits_spun == 0 and never.spun_pct == 0.0
     finally:
         os.close(r)
         os.close(w)

@@ -107,10 +107,7 @@ class DroneCanCodec:
                 if (r := self.feed(msg)) is not None:
                     out.append(r)
             return out
-        done = native(bus, self._native)
-        if any(r.service for r in done):
-            done = [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
-        return done
+        return self._services(native(bus, self._native))
 
     def take(self, bus: can.BusABC, until: tuple[int, int] | None,
              timeout_s: float) -> tuple[list[Received], list[bytes], bool]:
@@ -121,9 +118,7 @@ class DroneCanCodec:
         native = _NATIVE_TAKE.get(type(bus))
         if native is not None:
             done, frames, found = native(bus, self._native, until, timeout_s)
-            if any(r.service for r in done):
-                done = [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
-            return done, frames, found
+            return self._services(done), frames, found
         deadline = time.monotonic() + timeout_s
         done, frames = [], []
         while (msg := bus.recv(max(0.0, deadline - time.monotonic()))) is not None:
@@ -144,6 +139,12 @@ class DroneCanCodec:
             send_frames(bus, [f for p in payloads for f in self.encode(p)])
         elif payloads:
             native(bus, self._native, payloads)
+
+    def _services(self, done: list[Received]) -> list[Received]:
+        """Transfers reassembled natively, their service payloads decoded (the rare case)."""
+        if not any(r.service for r in done):
+            return done
+        return [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
 
     def _service(self, r: Received) -> Received | None:
         """A service transfer's DSDL decoded by dronecan; None (counted) if it does not decode."""

@@ -21,6 +21,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyList;
 
 use crate::dronecan::{Codec, Received};
+use crate::hub::{is_space, parse_hex, HEX};
 
 const READ_CHUNK: usize = 65536;
 
@@ -30,13 +31,6 @@ enum Rx {
     Error { class: u32 },
 }
 
-fn is_space(b: u8) -> bool {
-    matches!(b, b' ' | b'\t'..=b'\r')
-}
-
-fn hex(word: &[u8]) -> Option<u32> {
-    u32::from_str_radix(std::str::from_utf8(word).ok()?, 16).ok()
-}
 
 /// `frame ID SECS.USECS DATA` or `error CLASS SECS.USECS`, the words inside `< >`.
 fn parse(words: &[&[u8]]) -> Option<Rx> {
@@ -47,15 +41,13 @@ fn parse(words: &[&[u8]]) -> Option<Rx> {
             if data.len() % 2 != 0 || data.len() > 16 {
                 return None;
             }
-            let data = data.chunks(2).map(|p| hex(p).map(|v| v as u8)).collect::<Option<Vec<u8>>>()?;
-            Some(Rx::Frame { can_id: hex(id)?, data, extended: id.len() > 3 })
+            let data = data.chunks(2).map(|p| parse_hex(p).map(|v| v as u8)).collect::<Option<Vec<u8>>>()?;
+            Some(Rx::Frame { can_id: parse_hex(id)?, data, extended: id.len() > 3 })
         }
-        b"error" => Some(Rx::Error { class: hex(words.get(1)?)? }),
+        b"error" => Some(Rx::Error { class: parse_hex(words.get(1)?)? }),
         _ => None,
     }
 }
-
-const HEX: &[u8; 16] = b"0123456789ABCDEF";
 
 /// `< send ID LEN B0 B1 .. >`, as python-can writes it (extended ids as 8 hex digits).
 fn put_send(out: &mut Vec<u8>, can_id: u32, data: &[u8], extended: bool) {

@@ -700,6 +700,11 @@ impl Received {
     }
 }
 
+/// Frames as Python sees them: [(29-bit id, data bytes)].
+fn py_frames(py: Python<'_>, frames: Vec<(u32, Vec<u8>)>) -> PyResult<Bound<'_, PyList>> {
+    PyList::new(py, frames.into_iter().map(|(id, d)| (id, PyBytes::new(py, &d))))
+}
+
 /// Encode broadcasts and services from one node, and reassemble transfers from any node.
 #[pyclass(module = "hil_core")]
 pub struct Codec {
@@ -727,17 +732,20 @@ impl Codec {
         let hot = Hot::from_py(payload)?;
         let dtid = hot.dtid();
         let tid = self.next_tid(dtid as i64);
-        let frames = transfer_frames(message_can_id(self.priority, dtid, self.node_id), tid,
-                                     hot_base_crc(dtid).unwrap_or(0), &hot.pack());
+        Ok(self.counted(transfer_frames(message_can_id(self.priority, dtid, self.node_id), tid,
+                                        hot_base_crc(dtid).unwrap_or(0), &hot.pack())))
+    }
+
+    /// One transfer's frames, counted as sent.
+    fn counted(&mut self, frames: Vec<(u32, Vec<u8>)>) -> Vec<(u32, Vec<u8>)> {
         self.stats.frames_tx += frames.len() as u64;
         self.stats.transfers_tx += 1;
-        Ok(frames)
+        frames
     }
 
     fn frames_out<'py>(&mut self, py: Python<'py>, frames: Vec<(u32, Vec<u8>)>) -> PyResult<Bound<'py, PyList>> {
-        self.stats.frames_tx += frames.len() as u64;
-        self.stats.transfers_tx += 1;
-        PyList::new(py, frames.into_iter().map(|(id, d)| (id, PyBytes::new(py, &d))))
+        let frames = self.counted(frames);
+        py_frames(py, frames)
     }
 
     fn error(&mut self, text: String) {
@@ -768,7 +776,7 @@ impl Codec {
     /// One broadcast of a native payload: [(29-bit id, data)], its transfer id advanced.
     fn encode<'py>(&mut self, py: Python<'py>, payload: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyList>> {
         let frames = self.encode_frames(payload)?;
-        PyList::new(py, frames.into_iter().map(|(id, d)| (id, PyBytes::new(py, &d))))
+        py_frames(py, frames)
     }
 
     /// One broadcast of a payload packed elsewhere (dronecan's DSDL), with its signature CRC.

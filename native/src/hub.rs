@@ -145,11 +145,11 @@ enum From {
 }
 
 /// Python's str.split() whitespace, as far as ASCII goes.
-fn is_space(b: u8) -> bool {
+pub(crate) fn is_space(b: u8) -> bool {
     matches!(b, b' ' | b'\t'..=b'\r' | 0x1c..=0x1f)
 }
 
-fn parse_hex(word: &[u8]) -> Option<u32> {
+pub(crate) fn parse_hex(word: &[u8]) -> Option<u32> {
     let w = word.strip_prefix(b"0x").or_else(|| word.strip_prefix(b"0X")).unwrap_or(word);
     u32::from_str_radix(std::str::from_utf8(w).ok()?, 16).ok()
 }
@@ -164,7 +164,7 @@ fn timestamp() -> String {
     format!("{}.{:06}", t.as_secs(), t.subsec_micros())
 }
 
-const HEX: &[u8; 16] = b"0123456789ABCDEF";
+pub(crate) const HEX: &[u8; 16] = b"0123456789ABCDEF";
 
 fn frame_line(can_id: u32, data: &[u8], extended: bool) -> Vec<u8> {
     let mut line = Vec::with_capacity(48);

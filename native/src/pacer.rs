@@ -175,8 +175,8 @@ fn read_available(shared: &Shared, fd: i32) -> bool {
     }
 }
 
-/// Serve the link's input until `until_ns`, a wake-up (new work), or, with `stop_on_input`,
-/// the first bytes read. A closed peer is looked at again every 2 ms (a restarted FC reopens
+/// Serve the link's input until `until_ns`, a wake-up (new work) or the first bytes read,
+/// whichever comes first. A closed peer is looked at again every 2 ms (a restarted FC reopens
 /// its end of the pty) instead of being polled in a busy loop.
 fn serve_rx(shared: &Shared, fd: i32, until_ns: i64, closed_until: &mut i64) {
     if shared.link_gone.load(Ordering::Relaxed) {
@@ -276,8 +276,9 @@ fn run(shared: Arc<Shared>, fd: i32, period_ns: i64, spin_ns: i64) {
             // starts, with the one timed wake-up a period it had anyway; anything due sooner
             // (or an immediate write) wakes the thread
             let look = if last_deadline_ns > 0 { last_deadline_ns + period_ns - spin_ns } else { 0 };
-            let until = if look > now_ns() { look } else { now_ns() + 100_000_000 };
-            shared.looks_at_ns.store(if look > now_ns() { look } else { i64::MAX }, Ordering::SeqCst);
+            let now = now_ns();
+            let (until, looks_at) = if look > now { (look, look) } else { (now + 100_000_000, i64::MAX) };
+            shared.looks_at_ns.store(looks_at, Ordering::SeqCst);
             if !shared.queue.lock().unwrap().is_empty() {
                 continue; // came in before the store: it may not have woken us
             }
@@ -285,8 +286,6 @@ fn run(shared: Arc<Shared>, fd: i32, period_ns: i64, spin_ns: i64) {
         };
         if item.deadline_ns > 0 {
             last_deadline_ns = item.deadline_ns;
-        }
-        if item.deadline_ns > 0 {
             let wake = item.deadline_ns - spin_ns;
             while now_ns() < wake {
                 serve_rx(&shared, fd, wake, &mut closed_until);

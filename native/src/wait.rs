@@ -98,11 +98,15 @@ pub struct Waiter {
 }
 
 impl Waiter {
+    /// Waits in the current window.
+    fn window(&self) -> u32 {
+        if self.spinning { WINDOW_SPINNING } else { WINDOW_SLEEPING }
+    }
+
     fn end_of_window(&mut self) {
         let now = run_delay_ns();
-        let waits = if self.spinning { WINDOW_SPINNING } else { WINDOW_SLEEPING };
         let delay = match (self.window_start_ns, now) {
-            (Some(a), Some(b)) => Some(b.saturating_sub(a) / waits as u64),
+            (Some(a), Some(b)) => Some(b.saturating_sub(a) / self.window() as u64),
             _ => None,
         };
         self.window_start_ns = now;
@@ -114,11 +118,9 @@ impl Waiter {
             } else {
                 self.backoff = 1;
             }
-        } else {
-            if now.is_some() && !self.spin.is_zero() {
-                self.idle_windows = self.idle_windows.saturating_sub(1);
-                self.spinning = self.idle_windows == 0;
-            }
+        } else if now.is_some() {
+            self.idle_windows = self.idle_windows.saturating_sub(1);
+            self.spinning = self.idle_windows == 0;
         }
     }
 }
@@ -150,7 +152,7 @@ impl Waiter {
         let ready = py.detach(|| spin_then_poll(fd, timeout_s.map(Duration::from_secs_f64), spin));
         if !self.spin.is_zero() {
             self.waits += 1;
-            if self.waits == if self.spinning { WINDOW_SPINNING } else { WINDOW_SLEEPING } {
+            if self.waits == self.window() {
                 self.waits = 0;
                 self.end_of_window();
             }
@@ -164,9 +166,11 @@ impl Waiter {
         self.spinning
     }
 
+    /// The share of its waits, %, that spun before sleeping (NaN before the first).
     #[getter]
-    fn spin_s(&self) -> f64 {
-        self.spin.as_secs_f64()
+    fn spun_pct(&self) -> f64 {
+        let n = self.waits_spun + self.waits_slept;
+        if n == 0 { f64::NAN } else { 100.0 * self.waits_spun as f64 / n as f64 }
     }
 }
 

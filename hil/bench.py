@@ -32,6 +32,7 @@ from sim_server.physics import ground_truth_from_vector
 from sim_server.faults import SensorFaults
 from sim_server.plant import Plant
 from sim_server.sensors import Row
+from sim_server.stand import Stand, StandConfig
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .actuation import hil_throttle, plant_controls
@@ -146,6 +147,7 @@ class Bench:
         self._fc_booting_since: float | None = None # real time: restarted at this wall time, not heard yet
         self._boot_heard = [False, False]           # its HEARTBEAT heard on the HIL link, the GCS link
         self.dropped_while_fc_down = 0              # ground-station messages sent into the void meanwhile
+        self._stand: Stand | None = None            # a take-off stand, while the robot is on one
         self._started = False
 
     # --- life cycle ----------------------------------------------------------------------
@@ -302,13 +304,31 @@ class Bench:
 
     def hold_at_pitch(self, pitch_rad: float) -> None:
         """Place the robot on its wheels at this pitch and hold it there, like a hand."""
+        self._stand = None
         self.physics.place_on_wheels(pitch_rad)
         self.physics.hold(True)
         self.event("hold", pitch_rad=pitch_rad)
 
     def release(self) -> None:
+        self._stand = None
         self.physics.hold(False)
         self.event("release")
+
+    def stand(self, pitch_rad: float, config: StandConfig = StandConfig()) -> None:
+        """Place the robot on its wheels at this pitch on a take-off stand (sim_server/stand.py):
+        held until the propellers' thrust reaches a fraction of its weight, then let go; caught
+        again on the way down if the config says so. Each change is a `stand` event."""
+        self.physics.place_on_wheels(pitch_rad)
+        self._stand = Stand(self.physics, config)
+        self._stand.engage()
+        self.event("stand", phase="hold", pitch_rad=pitch_rad, weight_n=round(self._stand.weight_n, 3),
+                   release_thrust_fraction=config.release_thrust_fraction, catch_within_m=config.catch_within_m,
+                   catch_thrust_fraction=config.catch_thrust_fraction)
+
+    @property
+    def on_stand(self) -> bool:
+        """The stand holds the robot now."""
+        return self._stand is not None and self._stand.holding
 
     def inject(self, fault: Fault, at_s: float | None = None, for_s: float | None = None) -> Fault:
         """Inject a fault (hil/fault_injector.py: SensorFault, ActuatorFault, CanNodeFault,
@@ -377,16 +397,15 @@ class Bench:
 
     def event(self, kind: str, /, **fields: Any) -> None:
         """A plan or bench event: on /hil/events as JSON, and as a line on /hil/log."""
-        if self.recorder is not None and not self.recorder.closed:
-            t_ns = self.time_us * 1000
-            t = t_ns * 1e-9
-            self.recorder.json("events", t_ns, {"time_s": t, "event": kind, **fields})
-            if kind == "statustext":
-                return  # the FC's STATUSTEXT is on /hil/log already, with its severity (hil/telemetry.py)
-            detail = " ".join(f"{k}={v}" for k, v in fields.items())
-            level = "WARNING" if kind in ("fc_lost", "fault") else "INFO"
-            source = {"measurement": "plan", "mavsdk_log": "mavsdk"}.get(kind, "bench")
-            self.recorder.log(t_ns, level, f"{kind} {detail}".strip(), source)
+        rec = self.recorder
+        if rec is None or rec.closed:
+            return
+        t_ns = self.time_us * 1000
+        if kind == "statustext":  # the FC's STATUSTEXT is on /hil/log already, with its severity (hil/telemetry.py)
+            rec.json("events", t_ns, {"time_s": t_ns * 1e-9, "event": kind, **fields})
+            return
+        rec.event(t_ns, kind, fields, source={"measurement": "plan", "mavsdk_log": "mavsdk"}.get(kind, "bench"),
+                  level="WARNING" if kind in ("fc_lost", "fault") else "INFO")
 
     def queue(self, msg: mavlink.MAVLink_message) -> None:
         """Send this message to the FC at the start of the next control period, as the ground
@@ -618,6 +637,12 @@ class Bench:
 
     def _after_step(self) -> None:
         self._cycle += 1
+        if self._stand is not None:
+            gt = self.plant.ground_truth()
+            phase = self._stand.tick(gt)
+            if phase is not None:
+                self.event("stand", phase=phase, thrust_n=round(sum(gt.thrust_n), 3),
+                           height_m=round(gt.position_m[2], 4))
         for fn, out in self._traces:
             out.append((self.physics.time_s, fn(self)))
 

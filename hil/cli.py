@@ -125,7 +125,22 @@ def _serve_config(args: argparse.Namespace, fc: str):
                        vehicle_path=Path(args.vehicle) if args.vehicle else None, pitch_deg=args.pitch_deg,
                        seconds=args.seconds if args.seconds is not None else math.inf,
                        signing_key=Path(args.signing_key) if getattr(args, "signing_key", None) else None,
-                       servo_map=Path(args.servo_map) if args.servo_map else None)
+                       servo_map=Path(args.servo_map) if args.servo_map else None,
+                       stand=_stand_config(args))
+
+
+def _stand_config(args: argparse.Namespace):
+    """--stand, --stand-release, --stand-catch -> a StandConfig, or None without --stand."""
+    from sim_server.stand import StandConfig
+    if not args.stand:
+        if args.stand_release is not None or args.stand_catch is not None:
+            raise SystemExit("hil serve: --stand-release and --stand-catch need --stand")
+        return None
+    try:
+        return StandConfig(release_thrust_fraction=0.9 if args.stand_release is None else args.stand_release,
+                           catch_within_m=args.stand_catch)
+    except ValueError as exc:
+        raise SystemExit(f"hil serve: {exc}") from None
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -183,6 +198,14 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--pitch-deg", type=float, default=-90.0,
                        help="start pitch on the wheels (default -90: lying on its back; stand up in DECOUPLED)")
         p.add_argument("--seconds", type=float, help="stop after this much sim time (default: run until Ctrl-C)")
+        p.add_argument("--stand", action="store_true",
+                       help="start on a take-off stand: held where placed until the propellers' thrust reaches "
+                            "--stand-release of the robot's weight (sim_server/stand.py)")
+        p.add_argument("--stand-release", type=float, metavar="FRACTION",
+                       help="with --stand: thrust / weight at which the stand lets go (default 0.9)")
+        p.add_argument("--stand-catch", type=float, metavar="M",
+                       help="with --stand: catch the robot again when it comes down to within M metres of where "
+                            "it stood, with thrust under half its weight (a landing onto the stand)")
     s.add_argument("--signing-key", help="MAVLink 2 signing on the FC links, with this key file")
     s.set_defaults(func=cmd_serve)
     j.set_defaults(func=cmd_sitl_json)

@@ -71,6 +71,11 @@ def plot_run(run: RunData, title: str) -> bytes:
         label = e.get("sensor") or e.get("link") or e.get("target", "fault")
         ax_att.annotate(f"fault: {label} {e.get('kind', '')}".strip(), (e["time_s"], 0.02),
                         xycoords=("data", "axes fraction"), fontsize=6, color="red", rotation=90, va="bottom")
+    for e in (e for e in run.events if e.get("event") == "stand"):  # the take-off stand holds, lets go, catches
+        for ax in axes:
+            ax.axvline(e["time_s"], color="grey", ls=":", lw=0.8)
+        ax_att.annotate(f"stand: {e.get('phase', '')}", (e["time_s"], 0.98), xycoords=("data", "axes fraction"),
+                        fontsize=6, color="grey", rotation=90, va="top")
     measured = [e for e in run.events if e.get("event") == "measurement"]
     for k, e in enumerate(measured, start=1):  # numbered as in the table
         if e.get("unit") not in _UNIT_AXIS:

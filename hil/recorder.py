@@ -10,6 +10,8 @@ Channels (docs/recording.md):
 - /sim/ground_truth, /sim/actuators_applied: protobuf, schemas shipped in the file as a
   FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code.
 - /hil/events: JSON with a JSON schema; low rate.
+- /sitl/servo, /sitl/state: ArduPilot SITL's JSON backend (hil/sitl_json.py), each servo
+  packet as received and each JSON reply as sent.
 
 The bench hands its records over in the window where it waits for the FC's reply (in
 lockstep that costs no time while it is quicker than the FC's round trip). Each record is
@@ -104,8 +106,12 @@ TOPICS: dict[str, tuple[str, str, str | None]] = {
     "can_stats": ("/can/stats", "json", "doublebee.CanStats"),
     "realtime": ("/hil/realtime", "json", "doublebee.RealtimeStats"),
     "faults": ("/hil/faults", "json", "doublebee.Fault"),
+    # ArduPilot SITL's JSON backend: each servo packet as received, each JSON reply as sent
+    "sitl_rx": ("/sitl/servo", "ardupilot.sitl_json.servo", None),
+    "sitl_tx": ("/sitl/state", "json", None),
 }
-REALTIME_ONLY = {"realtime", "faults"}  # channels that only some runs fill (wall clock; injected faults)
+# channels that only some runs fill (wall clock; injected faults; ArduPilot SITL over JSON)
+REALTIME_ONLY = {"realtime", "faults", "sitl_rx", "sitl_tx"}
 
 def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     fdp = descriptor_pb2.FileDescriptorProto(name=f"{PROTO_PACKAGE}/hil.proto", package=PROTO_PACKAGE,
@@ -265,6 +271,13 @@ class McapRecorder:
         msg = Log(level=Log.Level.Value(level), message=text, name=name)
         msg.timestamp.FromNanoseconds(t_ns)
         self.raw("log", t_ns, msg.SerializeToString())
+
+    def event(self, t_ns: int, kind: str, fields: dict[str, Any], source: str = "bench",
+              level: str = "INFO") -> None:
+        """A plan or bench event: on /hil/events as JSON, and as a line on /hil/log."""
+        self.json("events", t_ns, {"time_s": t_ns * 1e-9, "event": kind, **fields})
+        detail = " ".join(f"{k}={v}" for k, v in fields.items())
+        self.log(t_ns, level, f"{kind} {detail}".strip(), source)
 
     def maybe_flush(self, t_ns: int) -> None:
         """Close the open chunk once per sim second: a killed bench loses at most that second."""

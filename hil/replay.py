@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Callable
 
 from sim_server.power import usable_energy_wh
+from sim_server.stand import StandConfig
 
 from .bench import Bench, BenchConfig
 from .scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
@@ -188,7 +189,7 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
     rec = read_run(path)
     meta = rec.metadata.get("run", {})
     schedule = _gcs_schedule(path)
-    world = [(e["time_s"], e) for e in rec.events if e.get("event") in ("place", "hold", "release")]
+    world = [(e["time_s"], e) for e in rec.events if e.get("event") in ("place", "hold", "release", "stand")]
     phases = [(e["time_s"], e["name"], e.get("label", "")) for e in rec.events if e.get("event") == "phase"]
     if not phases:
         phases = [(0.0, "run", "the whole recording")]
@@ -251,6 +252,9 @@ def _world_event(bench: Bench, e: dict) -> None:
         bench.hold_at_pitch(e["pitch_rad"])
     elif kind == "release":
         bench.release()
+    elif kind == "stand" and e.get("phase") == "hold":  # its release and catches follow from the physics
+        bench.stand(e["pitch_rad"], StandConfig(e["release_thrust_fraction"], e.get("catch_within_m"),
+                                                e["catch_thrust_fraction"]))
 
 
 def _gcs_schedule(path: Path) -> dict[int, list[bytes]]:

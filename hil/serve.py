@@ -24,6 +24,7 @@ from typing import Callable, Iterator
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.link import Link, open_link
+from sim_server.stand import StandConfig
 
 from .bench import Bench, BenchConfig
 from .flight_controllers import check_target_spec
@@ -46,6 +47,7 @@ class ServeConfig:
     seconds: float = math.inf    # stop after this much sim time (tests); Ctrl-C otherwise
     signing_key: Path | None = None
     servo_map: Path | None = None  # sitl-json: SITL output -> actuator (fixtures/sitl/servo_map.toml)
+    stand: StandConfig | None = None  # start on a take-off stand (sim_server/stand.py)
 
 
 class _Stop(Exception):
@@ -116,7 +118,10 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
     try:
         with _until_stopped():
             bench.start()
-            bench.place_at_pitch(math.radians(cfg.pitch_deg))
+            if cfg.stand is not None:
+                bench.stand(math.radians(cfg.pitch_deg), cfg.stand)
+            else:
+                bench.place_at_pitch(math.radians(cfg.pitch_deg))
             say(f"hil serve: {bench.target.describe()}, real time, "
                 f"{bench.params.physics.control_rate_hz:g} Hz sensors")
             say(f"  ground station (QGroundControl, MAVProxy): {cfg.gcs_url}  -> mavproxy.py --master "
@@ -137,32 +142,45 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
 
 
 def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
-    """The physics for ArduPilot SITL (`sim_vehicle.py --model JSON:127.0.0.1`), until Ctrl-C.
+    """The physics for ArduPilot SITL (`arducopter --model JSON:127.0.0.1`), until Ctrl-C.
 
     `--fc sitl-json[:HOST[:PORT]]`, default 127.0.0.1:9002. SITL paces the physics: one step per
-    servo frame, so there is no clock here."""
+    servo frame, so there is no clock here. Recorded into cfg.out_dir/run.mcap."""
     from sim_server.plant import Plant
     from hil.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
     from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+    from .provenance import git_revision, package_versions, vehicle_metadata
+    from .recorder import McapRecorder
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")
     host = host or "127.0.0.1"
-    plant = Plant(load_vehicle(cfg.vehicle_path or DEFAULT_VEHICLE), cfg.seed)
+    params = load_vehicle(cfg.vehicle_path or DEFAULT_VEHICLE)
+    plant = Plant(params, cfg.seed)
     ph = plant.physics
-    srv = SitlJsonServer(plant, ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP),
-                         host=host, port=int(port or 9002), initial_pitch_rad=math.radians(cfg.pitch_deg))
-
-    say(f"hil serve: JSON SITL physics on udp {host}:{srv.port}; run: sim_vehicle.py -v ArduCopter "
-        f"--model JSON:{host}  (its MAVLink: MAVProxy on 127.0.0.1:14550; Ctrl-C to stop)")
-    try:
+    servo_map = ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP)
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    mcap = cfg.out_dir / "run.mcap"
+    with contextlib.ExitStack() as stack:
+        rec = stack.enter_context(McapRecorder(mcap, {
+            "vehicle": str(params.source), "seed": str(cfg.seed), "fc": cfg.fc, "plan": "serve",
+            "git_revision": git_revision(), "timestep_s": repr(params.physics.timestep_s),
+            "control_rate_hz": repr(params.physics.control_rate_hz)},
+            extra_metadata={"vehicle": vehicle_metadata(params.source), "versions": package_versions()},
+            attachments={"vehicle.toml": ("application/toml", Path(params.source).read_bytes())}))
+        srv = SitlJsonServer(plant, servo_map, host=host, port=int(port or 9002),
+                             initial_pitch_rad=math.radians(cfg.pitch_deg), stand=cfg.stand, recorder=rec)
+        stack.callback(srv.close)
+        say(f"hil serve: JSON SITL physics on udp {host}:{srv.port}; run: arducopter --model JSON:{host} "
+            f"--defaults fixtures/ardupilot/doublebee_bicopter.parm (docs/sitl.md; its MAVLink is its own, "
+            f"tcp:127.0.0.1:5760){'; on a take-off stand' if cfg.stand else ''}")
+        say(f"  recording: {mcap}   (Ctrl-C to stop)")
         with _until_stopped():
             while ph.time_s < cfg.seconds:
                 srv.serve_once(1.0)
-    finally:
-        srv.close()
     st = srv.stats
-    say(f"hil serve: frames {st.frames}, duplicates {st.duplicates}, lost {st.lost}, resets {st.resets}, "
-        f"bad packets {st.bad_packets}")
+    say(f"hil serve: frames {st.frames} (placeholders before SITL's outputs were ready: {st.placeholders}), "
+        f"duplicates {st.duplicates}, lost {st.lost}, resets {st.resets}, bad packets {st.bad_packets}; "
+        f"recording closed: {mcap}" + (f"; recording failed: {rec.failed}" if rec.failed else ""))
     return 0
 
 

@@ -3,11 +3,22 @@
 The SITL sends a binary servo packet to UDP 9002, little-endian `<HHI16H`: magic 18458,
 frame_rate (Hz), frame_count, pwm[16] (magic 29569 with pwm[32]). For each new frame the
 server steps the physics by 1/frame_rate and answers the sender with one JSON object per
-line: timestamp (s), imu.gyro (rad/s, body FRD), imu.accel_body (m/s^2, FRD specific force),
-position and velocity (NED, m and m/s), quaternion (FRD -> NED, w x y z), rng_1 (m) and
-battery (voltage V and current A, from the power model). A repeated frame_count is a duplicate: answered again, not stepped. A gap counts
-lost frames. A frame_count that goes backwards means the SITL restarted: the physics resets,
-and the timestamp going back to 0 tells ArduPilot so.
+line, framed by "\n" before and after as the JSON readme asks (SITL drops a first reply that
+lacks the leading one): timestamp (s), imu.gyro (rad/s, body FRD), imu.accel_body (m/s^2, FRD
+specific force), position and velocity (NED, m and m/s), quaternion (FRD -> NED, w x y z), rng_1
+(m) and battery (voltage V and current A, from the power model). A repeated frame_count is a
+duplicate: answered again, not stepped. A gap counts lost frames. A frame_count that goes
+backwards means the SITL restarted: the physics resets, and the timestamp going back to 0 tells
+ArduPilot so.
+
+Until its outputs are ready (about 3 s after boot and after each reboot) SITL sends 1000 us on
+every channel. Those frames are placeholders, not commands: the actuators are not driven by them
+(a 1000 us tilt would be -1, full throw, and a wheel -1, full reverse).
+
+The servos slew over physics time (sim_server/plant.py), so 1200 Hz frames move them as fast as
+400 Hz ones. An optional stand (sim_server/stand.py) holds the robot until the propellers lift it.
+Every packet and reply, the ground truth, the actuators and the power are recorded when given a
+recorder (`hil serve --fc sitl-json --out DIR`).
 Hand-written framing: the packet is a fixed struct and the reply plain JSON, as the spec says.
 """
 from __future__ import annotations
@@ -21,14 +32,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sim_server.actuators import PlantControls
+from sim_server.physics import GroundTruth, ground_truth_from_vector
 from sim_server.plant import Plant
+from sim_server.stand import Stand, StandConfig
 from sim_server.vehicle import ConfigError
+
+from .recorder import McapRecorder
 
 MAGIC_16, MAGIC_32 = 18458, 29569
 _PKT_16 = struct.Struct("<HHI16H")
 _PKT_32 = struct.Struct("<HHI32H")
 DEFAULT_SERVO_MAP = Path(__file__).resolve().parent.parent / "fixtures" / "sitl" / "servo_map.toml"
 ACTUATORS = ("thrust_left", "thrust_right", "tilt_left", "tilt_right", "wheel_left", "wheel_right")
+PLACEHOLDER_US = 1000  # what SITL sends on every channel until its outputs are ready
+
+
+def is_placeholder(pwm: tuple[int, ...]) -> bool:
+    """SITL's frame before its outputs exist: 1000 us on every channel."""
+    return all(us == PLACEHOLDER_US for us in pwm)
 
 
 @dataclass
@@ -75,6 +96,7 @@ class ServoMap:
 @dataclass
 class SitlStats:
     frames: int = 0
+    placeholders: int = 0   # frames before SITL's outputs were ready: not applied
     duplicates: int = 0
     lost: int = 0
     resets: int = 0
@@ -84,17 +106,30 @@ class SitlStats:
 
 class SitlJsonServer:
     def __init__(self, plant: Plant, servo_map: ServoMap, host: str = "127.0.0.1", port: int = 9002,
-                 initial_pitch_rad: float = 0.0) -> None:
+                 initial_pitch_rad: float = 0.0, stand: StandConfig | None = None,
+                 recorder: McapRecorder | None = None) -> None:
         self.plant, self.physics, self.servo_map = plant, plant.physics, servo_map
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.port = self.sock.getsockname()[1]
         self.stats = SitlStats()
         self.initial_pitch_rad = initial_pitch_rad
+        self.stand_config = stand
+        self.stand: Stand | None = None
+        self.recorder = recorder
         self._last_frame: int | None = None
         self._last_reply = b""
         self._step_remainder = 0.0
-        self.physics.place_on_wheels(initial_pitch_rad)
+        self._driven = False  # a frame with real outputs has come since the last (re)start
+        self._place()
+
+    def _place(self) -> None:
+        self.physics.place_on_wheels(self.initial_pitch_rad)
+        if self.stand_config is not None:
+            self.stand = Stand(self.physics, self.stand_config)
+            self.stand.engage()
+            self._event("stand", phase="hold", pitch_rad=self.initial_pitch_rad,
+                        weight_n=round(self.stand.weight_n, 3))
 
     def close(self) -> None:
         self.sock.close()
@@ -120,25 +155,59 @@ class SitlJsonServer:
             if frame_count < self._last_frame:  # the SITL restarted: so does the world
                 st.resets += 1
                 self.plant.reset()  # a restarted SITL starts on a fresh pack too
-                self.physics.place_on_wheels(self.initial_pitch_rad)
                 self._step_remainder = 0.0
+                self._driven = False
+                self._event("sitl_restart", frame_count=frame_count)
+                self._place()
             elif frame_count > self._last_frame + 1:
                 st.lost += frame_count - self._last_frame - 1
         self._last_frame = frame_count
         st.frames += 1
-        self.plant.actuate(self.servo_map.plant_controls(tuple(pwm)))
-        self._advance(1.0 / max(1, frame_rate))
+        t_ns = round(self.physics.time_s * 1e9)
+        if self.recorder is not None:
+            self.recorder.raw("sitl_rx", t_ns, data)
+        if is_placeholder(tuple(pwm)):
+            st.placeholders += 1
+            controls = PlantControls()  # not driven: no thrust, servos centred, wheels stopped
+        else:
+            if not self._driven:
+                self._driven = True
+                self._event("sitl_outputs_ready", frame_count=frame_count)
+            controls = self.servo_map.plant_controls(tuple(pwm))
+        cmd = self.plant.actuate(controls)
+        power = self._advance(1.0 / max(1, frame_rate))
+        gt = self.plant.ground_truth_vector()
+        self._tick_stand(ground_truth_from_vector(gt))
         self._last_reply = self._state_json()
+        if self.recorder is not None:  # the frame's commands and power at its start, the state it replies at its end
+            rec, now_ns = self.recorder, round(self.physics.time_s * 1e9)
+            rec.proto_flat("actuators", t_ns, [t_ns * 1e-9, *cmd, *controls.throttle, *controls.tilt_units,
+                                               *controls.wheel_duty])
+            rec.proto_flat("power", t_ns, power)
+            rec.proto_flat("ground_truth", now_ns, gt)
+            rec.raw("sitl_tx", now_ns, self._last_reply)
+            rec.maybe_flush(now_ns)
         return self._last_reply
 
-    def _advance(self, dt_s: float) -> None:
+    def _advance(self, dt_s: float) -> list[float]:
         """Physics steps for one SITL frame, then the power model over it; fractions of a step
-        carry over, so time never drifts."""
+        carry over, so time never drifts. Returns the power row."""
         h = self.physics.model.opt.timestep
         self._step_remainder += dt_s
         n = int(self._step_remainder / h + 1e-9)
         self._step_remainder -= n * h
-        self.plant.advance(n, dt_s, self.physics.time_s)
+        return self.plant.advance(n, dt_s, self.physics.time_s)
+
+    def _tick_stand(self, gt: GroundTruth) -> None:
+        if self.stand is None:
+            return
+        phase = self.stand.tick(gt)
+        if phase is not None:
+            self._event("stand", phase=phase, thrust_n=round(sum(gt.thrust_n), 3), height_m=round(gt.position_m[2], 4))
+
+    def _event(self, kind: str, **fields: object) -> None:
+        if self.recorder is not None:
+            self.recorder.event(round(self.physics.time_s * 1e9), kind, dict(fields), source="sitl-json")
 
     def _state_json(self) -> bytes:
         s = self.plant.sample()
@@ -156,7 +225,7 @@ class SitlJsonServer:
             "rng_1": s.range_m if s.range_m is not None else rp.max_m + 1.0,
             "battery": {"voltage": self.plant.voltage_v, "current": self.plant.battery.current_a},  # V, A
         }
-        return (json.dumps(state, separators=(",", ":")) + "\n").encode()
+        return b"\n" + json.dumps(state, separators=(",", ":")).encode() + b"\n"
 
     def serve_once(self, timeout_s: float | None = 1.0) -> bool:
         """Receive one packet and answer it; False on timeout."""

@@ -11,7 +11,8 @@ ground truth: the chassis in the world, the pods and wheels on their hinges. Tim
 - /position/altitude_m, /pilot/sticks/{roll,pitch,throttle,yaw}
 - /power/{total_w,propellers_w,wheels_w}, /battery/{voltage_v,soc_pct}
 - /fc/mode (scalar) and /log/modes (one line per mode change), /log/all (every log line),
-  /log/measurements (the plan's measurements with their limits), /log/faults (injected faults)
+  /log/measurements (the plan's measurements with their limits), /log/faults (injected faults),
+  /log/stand (the take-off stand holding, letting go, catching)
 """
 from __future__ import annotations
 
@@ -88,6 +89,12 @@ def _scalars(rr: Any, rec: Any, path: str, t: np.ndarray, v: np.ndarray) -> int:
     return len(t)
 
 
+def _event_lines(events: list[dict], kind: str, level: str) -> list[tuple[float, str, str]]:
+    """Events of one kind as log lines: `kind key=value ...`."""
+    return [(e["time_s"], level, kind + " " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("time_s", "event")))
+            for e in events if e.get("event") == kind]
+
+
 def _text(rr: Any, rec: Any, path: str, rows: list[tuple[float, str, str]]) -> int:
     if not rows:
         return 0
@@ -109,7 +116,8 @@ def blueprint() -> Any:
                 rrb.TextLogView(origin="/log/all", name="Log"),
                 rrb.TextLogView(origin="/log/measurements", name="Measurements"),
                 rrb.TextLogView(origin="/log/faults", name="Injected faults"),
-                row_shares=[3, 2, 1, 1]),
+                rrb.TextLogView(origin="/log/stand", name="Take-off stand"),
+                row_shares=[3, 2, 1, 1, 1]),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="/attitude", name="Attitude: truth, FC estimate, set-point (deg)"),
                 rrb.TimeSeriesView(origin="/actuators", name="Thrust (N) and tilt (deg)"),
@@ -198,9 +206,8 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
              f"{'PASS' if e.get('passed') else 'FAIL'}")
             for e in run.events if e.get("event") == "measurement"]
     rows["/log/measurements"] = _text(rr, rec, "log/measurements", meas)
-    faults = [(e["time_s"], "WARN", "fault " + " ".join(f"{k}={v}" for k, v in e.items() if k not in ("time_s", "event")))
-              for e in run.events if e.get("event") == "fault"]
-    rows["/log/faults"] = _text(rr, rec, "log/faults", faults)
+    rows["/log/faults"] = _text(rr, rec, "log/faults", _event_lines(run.events, "fault", "WARN"))
+    rows["/log/stand"] = _text(rr, rec, "log/stand", _event_lines(run.events, "stand", "INFO"))
     rec.flush()
     if out is not None:
         rec.disconnect()

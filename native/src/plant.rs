@@ -292,7 +292,10 @@ pub struct Plant {
     volt_max_v: f64,
     v_ref_v: f64,
     tilt_slew_rad: f64,  // the servo's rate limit over one control period
+    tilt_rate_rad_s: f64,
+    h_s: f64,            // one physics step, s: a SITL frame's substeps slew over n x h
     tilt_setpoint: [f64; 2],
+    tilt_target: [f64; 2],  // what the servos are asked for, after faults: slewed to as physics steps
     thrust_scale: [f64; 2],
     servo_stuck: [bool; 2],
     held_tilt: [Option<f64>; 2],
@@ -381,7 +384,8 @@ impl Plant {
             lib, model: model_addr as *const c_void, data: data_addr as *mut c_void, a, ix, substeps, dt_s,
             gear: c("gear_ratio")?, thrust_max_n: c("thrust_max_n")?, tilt_range_rad: c("tilt_range_rad")?,
             volt_max_v: c("wheel_voltage_max_v")?, v_ref_v: c("thrust_reference_voltage_v")?,
-            tilt_slew_rad: c("tilt_rate_max_rad_s")? * dt_s, tilt_setpoint: [0.0; 2], thrust_scale: [1.0; 2],
+            tilt_slew_rad: c("tilt_rate_max_rad_s")? * dt_s, tilt_rate_rad_s: c("tilt_rate_max_rad_s")?,
+            h_s: dt_s / substeps as f64, tilt_setpoint: [0.0; 2], tilt_target: [0.0; 2], thrust_scale: [1.0; 2],
             servo_stuck: [false; 2], held_tilt: [None; 2], power, battery, soc_initial, sensors, refill,
             last_power: Vec::new(),
         };
@@ -407,8 +411,8 @@ impl Plant {
     /// Controls -> actuator set-points for the next control period, as the drivers do it:
     /// throttle 0..1 gives thrust T_max (u V / V_ref)^2 at the pack's voltage V; tilt -1..1 of
     /// the servo's range; wheel duty -1..1 of the driver's voltage (the pack, clamped to the
-    /// motor's rating). Then the actuator faults, and the servo's rate limit on its set-point.
-    /// Returns the command after the faults: thrust N x2, tilt rad x2, wheel V x2.
+    /// motor's rating). Then the actuator faults. The servos slew to their angle as physics
+    /// time passes (`step`), whatever the rate of these calls. Returns the command after the faults: thrust N x2, tilt rad x2, wheel V x2.
     fn actuate(&mut self, throttle: (f64, f64), tilt_units: (f64, f64), wheel_duty: (f64, f64)) -> [f64; 6] {
         let clamp = |v: f64, lo: f64, hi: f64| if v < lo { lo } else if v > hi { hi } else { v };
         let t = [clamp(throttle.0, 0.0, 1.0), clamp(throttle.1, 0.0, 1.0)];
@@ -433,15 +437,12 @@ impl Plant {
                 thrust[i] *= self.thrust_scale[i];
             }
         }
-        let slew = self.tilt_slew_rad;
+        self.tilt_target = tilt;
         for i in 0..2 {
-            let sp = self.tilt_setpoint[i] + (tilt[i] - self.tilt_setpoint[i]).min(slew).max(-slew);
-            self.tilt_setpoint[i] = sp;
             // SAFETY: checked indices into live arrays
             unsafe {
                 *self.a.ctrl.add(self.ix.ctrl_thrust[i]) = thrust[i];
                 *self.a.ctrl.add(self.ix.ctrl_wheel[i]) = wheel[i];
-                *self.a.ctrl.add(self.ix.ctrl_tilt[i]) = sp;
             }
         }
         [thrust[0], thrust[1], tilt[0], tilt[1], wheel[0], wheel[1]]
@@ -454,6 +455,15 @@ impl Plant {
     fn step(&mut self, py: Python<'_>, time_s: f64, substeps: Option<u32>, dt_s: Option<f64>) -> Vec<f64> {
         let (m, d, step) = (self.model as usize, self.data as usize, self.lib.mj_step);
         let n = substeps.unwrap_or(self.substeps);
+        // the servos' rate limit over the physics time this call steps, not per call: SITL
+        // sends a frame per physics step, the bench one per control period
+        let slew = if substeps.is_none() { self.tilt_slew_rad } else { self.tilt_rate_rad_s * n as f64 * self.h_s };
+        for i in 0..2 {
+            let sp = self.tilt_setpoint[i] + (self.tilt_target[i] - self.tilt_setpoint[i]).min(slew).max(-slew);
+            self.tilt_setpoint[i] = sp;
+            // SAFETY: a checked index into a live array
+            unsafe { *self.a.ctrl.add(self.ix.ctrl_tilt[i]) = sp };
+        }
         py.detach(move || {
             for _ in 0..n {
                 // SAFETY: a live mjModel/mjData pair of this library's version (Python holds them).
@@ -530,7 +540,7 @@ impl Plant {
         out
     }
 
-    /// The servos' rate-limited set-points as applied last period, rad.
+    /// The servos' rate-limited set-points as the last `step` applied them, rad.
     #[getter]
     fn tilt_setpoint_rad(&self) -> (f64, f64) {
         (self.tilt_setpoint[0], self.tilt_setpoint[1])
@@ -551,6 +561,7 @@ impl Plant {
     /// After mj_resetData: the servos' set-points back to zero.
     fn reset_actuators(&mut self) {
         self.tilt_setpoint = [0.0; 2];
+        self.tilt_target = [0.0; 2];
         self.held_tilt = [None; 2];
     }
 

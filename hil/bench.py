@@ -111,7 +111,7 @@ class Bench:
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
             signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
-        self.pacing: Pacing = make_pacing(self, self.target.lockstep)  # hil/pacing.py: lockstep or real time
+        self.pacing: Pacing = make_pacing(self, self.target.pacing)  # hil/pacing.py: lockstep, real time, SITL
         self.vehicle: GcsPeer = make_client(config.gcs_client, self)
         self.timing = Timing()
         self.recorder: McapRecorder | None = None
@@ -212,8 +212,9 @@ class Bench:
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.pacing.lockstep) if self.signing else None
-        self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
-                                            signing=signing)
+        if links.hil is not None:
+            self.endpoint = hil.MavlinkEndpoint(links.hil, hil.SIM_SYSTEM_ID, hil.SIM_COMPONENT_ID, tap=self._tap,
+                                                signing=signing)
         self.pacing.attach()  # before any link fault: faults act on what the pacing writes
         if self.config.hil_link_faults is not None:
             self.inject(LinkFault("hil", self.config.hil_link_faults))
@@ -226,7 +227,8 @@ class Bench:
             self.can_nodes.bus_kwargs = links.can_join or {}
         # the bench's own hub moves only when the bench serves it; it also takes bus faults
         self._can_hub = links.can if isinstance(links.can, HubBus) else None
-        self._await_heartbeat()
+        if self.target.heard_on_hil():
+            self._await_heartbeat()
         self.target.link_up()
         self.vehicle.connect()
 
@@ -466,7 +468,7 @@ class Bench:
         """One control period, read as dm_control's: before the step (the FC's life, sense,
         send, record), the exchange with the FC as the pacing paces it, the physics steps,
         after the step. Each part is one method below, in this order."""
-        assert self._started and self.endpoint is not None, "Bench.start() first"
+        assert self._started, "Bench.start() first"
         tm, pc = self.timing, time.perf_counter
         c0, t0 = time.thread_time(), pc()
         self.pacing.begin(self.physics.time_s)
@@ -480,22 +482,13 @@ class Bench:
         self._send(t_us, s, fresh, send_range, fc_up)
         t2 = pc()
         self._record(t_us, s)
-        t3 = pc()
-        hil_controls = self.pacing.controls(t_us, fc_up)
-        controls = self._exchange(t_us, fc_up, hil_controls)
-        t4 = pc()
-        self._apply(t_us, controls, hil_controls)
-        t5 = pc()
-        self._physics_step(t_us)
-        t6 = pc()
+        tm.record_s += pc() - t2
+        self.pacing.period(t_us, fc_up, t2)  # the exchange with the FC as it paces it, actuators, physics
         self._after_step()
+        t6 = pc()
         tm.cycles += 1
         tm.sensors_s += t1 - t0
         tm.send_s += t2 - t1
-        tm.record_s += t3 - t2
-        tm.reply_s += t4 - t2
-        tm.apply_s += t5 - t4
-        tm.physics_s += t6 - t5
         tm.wall_s += t6 - t0
         tm.cpu_s.append(time.thread_time() - c0)
         tm.sim_s += self.physics.control_period_s
@@ -542,8 +535,9 @@ class Bench:
         msgs, self._queue = self._queue, []
         if msgs:
             self._said(msgs)
+        if self.endpoint is None:  # the FC takes its physics another way (the pacing's)
+            return
         msgs += self._period_messages(t_us, s, fresh, send_range)
-        assert self.endpoint is not None
         try:
             if fc_up:
                 self.endpoint.send(msgs)
@@ -590,11 +584,15 @@ class Bench:
             self._next_link_stats_us = t_us + 1_000_000
             rec.json("link_stats", t_ns, {"time_s": t_ns * 1e-9, **self._link_stats()})
 
+    def _hear_gcs(self, fc_up: bool) -> None:
+        """The FC's GCS traffic of this cycle, which it sent before its reply."""
+        if self.gcs is not None and fc_up:
+            self._hear(self.gcs.drain())
+
     def _exchange(self, t_us: int, fc_up: bool, hil_controls: list[float]) -> PlantControls:
         """After the FC's HIL reply: its GCS traffic of this cycle, and the servo and wheel
         commands, which come from the CAN bus when there is one, not from HIL."""
-        if self.gcs is not None and fc_up:  # the FC sent this cycle's GCS traffic before its HIL reply
-            self._hear(self.gcs.drain())
+        self._hear_gcs(fc_up)
         nodes = self.can_nodes
         if nodes is None:
             return plant_controls(hil_controls)
@@ -666,10 +664,12 @@ class Bench:
         return out
 
     def _fc_error(self, t_us: int, why: str) -> FcLinkError:
-        assert self.endpoint is not None
         health = self.target.health()
         detail = f"; {health}" if health and health not in why else ""
         self.event("fc_lost", reason=why)
+        if self.endpoint is None:
+            return FcLinkError(f"flight controller {self.target.describe()}: waiting for its commands of the "
+                               f"period at time_usec={t_us}: {why}{detail}")
         return FcLinkError(
             f"flight controller link {self.endpoint.link.url} ({self.target.describe()}): waiting for "
             f"HIL_ACTUATOR_CONTROLS time_usec={t_us}: {why}{detail}; last frame received: "

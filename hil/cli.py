@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
                        help="with --stand: thrust / weight at which the stand lets go (default 0.9)")
         p.add_argument("--stand-catch", type=float, metavar="M",
                        help="with --stand: catch the robot again when it comes down to within M metres of where "
-                            "it stood, with thrust under half its weight (a landing onto the stand)")
+                            "it stood, with thrust under 0.8 of its weight (a landing onto the stand)")
     s.add_argument("--signing-key", help="MAVLink 2 signing on the FC links, with this key file")
     s.set_defaults(func=cmd_serve)
     j.set_defaults(func=cmd_sitl_json)

@@ -75,6 +75,9 @@ class SensorFault(Fault):
         _one_of("sensor fault: kind", self.kind, KINDS)
         if not math.isfinite(self.value):
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: value must be finite, got {self.value!r}")
+        if bench.endpoint is None:
+            raise ValueError(f"sensor fault {self.sensor} {self.kind}: the sensor models' faults act on the HIL "
+                             f"link's sensors, and {bench.target.describe()} has no HIL link")
 
     def start(self, bench: "Bench") -> None:
         bench.sensor_faults.set(self.sensor, self.kind, self.value)

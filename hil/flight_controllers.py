@@ -6,6 +6,7 @@ Targets are registered by name, like python-can interfaces.
 """
 from __future__ import annotations
 
+import importlib
 import json
 import subprocess
 import sys
@@ -27,7 +28,7 @@ class FcTargetError(RuntimeError):
 @dataclass
 class FcLinks:
     """The bench's ends of the links to one FC."""
-    hil: Link
+    hil: Link | None           # the HIL link; None for firmware that takes its physics another way (SITL JSON)
     gcs: Link | None = None     # the ground-station port, where the bench plays the pilot
     can: can.BusABC | None = None  # the actuator CAN bus, for the bench's nodes, if there is one
     can_join: dict | None = None   # python-can keywords with which another process joins that bus
@@ -46,6 +47,21 @@ class FcTarget(ABC):
 
     lockstep: bool = True
     own_gcs_links: bool = False   # can send its GCS traffic to given addresses itself (TargetOptions.gcs_urls)
+    firmware: str = "doublebee"   # whose modes and parameters it speaks: plans mark another (pytest.mark.firmware)
+
+    def unavailable(self) -> str | None:
+        """Why this target cannot run on this machine (a plan is skipped with it), or None."""
+        return None
+
+    @property
+    def pacing(self) -> str:
+        """How the bench paces this FC (hil/pacing.py): lockstep or real time on the HIL link."""
+        return "lockstep" if self.lockstep else "realtime"
+
+    def heard_on_hil(self) -> bool:
+        """Whether the bench waits for the FC's first HEARTBEAT on the HIL link before the
+        first period (firmware that paces the physics itself boots in sim time instead)."""
+        return True
 
     @abstractmethod
     def open(self) -> FcLinks:
@@ -86,14 +102,22 @@ def register_target(name: str) -> Callable:
     return deco
 
 
+# targets in modules of their own, imported when first asked for
+_LAZY_TARGETS = {"ardupilot-sitl": "hil.ardupilot"}
+
+
 def check_target_spec(spec: str) -> Callable[[str, Path, TargetOptions], FcTarget]:
     """The factory for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets.
     A bare device path (`/dev/ttyACM0,921600`) means `serial:`, as in MAVProxy."""
     if spec.startswith("/"):
         return _TARGETS["serial"]
-    factory = _TARGETS.get(spec.partition(":")[0])
+    name = spec.partition(":")[0]
+    if name not in _TARGETS and name in _LAZY_TARGETS:
+        importlib.import_module(_LAZY_TARGETS[name])  # registers itself
+    factory = _TARGETS.get(name)
     if factory is None:
-        raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(sorted(_TARGETS))}")
+        known = sorted(set(_TARGETS) | set(_LAZY_TARGETS))
+        raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(known)}")
     return factory
 
 
@@ -251,8 +275,9 @@ class LoopbackFc(FcTarget):
 class SitlJsonFc(FcTarget):
     """ArduPilot SITL over its JSON backend (`sitl-json:HOST[:PORT]`, hil/sitl_json.py).
 
-    SITL is the FC and paces the physics itself, one step per servo frame, so it is served by
-    `hil serve --fc sitl-json`, not stepped by a Bench; its MAVLink ports are its own."""
+    SITL, started by someone else, is the FC and paces the physics itself, one step per servo
+    frame: it is served by `hil serve --fc sitl-json`. For plans, the bench starts SITL itself
+    (`--fc ardupilot-sitl`, hil/ardupilot.py)."""
 
     lockstep = False
 
@@ -261,9 +286,8 @@ class SitlJsonFc(FcTarget):
 
     def open(self) -> FcLinks:
         raise FcTargetError(
-            f"--fc sitl-json:{self.args}: ArduPilot SITL paces the physics over its JSON backend; serve it with "
-            f"`hil serve --fc sitl-json` and connect to SITL's own MAVLink port (test plans against SITL are "
-            f"not supported yet: docs/sitl.md)")
+            f"--fc sitl-json:{self.args}: a SITL someone else started is served by `hil serve --fc sitl-json`; "
+            f"for plans the bench starts ArduPilot SITL itself: --fc ardupilot-sitl (docs/sitl.md)")
 
     def health(self) -> str | None:
         return None

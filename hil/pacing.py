@@ -16,8 +16,15 @@
   and sim time goes on from where it was, so a pause costs real-time factor, never a burst
   to the FC. Each deadline passed that way counts as missed, as the native floor counts.
 
-Both are used by `Bench.step` the same way: `begin(sim_time_s)` before the period's frames,
-`controls(t_us, fc_up)` after them.
+- `SitlJsonPacing`: ArduPilot SITL paces the physics itself over its JSON backend
+  (hil/sitl_json.py). It sends a servo frame and waits for the physics' reply before its next
+  one, at SIM_RATE_HZ (1200 Hz, three frames a 400 Hz period). The bench's period is the frames
+  that fill it: each is taken, applied and stepped as it comes, one physics step each.
+
+All are used by `Bench.step` the same way: `begin(sim_time_s)` before the period's frames,
+`period(t_us, fc_up, written_s)` after them: the exchange with the FC, the actuators and the
+physics. The HIL pacings share one `period`: `controls(t_us, fc_up)`, then the bench's CAN
+exchange, actuators and physics step.
 """
 from __future__ import annotations
 
@@ -31,6 +38,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import sched
 from bridges.link import LOCKSTEP_SPIN_S, Link, LinkClosedError, LinkError, Wait
+
+from .sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer, SitlRateError
 
 if TYPE_CHECKING:
     from .bench import Bench
@@ -56,6 +65,20 @@ class Pacing(ABC):
     @abstractmethod
     def controls(self, t_us: int, fc_up: bool) -> list[float]:
         """After the period's frames are written: the HIL controls this period applies."""
+
+    def period(self, t_us: int, fc_up: bool, written_s: float) -> None:
+        """After the period's frames are written (perf_counter `written_s`): this period's
+        controls from the FC, the CAN commands, the actuators, the physics."""
+        b, tm, pc = self.bench, self.bench.timing, time.perf_counter
+        hil_controls = self.controls(t_us, fc_up)
+        controls = b._exchange(t_us, fc_up, hil_controls)
+        t0 = pc()
+        b._apply(t_us, controls, hil_controls)
+        t1 = pc()
+        b._physics_step(t_us)
+        tm.reply_s += t0 - written_s
+        tm.apply_s += t1 - t0
+        tm.physics_s += pc() - t1
 
     def reset_replies(self) -> None:
         """A restarted FC: forget the replies awaited from its previous life."""
@@ -306,5 +329,59 @@ class RealtimePacing(Pacing):
             self._sched = None
 
 
-def make_pacing(bench: "Bench", lockstep: bool) -> Pacing:
-    return (LockstepPacing if lockstep else RealtimePacing)(bench)
+class SitlJsonPacing(Pacing):
+    """ArduPilot SITL's own lockstep over its JSON backend: the period's servo frames, each
+    applied and stepped as it comes (hil/sitl_json.py), then SITL's MAVLink of the period."""
+
+    lockstep = True
+
+    def __init__(self, bench: "Bench") -> None:
+        super().__init__(bench)
+        self.server: SitlJsonServer | None = None
+
+    def attach(self) -> None:
+        b = self.bench
+        sock = getattr(b.target, "json_socket", None)
+        if sock is None:
+            raise LinkError(f"{b.target.describe()}: no JSON physics socket to serve")
+        self.server = SitlJsonServer(b.plant, ServoMap.load(getattr(b.target, "servo_map", DEFAULT_SERVO_MAP)),
+                                     sock=sock, recorder=b.recorder, bench_rate_hz=b.params.physics.control_rate_hz)
+
+    def begin(self, sim_time_s: float) -> None:
+        return None
+
+    def controls(self, t_us: int, fc_up: bool) -> list[float]:
+        raise NotImplementedError("SITL's commands are PWM frames, applied as they come (period())")
+
+    def period(self, t_us: int, fc_up: bool, written_s: float) -> None:
+        b, srv, pc = self.bench, self.server, time.perf_counter
+        assert srv is not None
+        end_s = (t_us + b._period_us) * 1e-6 - 1e-9
+        deadline = pc() + b.config.fc_timeout_s
+        while b.physics.time_s < end_s:
+            try:
+                served = srv.serve_once(min(0.1, max(0.0, deadline - pc())))
+            except SitlRateError as exc:
+                raise b._fc_error(t_us, str(exc)) from exc
+            if served:
+                deadline = pc() + b.config.fc_timeout_s
+                continue
+            reason = b.target.health()
+            if reason or pc() >= deadline:
+                raise b._fc_error(t_us, reason or f"no servo frame within {b.config.fc_timeout_s} s (wall)")
+        b.timing.reply_s += pc() - written_s
+        b._hear_gcs(fc_up)
+
+    def stats(self) -> dict:
+        st = self.server.stats if self.server is not None else None
+        return {} if st is None else {"frames": st.frames, "placeholders": st.placeholders, "duplicates": st.duplicates,
+                                      "lost": st.lost, "resets": st.resets, "bad_packets": st.bad_packets}
+
+
+_PACINGS: dict[str, type[Pacing]] = {"lockstep": LockstepPacing, "realtime": RealtimePacing,
+                                     "sitl-json": SitlJsonPacing}
+
+
+def make_pacing(bench: "Bench", name: str) -> Pacing:
+    """The pacing a target asks for (FcTarget.pacing)."""
+    return _PACINGS[name](bench)

@@ -45,6 +45,27 @@ def stand_up_and_arm(bench: "Bench", vehicle: "GroundStation | None" = None, mod
         bench.release()
 
 
+def arm_when_ready(bench: "Bench", vehicle: "GroundStation", mode: int, timeout_s: float = 90.0) -> float:
+    """Another firmware's arming, as a pilot does it: wait for its first HEARTBEAT, throttle
+    down, select `mode` and try to arm once a second of sim time until its pre-arm checks
+    pass (ArduCopter's EKF, gyros and GPS settle in 20-30 s of sim time after boot). Returns
+    the sim time at which it armed; TimeoutError with its last STATUSTEXT otherwise."""
+    from .vehicle import VehicleCommandError
+    t0 = bench.time_s
+    bench.run_until(lambda: getattr(vehicle, "heartbeats", 1) > 0, timeout_s, "the FC's first HEARTBEAT")
+    vehicle.set_sticks(throttle=0.0)
+    while True:
+        try:
+            vehicle.set_mode(mode)  # type: ignore[arg-type]
+            vehicle.arm()
+            return bench.time_s
+        except (VehicleCommandError, TimeoutError):
+            if bench.time_s - t0 > timeout_s:
+                last = vehicle.status_texts[-1] if vehicle.status_texts else "no STATUSTEXT"
+                raise TimeoutError(f"not armed within {timeout_s} s of sim time; last: {last}") from None
+            bench.run_for(1.0)
+
+
 @dataclass
 class AltitudePilot:
     hover_throttle: float

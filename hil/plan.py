@@ -7,13 +7,16 @@ Plans import only `hil`, the standard library and pytest, never `bridges`, `pyma
 What the wire, the sim or the firmware offer a plan reaches it through here, so a plan reads
 the same whatever is behind the bench, and this module is the one place to change if it moves.
 
-- the vehicle's vocabulary: `Mode` (HEARTBEAT.custom_mode), `MavResult` (COMMAND_ACK.result),
-  `MavCmd` (the COMMAND_LONG ids plans send with `vehicle.try_command`);
+- the vehicle's vocabulary: `Mode` (HEARTBEAT.custom_mode), `CopterMode` (ArduCopter's, for
+  `--fc ardupilot-sitl`), `MavResult` (COMMAND_ACK.result), `MavCmd` (the COMMAND_LONG ids
+  plans send with `vehicle.try_command`);
+- the world: `StandConfig`, for `bench.stand(pitch_rad, config)` (sim_server/stand.py);
 - faults, for `bench.inject(fault, at_s=None, for_s=None)` and `bench.end_fault(fault)`
   (hil/fault_injector.py): `SensorFault`, `ActuatorFault`, `CanNodeFault`, `CanBusFault`,
   `FcRestart`, `LinkFault` (with `LinkFaults`, what a link fault applies);
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
-- the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`;
+- the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`,
+  `arm_when_ready` (another firmware's pre-arm checks);
 - signal measures on sim-time traces: `settle_time_s`, `rms`, `overshoot`, `window`,
   `step_response` (hil/analysis.py).
 """
@@ -26,9 +29,11 @@ from typing import TYPE_CHECKING
 from bridges.faults import LinkFaults
 from bridges.mavlink_hil import Mode
 
+from sim_server.stand import StandConfig
+
 from .analysis import overshoot, rms, settle_time_s, step_response, window
 from .fault_injector import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
-from .pilot import GYRO_CAL_S, AltitudePilot, roll_pitch_deg, stand_up_and_arm
+from .pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
 
 if TYPE_CHECKING:
     from sim_server.physics import GroundTruth
@@ -36,12 +41,25 @@ if TYPE_CHECKING:
     from .bench import Bench
 
 __all__ = [
-    "Mode", "MavResult", "MavCmd", "LinkFaults",
+    "Mode", "CopterMode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
-    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg",
+    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
     "settle_time_s", "rms", "overshoot", "window", "step_response",
 ]
+
+
+class CopterMode(enum.IntEnum):
+    """ArduCopter's flight modes, as its HEARTBEAT.custom_mode and DO_SET_MODE's custom mode
+    (ArduCopter/mode.h; `vehicle.custom_mode` is the raw value heard)."""
+    STABILIZE = 0
+    ACRO = 1
+    ALT_HOLD = 2
+    AUTO = 3
+    GUIDED = 4
+    LOITER = 5
+    RTL = 6
+    LAND = 9
 
 
 class MavResult(enum.IntEnum):

@@ -18,7 +18,7 @@ from bridges.signing import SigningConfig, SigningError
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from .bench import Bench, BenchConfig
-from .flight_controllers import FcTargetError, check_target_spec
+from .flight_controllers import FcTargetError, check_target_spec, make_target
 from .html_report import write_html_report
 from .record import Measurement, PlanRecord, write_junit, write_report
 
@@ -76,6 +76,8 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: a HIL test plan; it runs against the --fc flight controller")
     config.addinivalue_line("markers", "gcs_client(name): the plan's ground station: pymavlink or mavsdk")
+    config.addinivalue_line("markers", "firmware(name): the firmware whose modes the plan flies: doublebee "
+                                       "(default: the emulated FC, a DoubleBee Cube) or ardupilot (--fc ardupilot-sitl)")
     config.stash[RECORDS] = []
     config.pluginmanager.register(_RecordCollector(config.stash[RECORDS]), "hil-record-collector")
     # wrong options fail once, in one line, before any plan runs
@@ -129,6 +131,14 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
     marker = request.node.get_closest_marker("gcs_client")
     client = opt("--gcs-client") or (marker.args[0] if marker else "pymavlink")
     key = opt("--signing-key")
+    wanted = request.node.get_closest_marker("firmware")
+    wanted_fw = wanted.args[0] if wanted else "doublebee"
+    target = make_target(opt("--fc"), out_dir)
+    if target.firmware != wanted_fw:
+        pytest.skip(f"a plan for {wanted_fw} firmware; --fc {opt('--fc')} runs {target.firmware}")
+    why = target.unavailable()
+    if why:
+        pytest.skip(why)
     b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
                           real_can_nodes=tuple(opt("--real-can-node")), gcs_client=client, plan=plan_record.name,
                           signing_key=Path(key) if key else None))

@@ -104,24 +104,42 @@ class SitlStats:
     last_bad: list[str] = field(default_factory=list)
 
 
+class SitlRateError(ValueError):
+    """SITL's frames do not divide the bench's control period."""
+
+
 class SitlJsonServer:
+    """The physics side of the JSON backend, one packet at a time.
+
+    Standalone (`hil serve --fc sitl-json`) it owns the world: it places the robot, resets it
+    when SITL restarts, and records the ground truth of every frame. Inside a bench
+    (`--fc ardupilot-sitl`, hil/pacing.py SitlJsonPacing) the bench owns the world and its
+    clock: `bench_rate_hz` is its control rate, which SITL's frame rate must be a whole
+    multiple of, and a SITL restart is an event, not a reset of the world."""
+
     def __init__(self, plant: Plant, servo_map: ServoMap, host: str = "127.0.0.1", port: int = 9002,
                  initial_pitch_rad: float = 0.0, stand: StandConfig | None = None,
-                 recorder: McapRecorder | None = None) -> None:
+                 recorder: McapRecorder | None = None, sock: socket.socket | None = None,
+                 bench_rate_hz: float | None = None) -> None:
         self.plant, self.physics, self.servo_map = plant, plant.physics, servo_map
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, port))
+        if sock is None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind((host, port))
+        self.sock = sock
         self.port = self.sock.getsockname()[1]
         self.stats = SitlStats()
         self.initial_pitch_rad = initial_pitch_rad
         self.stand_config = stand
         self.stand: Stand | None = None
         self.recorder = recorder
+        self.bench_rate_hz = bench_rate_hz
+        self.peer: tuple[str, int] | None = None  # where SITL sends from: replies go there
         self._last_frame: int | None = None
         self._last_reply = b""
         self._step_remainder = 0.0
         self._driven = False  # a frame with real outputs has come since the last (re)start
-        self._place()
+        if bench_rate_hz is None:
+            self._place()
 
     def _place(self) -> None:
         self.physics.place_on_wheels(self.initial_pitch_rad)
@@ -148,17 +166,23 @@ class SitlJsonServer:
                 st.last_bad.append(f"{len(data)} bytes, magic {data[:2].hex()}")
             return None
         _, frame_rate, frame_count, *pwm = pkt.unpack(data)
+        if self.bench_rate_hz is not None and (frame_rate % self.bench_rate_hz or frame_rate < self.bench_rate_hz):
+            raise SitlRateError(
+                f"ArduPilot SITL sends {frame_rate} frames/s, not a whole multiple of the bench's "
+                f"{self.bench_rate_hz:g} Hz control period: set SIM_RATE_HZ to "
+                f"{3 * self.bench_rate_hz:g} (fixtures/ardupilot/doublebee_bicopter.parm)")
         if self._last_frame is not None:
             if frame_count == self._last_frame:
                 st.duplicates += 1
                 return self._last_reply
-            if frame_count < self._last_frame:  # the SITL restarted: so does the world
+            if frame_count < self._last_frame:  # the SITL restarted
                 st.resets += 1
-                self.plant.reset()  # a restarted SITL starts on a fresh pack too
-                self._step_remainder = 0.0
                 self._driven = False
                 self._event("sitl_restart", frame_count=frame_count)
-                self._place()
+                if self.bench_rate_hz is None:  # standalone: so does the world, on a fresh pack
+                    self.plant.reset()
+                    self._step_remainder = 0.0
+                    self._place()
             elif frame_count > self._last_frame + 1:
                 st.lost += frame_count - self._last_frame - 1
         self._last_frame = frame_count
@@ -184,7 +208,8 @@ class SitlJsonServer:
             rec.proto_flat("actuators", t_ns, [t_ns * 1e-9, *cmd, *controls.throttle, *controls.tilt_units,
                                                *controls.wheel_duty])
             rec.proto_flat("power", t_ns, power)
-            rec.proto_flat("ground_truth", now_ns, gt)
+            if self.bench_rate_hz is None:  # a bench records the truth once a period itself
+                rec.proto_flat("ground_truth", now_ns, gt)
             rec.raw("sitl_tx", now_ns, self._last_reply)
             rec.maybe_flush(now_ns)
         return self._last_reply
@@ -234,6 +259,7 @@ class SitlJsonServer:
             data, peer = self.sock.recvfrom(65536)
         except socket.timeout:
             return False
+        self.peer = peer
         reply = self.handle(data)
         if reply is not None:
             self.sock.sendto(reply, peer)

@@ -183,6 +183,7 @@ class Vehicle(GroundStation):
     def __init__(self, bench: BenchPort) -> None:
         self._bench = bench
         self.mode: Mode | None = None
+        self.custom_mode: int | None = None  # HEARTBEAT.custom_mode as heard (another firmware's modes)
         self.armed = False
         self.heartbeats = 0
         self.last_heartbeat_s = math.nan   # sim time of the FC's last HEARTBEAT heard
@@ -202,6 +203,7 @@ class Vehicle(GroundStation):
         if t == "HEARTBEAT" and msg.get_srcComponent() == hil.FC_COMPONENT_ID:
             self.heartbeats += 1
             self.last_heartbeat_s = self._bench.time_s
+            self.custom_mode = msg.custom_mode
             try:
                 mode = Mode(msg.custom_mode)
             except ValueError:

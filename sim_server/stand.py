@@ -14,15 +14,17 @@ wire's command, so the stand works the same under every flight controller.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from .physics import DoubleBeePhysics, GroundTruth
+if TYPE_CHECKING:  # for annotations only: a plan that imports StandConfig loads no MuJoCo
+    from .physics import DoubleBeePhysics, GroundTruth
 
 
 @dataclass(frozen=True)
 class StandConfig:
     release_thrust_fraction: float = 0.9   # let go when total thrust >= this x weight
     catch_within_m: float | None = None    # catch again this close (m) above the CG height it stood at
-    catch_thrust_fraction: float = 0.5     # ... while total thrust < this x weight
+    catch_thrust_fraction: float = 0.8     # ... while total thrust < this x weight (below the release: no chatter)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.release_thrust_fraction <= 2.0:
@@ -37,7 +39,7 @@ class StandConfig:
 class Stand:
     """Holds the robot until thrust lifts it, and catches it again if so configured."""
 
-    def __init__(self, physics: DoubleBeePhysics, config: StandConfig = StandConfig()) -> None:
+    def __init__(self, physics: "DoubleBeePhysics", config: StandConfig = StandConfig()) -> None:
         self.physics = physics
         self.config = config
         m = physics.model
@@ -53,7 +55,7 @@ class Stand:
         if self.stood_at_m is None:
             self.stood_at_m = float(self.physics.data.xpos[self.physics.chassis_id][2])
 
-    def tick(self, gt: GroundTruth) -> str | None:
+    def tick(self, gt: "GroundTruth") -> str | None:
         """After a physics step: "release" or "catch" when the stand lets go or catches."""
         thrust_n = gt.thrust_n[0] + gt.thrust_n[1]
         c = self.config

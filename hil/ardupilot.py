@@ -1,0 +1,188 @@
+"""Real ArduPilot firmware as the flight controller: ArduCopter SITL on the bench's physics.
+
+`--fc ardupilot-sitl[:BINARY][,instance=N][,speedup=S]` starts the SITL binary (from BINARY,
+else $ARDUPILOT_SITL, else ../shared/ardupilot/arducopter) in a scratch folder of the run, with
+ArduPilot's copter SITL defaults and the project's `fixtures/ardupilot/doublebee_bicopter.parm`.
+The bench is its JSON physics server (hil/sitl_json.py, paced by hil/pacing.py SitlJsonPacing):
+SITL paces the simulation, three servo frames a 400 Hz period. SITL's own MAVLink (SERIAL0, TCP
+5760 + 10 x instance) is the bench's ground-station link, so plans drive it with the usual
+clients and ArduCopter's flight modes (hil.plan `CopterMode`). The JSON port is a free one of the bench's
+(`--sim-port-out`), and the instance is the first whose TCP ports are free, so runs can be side
+by side.
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+import socket
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+from bridges.link import Link, LinkError, open_link
+
+from .flight_controllers import FcLinks, FcTarget, FcTargetError, TargetOptions, register_target
+from .sitl_json import DEFAULT_SERVO_MAP
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED_BINARY = ROOT.parent / "shared" / "ardupilot" / "arducopter"
+PARAMS = ROOT / "fixtures" / "ardupilot" / "doublebee_bicopter.parm"
+SITL_DEFAULTS = "copter-sitl-defaults.parm"   # ArduPilot's own, shipped beside the binary
+SERIAL0_BASE_PORT = 5760                       # SITL's SERIAL0 (MAVLink) on TCP, + 10 x instance
+CONNECT_TIMEOUT_S = 20.0
+
+
+def find_binary(given: str = "") -> tuple[Path | None, list[str]]:
+    """The SITL binary and where it was looked for: `given`, $ARDUPILOT_SITL, ../shared."""
+    looked = []
+    for source, path in (("--fc", given), ("$ARDUPILOT_SITL", os.environ.get("ARDUPILOT_SITL", "")),
+                         ("shared", str(SHARED_BINARY))):
+        if not path:
+            looked.append(f"{source} (not set)")
+            continue
+        looked.append(f"{source} {path}")
+        p = Path(path)
+        if p.is_file() and os.access(p, os.X_OK):
+            return p, looked
+    return None, looked
+
+
+def _tcp_port_free(port: int) -> bool:
+    """Whether SITL could bind this port as it does (any address, SO_REUSEADDR: a port a
+    finished run left in TIME_WAIT is free to it, one that another SITL listens on is not)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+@register_target("ardupilot-sitl")
+class ArduPilotSitlFc(FcTarget):
+    """ArduCopter SITL, started by the bench, on its JSON physics."""
+
+    lockstep = True
+    firmware = "ardupilot"
+
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
+        items = [a for a in args.split(",") if a]
+        opts = dict(a.split("=", 1) for a in items if "=" in a)
+        given = next((a for a in items if "=" not in a), "")
+        unknown = set(opts) - {"instance", "speedup"}
+        if unknown:
+            raise FcTargetError(f"--fc ardupilot-sitl:{args}: unknown option {sorted(unknown)[0]!r} "
+                                f"(known: instance=N, speedup=S)")
+        try:
+            self.instance = int(opts["instance"]) if "instance" in opts else None
+            # as fast as the bench answers, or wall-clock paced when asked for real time (hil serve)
+            self.speedup = float(opts.get("speedup", 1 if options.realtime else 100))
+        except ValueError as exc:
+            raise FcTargetError(f"--fc ardupilot-sitl:{args}: {exc}") from None
+        self.binary, self.looked = find_binary(given)
+        self.workdir = workdir / "ardupilot"
+        self.servo_map = DEFAULT_SERVO_MAP
+        self.json_socket: socket.socket | None = None
+        self.proc: subprocess.Popen | None = None
+        self.gcs: Link | None = None
+        self.log_path = self.workdir / "arducopter.log"
+        self._lock = None  # the instance's lock file, while this bench has it
+
+    @property
+    def pacing(self) -> str:
+        return "sitl-json"
+
+    def heard_on_hil(self) -> bool:
+        return False  # SITL boots in sim time: its HEARTBEAT comes once the physics runs
+
+    def unavailable(self) -> str | None:
+        if self.binary is None:
+            return "ArduPilot SITL binary not found; looked at: " + "; ".join(self.looked)
+        return None
+
+    def _pick_instance(self) -> int:
+        """The first instance no other bench holds (a lock file each: SITL stops listening once
+        connected, so a port in use by another run can look free) whose ports are free."""
+        if self.instance is not None:
+            return self.instance
+        for i in range(0, 32):
+            lock = open(Path(tempfile.gettempdir()) / f"doublebee-ardupilot-sitl-{i}.lock", "w")
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                lock.close()
+                continue
+            if all(_tcp_port_free(SERIAL0_BASE_PORT + 10 * i + k) for k in (0, 2, 3)):
+                self._lock = lock  # held until close()
+                return i
+            lock.close()
+        raise FcTargetError("ArduPilot SITL: no free instance (TCP 5760 + 10 x N, N < 32)")
+
+    def open(self) -> FcLinks:
+        why = self.unavailable()
+        if why:
+            raise FcTargetError(why)
+        defaults = self.binary.parent / SITL_DEFAULTS
+        if not defaults.exists():
+            raise FcTargetError(f"ArduPilot SITL: {defaults} missing (ArduPilot's copter SITL defaults, "
+                                f"Tools/autotest/default_params/copter.parm)")
+        if self.workdir.exists():
+            shutil.rmtree(self.workdir)  # eeprom.bin, logs/: a run starts from the parameter files alone
+        self.workdir.mkdir(parents=True)
+        self.json_socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.json_socket.bind(("127.0.0.1", 0))
+        instance = self._pick_instance()
+        port = SERIAL0_BASE_PORT + 10 * instance
+        cmd = [str(self.binary), "--model", "JSON:127.0.0.1", "--speedup", f"{self.speedup:g}",
+               "--defaults", f"{defaults},{PARAMS}", "-I", str(instance), "-w",
+               "--sim-port-out", str(self.json_socket.getsockname()[1])]
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT)
+        # SITL waits for a connection on SERIAL0 before it starts; connect as soon as it listens
+        deadline = time.monotonic() + CONNECT_TIMEOUT_S
+        while True:
+            try:
+                self.gcs = open_link(f"tcp:127.0.0.1:{port}")
+                break
+            except LinkError as exc:
+                reason = self.health()
+                if reason or time.monotonic() > deadline:
+                    raise FcTargetError(f"ArduPilot SITL: its MAVLink on tcp:127.0.0.1:{port}: "
+                                        f"{reason or exc}") from None
+                time.sleep(0.05)
+        return FcLinks(None, self.gcs)
+
+    def health(self) -> str | None:
+        if self.proc is None:
+            return "ArduPilot SITL not started"
+        code = self.proc.poll()
+        if code is None:
+            return None
+        tail = self.log_path.read_text(errors="replace").strip().splitlines()[-3:] if self.log_path.exists() else []
+        return f"ArduPilot SITL (pid {self.proc.pid}) exited with code {code}" + (
+            f"; its log ends: {' | '.join(tail)}" if tail else "")
+
+    def close(self) -> dict:
+        if self.gcs is not None:
+            self.gcs.close()
+        if self.proc is not None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self._log.close()
+        if self.json_socket is not None:
+            self.json_socket.close()
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+        return {}
+
+    def describe(self) -> str:
+        return f"ArduPilot SITL {self.binary or '(binary not found)'} over JSON"

@@ -1,0 +1,67 @@
+"""The ArduPilot SITL target (hil/ardupilot.py) and its pacing (hil/pacing.py SitlJsonPacing):
+where the binary is looked for, bad options, SITL's frame rate against the bench's period, and
+the real ArduCopter booting on the bench's physics, recorded like any run. The flights
+themselves are plans: test_plans/test_ardupilot_*.py, `hil run --fc ardupilot-sitl`."""
+import struct
+
+import pytest
+
+from hil import ardupilot
+from hil.ardupilot import ArduPilotSitlFc, find_binary
+from hil.flight_controllers import FcTargetError
+from hil.sitl_json import MAGIC_16, ServoMap, SitlJsonServer, SitlRateError
+from sim_server.plant import Plant
+from sim_server.vehicle import load_vehicle
+
+BINARY, LOOKED = find_binary()
+needs_sitl = pytest.mark.skipif(BINARY is None, reason="ArduPilot SITL binary not found; looked at: " + "; ".join(LOOKED))
+
+
+def test_a_missing_binary_names_the_three_places_looked(tmp_path, monkeypatch):
+    monkeypatch.setenv("ARDUPILOT_SITL", str(tmp_path / "env-arducopter"))
+    monkeypatch.setattr(ardupilot, "SHARED_BINARY", tmp_path / "shared-arducopter")
+    target = ArduPilotSitlFc(str(tmp_path / "given-arducopter"), tmp_path)
+    why = target.unavailable()
+    assert why is not None
+    for place in ("--fc " + str(tmp_path / "given-arducopter"), "$ARDUPILOT_SITL " + str(tmp_path / "env-arducopter"),
+                  "shared " + str(tmp_path / "shared-arducopter")):
+        assert place in why
+    with pytest.raises(FcTargetError, match="binary not found"):
+        target.open()
+
+
+def test_bad_target_options_are_refused_in_one_line(tmp_path):
+    with pytest.raises(FcTargetError, match="unknown option 'rate'"):
+        ArduPilotSitlFc("rate=5", tmp_path)
+    with pytest.raises(FcTargetError, match="ardupilot-sitl:speedup=fast"):
+        ArduPilotSitlFc("speedup=fast", tmp_path)
+
+
+def test_sitl_frames_must_divide_the_bench_period():
+    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), ServoMap.load(), port=0, bench_rate_hz=400.0)
+    pkt = struct.pack("<HHI16H", MAGIC_16, 1000, 0, *([1500] * 16))
+    with pytest.raises(SitlRateError, match="1000 frames/s.*SIM_RATE_HZ to 1200"):
+        srv.handle(pkt)
+    assert srv.handle(struct.pack("<HHI16H", MAGIC_16, 1200, 1, *([1500] * 16))).startswith(b"\n{")
+    srv.close()
+
+
+@needs_sitl
+def test_real_arducopter_boots_on_the_bench_and_is_recorded(make_bench):
+    from hil.runfile import read_run
+    bench = make_bench(fc="ardupilot-sitl")
+    bench.stand(0.0)
+    v = bench.vehicle
+    bench.run_until(lambda: v.heartbeats > 0 and bench.time_s > 3.0, 30.0, "ArduPilot's HEARTBEAT, and its outputs")
+    assert v.custom_mode == 0 and not v.armed          # STABILIZE, disarmed, as it boots
+    assert bench.on_stand and abs(bench.plant.ground_truth().pitch_rad) < 0.01
+    stats = bench.pacing.stats()
+    # 1200 Hz frames: three a 400 Hz period, none lost; the first ~2 s are SITL's placeholders
+    assert stats["frames"] == round(bench.time_s * 1200) and stats["lost"] == 0 and stats["duplicates"] == 0
+    assert 0 < stats["placeholders"] < stats["frames"]
+    bench.close()
+    run = read_run(bench.mcap_path)
+    assert run.counts["/sitl/servo"] == run.counts["/sitl/state"] == stats["frames"]
+    assert run.counts["/sim/ground_truth"] == round(bench.time_s * 400)
+    assert [e["event"] for e in run.events if e["event"].startswith("sitl")] == ["sitl_outputs_ready"]
+    assert any(t.startswith("ArduPilot Ready") for t in v.status_texts)

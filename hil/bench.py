@@ -203,7 +203,8 @@ class Bench:
         if self.config.record:
             self.recorder = McapRecorder(self.mcap_path, {
                 "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,
-                "plan": self.config.plan, "gcs_client": self.config.gcs_client, "git_revision": git_revision(),
+                "plan": self.config.plan, "gcs_client": self.config.gcs_client, "firmware": self.target.firmware,
+                "git_revision": git_revision(),
                 "timestep_s": repr(self.params.physics.timestep_s),
                 "control_rate_hz": repr(self.params.physics.control_rate_hz)},
                 extra_metadata={"vehicle": vehicle_metadata(self.params.source), "versions": package_versions()},

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .runfile import RunData, read_run, roll_yaw_deg
+from .runfile import RunData, mode_names, read_run, roll_yaw_deg
 
 MODE_COLORS = {0: "#eeeeee", 1: "#d8ecd8", 2: "#d8e4f4", 3: "#f6e6c8", 4: "#f4d8d8"}
 MODE_NAMES = {0: "IDLE", 1: "GROUND", 2: "DECOUPLED", 3: "TRANSITION", 4: "AERIAL"}
@@ -54,7 +54,7 @@ def plot_run(run: RunData, title: str) -> bytes:
     if len(fc.get("time_s", ())):
         ax_att.plot(fc["time_s"], np.degrees(fc["theta_rad"]), label="pitch θ, FC estimate", color="C2", lw=0.8,
                     ls="--")
-        _shade_modes(axes, fc["time_s"], fc["mode"], t[-1] if len(t) else fc["time_s"][-1])
+        _shade_modes(axes, fc["time_s"], fc["mode"], t[-1] if len(t) else fc["time_s"][-1], mode_names(run))
     sp = run.columns.get("setpoints", {})
     if len(sp.get("time_s", ())):
         ax_att.step(sp["time_s"], np.degrees(sp["theta_rad"]), where="post", label="pitch θ, FC set-point",
@@ -105,7 +105,7 @@ def plot_run(run: RunData, title: str) -> bytes:
     return buf.getvalue()
 
 
-def _shade_modes(axes, t: np.ndarray, mode: np.ndarray, t_end: float) -> None:
+def _shade_modes(axes, t: np.ndarray, mode: np.ndarray, t_end: float, names: dict[int, str]) -> None:
     spans, start, cur = [], None, None
     for ti, m in zip(t, mode):
         if math.isnan(m) or m == cur:
@@ -122,7 +122,7 @@ def _shade_modes(axes, t: np.ndarray, mode: np.ndarray, t_end: float) -> None:
     span_s = max(t_end - t[0], 1e-9) if len(t) else 1.0
     for a, b, m in spans:
         if (b - a) / span_s >= 0.06:  # a label where it fits; the colours say the rest
-            top.text(a, 1.0, MODE_NAMES.get(int(m), str(int(m))), transform=top.get_xaxis_transform(), fontsize=7,
+            top.text(a, 1.0, names.get(int(m), str(int(m))), transform=top.get_xaxis_transform(), fontsize=7,
                      va="bottom")
 
 
@@ -184,7 +184,7 @@ td,th{{border:1px solid #ccc;padding:2px 8px;text-align:left}} tr.fail td{{backg
 .pass{{color:#070}} img{{max-width:100%}} section{{border-top:2px solid #888;margin-top:24px}}</style></head><body>
 <h1>DoubleBee HIL report</h1>
 <p>{passed} of {len(report['plans'])} plans passed. {html.escape(', '.join(f'{k}: {v}' for k, v in meta.items()))}</p>
-<p>Background: the FC's mode ({', '.join(f'<span style="background:{c}">{MODE_NAMES[m]}</span>' for m, c in MODE_COLORS.items())}).
+<p>Background: the FC's mode, a colour each, named at the top of each plot in its firmware's own modes (the emulated FC's: {', '.join(f'<span style="background:{c}">{MODE_NAMES[m]}</span>' for m, c in MODE_COLORS.items())}).
 A red dashed line is a fault the plan injected (docs/faults.md). A numbered diamond is that row of the table, drawn where and when it was taken on the axis of its unit
 (degrees on the top axis, metres on the bottom one); its bar is the allowed range (green: pass, red: fail).</p>
 {''.join(sections)}</body></html>"""

@@ -36,6 +36,15 @@ class RunData:
         return self.columns.get(key, {}).get(name, np.empty((0,)))
 
 
+def mode_names(run: RunData) -> dict[int, str]:
+    """HEARTBEAT.custom_mode -> name, in the recorded firmware's own modes (DoubleBee's by
+    default; ArduCopter's for a run of `--fc ardupilot-sitl`)."""
+    from bridges.mavlink_hil import Mode
+    from .plan import CopterMode
+    firmware = run.metadata.get("run", {}).get("firmware", "doublebee")
+    return {int(m): m.name for m in (CopterMode if firmware == "ardupilot" else Mode)}
+
+
 def read_run(path: Path | str) -> RunData:
     path = Path(path)
     run = RunData(path)

@@ -25,9 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from bridges.mavlink_hil import Mode
-
-from .runfile import RunData, read_run, roll_yaw_deg
+from .runfile import RunData, mode_names, read_run, roll_yaw_deg
 
 APP_ID = "doublebee_hil"
 TIMELINE = "sim_time"
@@ -125,7 +123,7 @@ def blueprint() -> Any:
                 rrb.TimeSeriesView(origin="/position", name="Altitude (m)"),
                 rrb.TimeSeriesView(origin="/power", name="Electrical power (W)"),
                 rrb.TimeSeriesView(origin="/battery", name="Battery: voltage (V), state of charge (%)"),
-                rrb.TimeSeriesView(origin="/fc/mode", name="Mode (0 IDLE, 1 GROUND, 2 DECOUPLED, 3 TRANSITION, 4 AERIAL)"),
+                rrb.TimeSeriesView(origin="/fc/mode", name="Mode (HEARTBEAT.custom_mode; names on /log/modes)"),
                 rrb.TimeSeriesView(origin="/pilot", name="Sticks")),
             column_shares=[2, 3]),
         collapse_panels=True)
@@ -178,10 +176,10 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
         # the FC reports aviation yaw (about down); the truth above is about up
         rows["/attitude/yaw_deg/fc"] = _scalars(rr, rec, "attitude/yaw_deg/fc", tf, -np.degrees(fc["yaw_rad"]))
         rows["/fc/mode"] = _scalars(rr, rec, "fc/mode", tf, fc["mode"])
-        changes, last = [], None
+        changes, last, names = [], None, mode_names(run)
         for ti, m in zip(tf, fc["mode"]):
             if not math.isnan(m) and m != last:
-                changes.append((float(ti), "INFO", f"mode {_mode_name(m)}"))
+                changes.append((float(ti), "INFO", f"mode {names.get(int(m), str(int(m)))}"))
                 last = m
         rows["/log/modes"] = _text(rr, rec, "log/modes", changes)
     sp = run.columns.get("setpoints", {})
@@ -218,10 +216,3 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
 
 def _lim(v: float | None) -> str:
     return "-inf" if v is None else f"{v:.4g}"
-
-
-def _mode_name(m: float) -> str:
-    try:
-        return Mode(int(m)).name
-    except ValueError:
-        return str(int(m))

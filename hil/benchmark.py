@@ -8,6 +8,9 @@ Figures come from one run on this machine, as ratios, never as a pass/fail test:
 - rtf_floor: this machine's native lockstep floor in the same run (hil/floor.py): mj_step on
   the same model plus a frame round trip over a pty to a native echo process, no Python.
 `--realtime` prints the native real-time floor (an empty 400 Hz loop) beside its figures.
+`--fc ardupilot-sitl` measures ArduPilot SITL paced over its JSON backend at SITL speed-ups of
+1, 5, 10 and 100: the speed achieved, and a frame's wall time split into the bench's handling
+and the rest (SITL's own loop, two UDP hops and two wake-ups).
 """
 from __future__ import annotations
 
@@ -237,6 +240,40 @@ def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE
             "missed_deadlines": pacing.missed_deadlines - missed0, "rate_hz": 1.0 / b.physics.control_period_s,
             "floor_p99_ms": floor["err_p99_ms"], "floor_missed": floor["missed"], "floor_policy": floor["policy"],
             "wake_cpu_us": wake["cpu_us_per_period"]}
+
+
+SITL_SPEEDUPS = (1, 5, 10, 100)
+
+
+def run_sitl_benchmark(sim_s: float = 20.0, fc: str = "ardupilot-sitl", speedups: tuple[int, ...] = SITL_SPEEDUPS,
+                       vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
+    """ArduCopter SITL on the stand, booting and idling, `sim_s` at each SITL speed-up."""
+    sep = "," if ":" in fc else ":"
+    rows = []
+    for s in speedups:
+        with tempfile.TemporaryDirectory() as d:
+            b = Bench(BenchConfig(out_dir=Path(d), fc=f"{fc}{sep}speedup={s}", vehicle_path=vehicle_path))
+            with b:
+                b.stand(0.0)
+                b.run_for(2.0)  # past SITL's start-up
+                st = b.pacing.stats
+                f0, h0, t0 = st()["frames"], b.pacing.server.stats.handle_s, time.perf_counter()
+                b.run_for(sim_s)
+                wall = time.perf_counter() - t0
+                frames, handle_s = st()["frames"] - f0, b.pacing.server.stats.handle_s - h0
+        rows.append({"speedup": s, "achieved": sim_s / wall, "frames": frames, "frame_us": wall / frames * 1e6,
+                     "bench_us": handle_s / frames * 1e6})
+    return {"sim_s": sim_s, "rows": rows}
+
+
+def format_sitl_report(r: dict) -> str:
+    lines = [f"ArduPilot SITL over JSON, lockstep at its frame rate, {r['sim_s']:.0f} s of sim a speed-up, on the stand:"]
+    for row in r["rows"]:
+        lines.append(f"  --speedup {row['speedup']:>3}: {row['achieved']:.2f}x real time, {row['frames']} frames, "
+                     f"{row['frame_us']:.0f} us a frame: the bench's handling {row['bench_us']:.0f} us, the rest "
+                     f"{row['frame_us'] - row['bench_us']:.0f} us (SITL's loop, two UDP hops and wake-ups)")
+    lines.append(" ".join(f"speedup_{row['speedup']}={row['achieved']:.2f}" for row in r["rows"]))
+    return "\n".join(lines)
 
 
 def format_realtime_alone_report(r: dict) -> str:

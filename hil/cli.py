@@ -5,6 +5,7 @@ import argparse
 import logging
 import math
 import sys
+import tempfile
 from pathlib import Path
 
 PLAN_DIR = Path("test_plans")
@@ -71,6 +72,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.realtime:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
         print(format_realtime_report(run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
+        return 0
+    from .flight_controllers import make_target
+    if make_target(args.fc, Path(tempfile.gettempdir())).pacing == "sitl-json":  # the firmware paces itself
+        from .benchmark import format_sitl_report, run_sitl_benchmark
+        print(format_sitl_report(run_sitl_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)))
         return 0
     r = run_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)
     print(format_report(r))

@@ -27,13 +27,16 @@ import json
 import math
 import socket
 import struct
+import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from sim_server.actuators import PlantControls
-from sim_server.physics import GroundTruth, ground_truth_from_vector
-from sim_server.plant import Plant
+import hil_core
+
+from sim_server.physics import GROUND_TRUTH_LAYOUT, GroundTruth, ground_truth_from_vector
+from sim_server.plant import SENSOR_LAYOUT, Plant
 from sim_server.stand import Stand, StandConfig
 from sim_server.vehicle import ConfigError
 
@@ -78,25 +81,19 @@ class ServoMap:
     def plant_controls(self, pwm: tuple[int, ...]) -> PlantControls:
         """PWM (1000-2000 us) -> the plant's controls: throttle 0..1 from 1000-2000 us, tilt
         and wheel duty -1..1 about 1500 us; an output not driven (0 us) gives 0."""
-        c = {"thrust": [0.0, 0.0], "tilt": [0.0, 0.0], "wheel": [0.0, 0.0]}
-        for name, out in self.channels.items():
-            us = pwm[out - 1] if out - 1 < len(pwm) else 0
-            kind, side = name.split("_")
-            i = 0 if side == "left" else 1
-            if us == 0:  # output not driven
-                continue
-            if kind == "thrust":
-                c[kind][i] = min(1.0, max(0.0, (us - 1000) / 1000.0))
-            else:
-                c[kind][i] = min(1.0, max(-1.0, (us - 1500) / 500.0))
-        return PlantControls(throttle=(c["thrust"][0], c["thrust"][1]), tilt_units=(c["tilt"][0], c["tilt"][1]),
-                             wheel_duty=(c["wheel"][0], c["wheel"][1]))
+        n = len(pwm)
+        us = [pwm[self.channels[a] - 1] if self.channels[a] <= n else 0 for a in ACTUATORS]
+        thrust = [0.0 if u == 0 else min(1.0, max(0.0, (u - 1000) / 1000.0)) for u in us[:2]]
+        rest = [0.0 if u == 0 else min(1.0, max(-1.0, (u - 1500) / 500.0)) for u in us[2:]]
+        return PlantControls(throttle=(thrust[0], thrust[1]), tilt_units=(rest[0], rest[1]),
+                             wheel_duty=(rest[2], rest[3]))
 
 
 @dataclass
 class SitlStats:
     frames: int = 0
     placeholders: int = 0   # frames before SITL's outputs were ready: not applied
+    handle_s: float = 0.0   # wall time spent handling packets (the bench's own share of a frame)
     duplicates: int = 0
     lost: int = 0
     resets: int = 0
@@ -138,6 +135,10 @@ class SitlJsonServer:
         self._last_reply = b""
         self._step_remainder = 0.0
         self._driven = False  # a frame with real outputs has come since the last (re)start
+        offsets = lambda layout: {name: sum(n for _, n in layout[:i]) for i, (name, _) in enumerate(layout)}
+        # the reply is built natively (native/src/sitl.rs): SITL asks for one every physics step
+        self._reply = hil_core.SitlReply(offsets(SENSOR_LAYOUT), offsets(GROUND_TRUTH_LAYOUT),
+                                         plant.params.sensors.rangefinder.max_m + 1.0)
         if bench_rate_hz is None:
             self._place()
 
@@ -201,8 +202,9 @@ class SitlJsonServer:
         cmd = self.plant.actuate(controls)
         power = self._advance(1.0 / max(1, frame_rate))
         gt = self.plant.ground_truth_vector()
-        self._tick_stand(ground_truth_from_vector(gt))
-        self._last_reply = self._state_json()
+        if self.stand is not None:
+            self._tick_stand(ground_truth_from_vector(gt))
+        self._last_reply = self._state_json(gt)
         if self.recorder is not None:  # the frame's commands and power at its start, the state it replies at its end
             rec, now_ns = self.recorder, round(self.physics.time_s * 1e9)
             rec.proto_flat("actuators", t_ns, [t_ns * 1e-9, *cmd, *controls.throttle, *controls.tilt_units,
@@ -224,8 +226,7 @@ class SitlJsonServer:
         return self.plant.advance(n, dt_s, self.physics.time_s)
 
     def _tick_stand(self, gt: GroundTruth) -> None:
-        if self.stand is None:
-            return
+        assert self.stand is not None
         phase = self.stand.tick(gt)
         if phase is not None:
             self._event("stand", phase=phase, thrust_n=round(sum(gt.thrust_n), 3), height_m=round(gt.position_m[2], 4))
@@ -234,23 +235,12 @@ class SitlJsonServer:
         if self.recorder is not None:
             self.recorder.event(round(self.physics.time_s * 1e9), kind, dict(fields), source="sitl-json")
 
-    def _state_json(self) -> bytes:
-        s = self.plant.sample()
-        gt = self.plant.ground_truth()
-        w, x, y, z = gt.quat_wxyz  # FLU -> NWU; FRD -> NED flips y and z
-        px, py, pz = gt.position_m
-        vx, vy, vz = gt.velocity_m_s
-        rp = self.physics.params.sensors.rangefinder
-        state = {
-            "timestamp": gt.time_s,
-            "imu": {"gyro": list(s.gyro_frd_rad_s), "accel_body": list(s.accel_frd_m_s2)},
-            "position": [px, -py, -pz],
-            "velocity": [vx, -vy, -vz],
-            "quaternion": [w, x, -y, -z],
-            "rng_1": s.range_m if s.range_m is not None else rp.max_m + 1.0,
-            "battery": {"voltage": self.plant.voltage_v, "current": self.plant.battery.current_a},  # V, A
-        }
-        return b"\n" + json.dumps(state, separators=(",", ":")).encode() + b"\n"
+    def _state_json(self, gt: list[float]) -> bytes:
+        """The reply: timestamp, imu (gyro, accel_body: body FRD, as the sensor models give
+        them), position, velocity (NED), quaternion (FRD -> NED), rng_1 (max + 1 m when the
+        laser sees no floor) and battery (V, A) of the state `gt` after the step."""
+        row = self.plant.sense(round(self.physics.time_s * 1e6))
+        return self._reply.encode(row, gt, self.plant.voltage_v, self.plant.battery.current_a)
 
     def serve_once(self, timeout_s: float | None = 1.0) -> bool:
         """Receive one packet and answer it; False on timeout."""
@@ -260,7 +250,9 @@ class SitlJsonServer:
         except socket.timeout:
             return False
         self.peer = peer
+        t0 = time.perf_counter()
         reply = self.handle(data)
+        self.stats.handle_s += time.perf_counter() - t0
         if reply is not None:
             self.sock.sendto(reply, peer)
         return True

@@ -65,3 +65,14 @@ def test_real_arducopter_boots_on_the_bench_and_is_recorded(make_bench):
     assert run.counts["/sim/ground_truth"] == round(bench.time_s * 400)
     assert [e["event"] for e in run.events if e["event"].startswith("sitl")] == ["sitl_outputs_ready"]
     assert any(t.startswith("ArduPilot Ready") for t in v.status_texts)
+
+
+@needs_sitl
+def test_hil_bench_measures_sitl_speed_and_the_benchs_share_of_a_frame():
+    from hil.benchmark import format_sitl_report, run_sitl_benchmark
+    r = run_sitl_benchmark(sim_s=1.0, speedups=(100,))
+    row = r["rows"][0]
+    assert row["frames"] == 1200                     # 1 s of sim at SIM_RATE_HZ 1200, none lost
+    assert 0 < row["bench_us"] < row["frame_us"]     # the bench's handling is part of each frame's wall time
+    assert abs(row["achieved"] - 1e6 / (1200 * row["frame_us"])) < 1e-6 * row["achieved"] + 1e-9
+    assert format_sitl_report(r).splitlines()[-1] == f"speedup_100={row['achieved']:.2f}"

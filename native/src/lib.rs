@@ -10,6 +10,7 @@ mod mj;
 mod pacer;
 mod plant;
 mod recorder;
+mod sitl;
 mod wait;
 
 #[pymodule]
@@ -23,6 +24,7 @@ fn hil_core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     pacer::register(m)?;
     plant::register(m)?;
     recorder::register(m)?;
+    sitl::register(m)?;
     wait::register(m)?;
     Ok(())
 }

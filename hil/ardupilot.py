@@ -172,7 +172,9 @@ class ArduPilotSitlFc(FcTarget):
         if self.proc is not None:
             self.proc.terminate()
             try:
-                self.proc.wait(timeout=5)
+                # SITL waiting in its JSON loop for physics that has stopped may not get to its
+                # SIGTERM handler: it has nothing to save that is not saved, so kill it soon
+                self.proc.wait(timeout=0.5)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()

@@ -83,6 +83,10 @@ class Pacing(ABC):
     def reset_replies(self) -> None:
         """A restarted FC: forget the replies awaited from its previous life."""
 
+    def summary(self) -> str:
+        """One line on how the run was paced, for `hil serve`'s last words."""
+        return "lockstep"
+
     def close(self) -> None:
         pass
 
@@ -315,6 +319,11 @@ class RealtimePacing(Pacing):
                 "latency_p99_ms": q(rtts, 0.99), "latency_max_ms": rtts[-1] * 1e3 if rtts else math.nan,
                 "missed_deadlines": self.missed_deadlines - m0, "stale_commands": self.stale_commands - s0}
 
+    def summary(self) -> str:
+        errs = sorted(abs(e) for e in self.errors_s)
+        p99 = errs[int(0.99 * (len(errs) - 1))] * 1e3 if errs else math.nan
+        return f"period error p99 {p99:.3f} ms; missed deadlines {self.missed_deadlines}"
+
     def reset_replies(self) -> None:
         self._unanswered_since = None  # stall detection starts again with the next write
         self._sent_ns.clear()
@@ -371,6 +380,11 @@ class SitlJsonPacing(Pacing):
                 raise b._fc_error(t_us, reason or f"no servo frame within {b.config.fc_timeout_s} s (wall)")
         b.timing.reply_s += pc() - written_s
         b._hear_gcs(fc_up)
+
+    def summary(self) -> str:
+        st = self.stats()
+        return (f"paced by SITL: {st.get('frames', 0)} frames ({st.get('placeholders', 0)} placeholders), "
+                f"{st.get('lost', 0)} lost, {st.get('duplicates', 0)} duplicates, {st.get('resets', 0)} SITL restarts")
 
     def stats(self) -> dict:
         st = self.server.stats if self.server is not None else None

@@ -23,7 +23,7 @@ from typing import Callable, Iterator
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from bridges.link import Link, open_link
+from bridges.link import Link, PeerUnreachable, open_link
 from sim_server.stand import StandConfig
 
 from .bench import Bench, BenchConfig
@@ -78,21 +78,28 @@ class GcsRouter(GcsPeer):
         self.links: list[Link] = []
         self.routed_to_gcs = 0
         self.routed_to_fc = 0
+        self.unheard = 0  # writes to a ground-station port nobody listens on (yet): dropped, as MAVProxy does
 
     def open(self, urls: list[str]) -> None:
         self.links = [open_link(u) for u in urls]
 
     def on_period(self, t_us: int) -> None:
         for link in self.links:
-            while data := link.read(0.0):
-                self._bench.queue_raw(data, 1)
-                self.routed_to_fc += 1
+            try:
+                while data := link.read(0.0):
+                    self._bench.queue_raw(data, 1)
+                    self.routed_to_fc += 1
+            except PeerUnreachable:  # the ICMP of an earlier write to a closed port: nobody there
+                self.unheard += 1
 
     def on_frames(self, frames: list) -> None:
         out = b"".join(f.raw for f in frames if f.msg.get_msgId() not in _HIL_ONLY)
         if out:
             for link in self.links:
-                link.write(out)
+                try:
+                    link.write(out)
+                except PeerUnreachable:
+                    self.unheard += 1
             self.routed_to_gcs += len(frames)
 
     def close(self) -> None:
@@ -132,12 +139,8 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
                 bench.step()
     finally:
         bench.close()
-    pacing = bench.pacing
-    errs = sorted(abs(e) for e in getattr(pacing, "errors_s", []))
-    p99 = errs[int(0.99 * (len(errs) - 1))] * 1e3 if errs else math.nan
     say(f"hil serve: stopped after {bench.physics.time_s:.1f} s sim ({time.monotonic() - wall0:.1f} s wall); "
-        f"period error p99 {p99:.3f} ms; missed deadlines {getattr(pacing, 'missed_deadlines', 0)}; "
-        f"recording closed: {bench.mcap_path}")
+        f"{bench.pacing.summary()}; recording closed: {bench.mcap_path}")
     return 0
 
 

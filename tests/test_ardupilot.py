@@ -76,3 +76,20 @@ def test_hil_bench_measures_sitl_speed_and_the_benchs_share_of_a_frame():
     assert 0 < row["bench_us"] < row["frame_us"]     # the bench's handling is part of each frame's wall time
     assert abs(row["achieved"] - 1e6 / (1200 * row["frame_us"])) < 1e-6 * row["achieved"] + 1e-9
     assert format_sitl_report(r).splitlines()[-1] == f"speedup_100={row['achieved']:.2f}"
+
+
+@needs_sitl
+def test_hil_serve_runs_ardupilot_in_real_time_with_no_ground_station_listening(tmp_path):
+    from hil.runfile import read_run
+    from hil.serve import ServeConfig, serve
+    from sim_server.stand import StandConfig
+    lines: list[str] = []
+    # nobody listens on the GCS ports: the router's writes meet ICMP port-unreachable, and go on
+    cfg = ServeConfig(fc="ardupilot-sitl", out_dir=tmp_path / "serve", pitch_deg=0.0, seconds=2.0,
+                      stand=StandConfig(), gcs_url="udpout:127.0.0.1:9", api_url="udpout:127.0.0.1:9")
+    assert serve(cfg, say=lines.append) == 0
+    assert "paced by SITL:" in lines[-1] and "0 lost, 0 duplicates" in lines[-1]
+    run = read_run(tmp_path / "serve" / "run.mcap")
+    periods = run.counts["/sim/ground_truth"]
+    assert periods >= 800 and run.counts["/sitl/servo"] == 3 * periods  # 2 s at 400 Hz, three frames each
+    assert f"paced by SITL: {3 * periods} frames" in lines[-1] and run.counts["/gcs/mavlink/rx"] > 0

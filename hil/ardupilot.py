@@ -23,7 +23,7 @@ from pathlib import Path
 
 from bridges.link import Link, LinkError, open_link
 
-from .flight_controllers import FcLinks, FcTarget, FcTargetError, TargetOptions, register_target
+from .flight_controllers import FcLinks, FcTarget, FcTargetError, TargetOptions, process_health, register_target
 from .sitl_json import DEFAULT_SERVO_MAP
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -157,14 +157,7 @@ class ArduPilotSitlFc(FcTarget):
         return FcLinks(None, self.gcs)
 
     def health(self) -> str | None:
-        if self.proc is None:
-            return "ArduPilot SITL not started"
-        code = self.proc.poll()
-        if code is None:
-            return None
-        tail = self.log_path.read_text(errors="replace").strip().splitlines()[-3:] if self.log_path.exists() else []
-        return f"ArduPilot SITL (pid {self.proc.pid}) exited with code {code}" + (
-            f"; its log ends: {' | '.join(tail)}" if tail else "")
+        return process_health("ArduPilot SITL", self.proc, self.log_path)
 
     def close(self) -> dict:
         if self.gcs is not None:

@@ -92,6 +92,18 @@ class FcTarget(ABC):
     def describe(self) -> str: ...
 
 
+def process_health(what: str, proc: subprocess.Popen | None, log_path: Path) -> str | None:
+    """None while a firmware process the bench started runs; else what became of it, with the
+    last lines of its log."""
+    if proc is None:
+        return f"{what} not started"
+    code = proc.poll()
+    if code is None:
+        return None
+    tail = log_path.read_text(errors="replace").strip().splitlines()[-3:] if log_path.exists() else []
+    return f"{what} (pid {proc.pid}) exited with code {code}" + (f"; its log ends: {' | '.join(tail)}" if tail else "")
+
+
 _TARGETS: dict[str, Callable[[str, Path, TargetOptions], FcTarget]] = {}
 
 
@@ -239,14 +251,7 @@ class LoopbackFc(FcTarget):
         self.link.release_slave()  # from now on the FC dying shows as EIO on our side
 
     def health(self) -> str | None:
-        if self.proc is None:
-            return "emulated FC process not started"
-        code = self.proc.poll()
-        if code is None:
-            return None
-        tail = self.log_path.read_text(errors="replace").strip().splitlines()[-3:] if self.log_path.exists() else []
-        return f"emulated FC process (pid {self.proc.pid}) exited with code {code}" + (
-            f"; its log ends: {' | '.join(tail)}" if tail else "")
+        return process_health("emulated FC process", self.proc, self.log_path)
 
     def close(self) -> dict:
         if self.link is not None:

@@ -276,6 +276,49 @@ class LoopbackFc(FcTarget):
         return f"loopback emulated FC on {self.link.url if self.link else 'pty (not open)'}"
 
 
+@register_target("tcpin")
+class TcpHilFc(FcTarget):
+    """Firmware that connects to the bench's HIL link as a TCP client: `tcpin:HOST:PORT`, with
+    `,realtime` for the wall clock. PX4 SITL's simulator_mavlink does (TCP 4560), as can firmware
+    on a companion link. The bench listens before the firmware starts and waits for its first
+    HEARTBEAT. In lockstep the sim runs free until the firmware's first HIL_ACTUATOR_CONTROLS,
+    then each period waits for its reply (hil/pacing.py FreeRunLockstepPacing). Ground-station
+    traffic shares the link unless a subclass gives the firmware a GCS link of its own."""
+
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
+        items = [a for a in args.split(",") if a]
+        if not items or ":" not in items[0]:
+            raise FcTargetError(f"--fc tcpin:{args}: expected tcpin:HOST:PORT[,realtime]")
+        self.address = items[0]
+        unknown = [a for a in items[1:] if a != "realtime"]
+        if unknown:
+            raise FcTargetError(f"--fc tcpin:{args}: unknown option {unknown[0]!r} (known: realtime)")
+        self.lockstep = "realtime" not in items and not options.realtime
+        self.link: Link | None = None
+
+    @property
+    def pacing(self) -> str:
+        return "lockstep-free-start" if self.lockstep else "realtime"
+
+    def open(self) -> FcLinks:
+        try:
+            self.link = open_link(f"tcpin:{self.address}")
+        except OSError as exc:
+            raise FcTargetError(f"--fc tcpin:{self.address}: {exc}") from exc
+        return FcLinks(self.link)
+
+    def health(self) -> str | None:
+        return None
+
+    def close(self) -> dict:
+        if self.link is not None:
+            self.link.close()
+        return {}
+
+    def describe(self) -> str:
+        return f"firmware connecting to tcp {self.address}"
+
+
 @register_target("sitl-json")
 class SitlJsonFc(FcTarget):
     """ArduPilot SITL over its JSON backend (`sitl-json:HOST[:PORT]`, hil/sitl_json.py).

@@ -135,6 +135,35 @@ class LockstepPacing(Pacing):
                     raise b._fc_error(t_us, reason)
 
 
+class FreeRunLockstepPacing(LockstepPacing):
+    """PX4's lockstep, as Gazebo's plugin paces it: the sim runs free, a period at a time, until
+    the FC's first HIL_ACTUATOR_CONTROLS (PX4 sends none until its outputs exist, and needs sim
+    time to get there); from then on each period waits for its reply, as `LockstepPacing`."""
+
+    def __init__(self, bench: "Bench") -> None:
+        super().__init__(bench)
+        self.replying = False
+        self.free_periods = 0   # periods stepped before the FC's first reply
+
+    def controls(self, t_us: int, fc_up: bool) -> list[float]:
+        if self.replying or not fc_up:
+            return super().controls(t_us, fc_up)
+        b = self.bench
+        assert b.endpoint is not None
+        try:
+            frames = b.endpoint.drain()
+        except LinkClosedError as exc:
+            raise b._fc_error(t_us, str(exc)) from exc
+        for f in frames:
+            if f.msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
+                self.replying = True
+                self.last_controls = list(f.msg.controls)
+            elif b.gcs is None:
+                b._hear([f])
+        self.free_periods += not self.replying
+        return self.last_controls
+
+
 class DeadlineLink(Link):
     """A link whose writes go out from the native deadline thread at the current period's
     deadline (or at once, before the clock starts), and whose reads are what that thread has
@@ -392,8 +421,8 @@ class SitlJsonPacing(Pacing):
                                       "lost": st.lost, "resets": st.resets, "bad_packets": st.bad_packets}
 
 
-_PACINGS: dict[str, type[Pacing]] = {"lockstep": LockstepPacing, "realtime": RealtimePacing,
-                                     "sitl-json": SitlJsonPacing}
+_PACINGS: dict[str, type[Pacing]] = {"lockstep": LockstepPacing, "lockstep-free-start": FreeRunLockstepPacing,
+                                     "realtime": RealtimePacing, "sitl-json": SitlJsonPacing}
 
 
 def make_pacing(bench: "Bench", name: str) -> Pacing:

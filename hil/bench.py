@@ -23,7 +23,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges import mavlink_hil as hil
 from bridges.faults import FaultyLink, LinkFaults
-from bridges.link import LinkClosedError
+from bridges.link import LinkClosedError, PeerUnreachable
 from bridges.signing import SigningConfig
 from bridges.can.hub import HubBus
 from sim_server.actuators import PlantControls
@@ -54,6 +54,21 @@ _PROTO_KEYS = {"fc_state", "setpoints", "sticks"}
 def _about_y(angle_rad: float) -> tuple[float, float, float, float]:
     """w, x, y, z of a rotation about +y (the hinges of pods and wheels)."""
     return (math.cos(angle_rad / 2), 0.0, math.sin(angle_rad / 2), 0.0)
+
+
+def _quat_zyx(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """w, x, y, z of yaw about z, then pitch about y, then roll about x."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2),
+                              math.cos(yaw / 2), math.sin(yaw / 2))
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def _euler_zyx(q: tuple[float, ...]) -> tuple[float, float, float]:
+    """Roll, pitch, yaw (Z-Y-X) of a quaternion w, x, y, z."""
+    w, x, y, z = q
+    return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)), math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
 class FcLinkError(RuntimeError):
@@ -278,7 +293,7 @@ class Bench:
                 self._can_hub.pump()
             try:
                 frames = self.endpoint.receive(wait_s)
-                gcs_frames = self.gcs.drain() if self.gcs is not None else frames
+                gcs_frames = self._boot_gcs_frames(frames)
             except LinkClosedError as exc:
                 if after_restart and self.target.health() is None:
                     time.sleep(0.01)  # the new process has not opened its end of the pty yet
@@ -286,7 +301,8 @@ class Bench:
                 raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
             self._hear(gcs_frames)
             heard_hil = heard_hil or any(f.msg.get_type() == "HEARTBEAT" for f in frames)
-            heard_gcs = heard_gcs or any(f.msg.get_type() == "HEARTBEAT" for f in gcs_frames)
+            # a GCS link that comes up in sim time (PX4's) is heard in the periods, not before them
+            heard_gcs = heard_gcs or self.target.gcs_late or any(f.msg.get_type() == "HEARTBEAT" for f in gcs_frames)
             if heard_hil and heard_gcs:
                 return
             reason = self.target.health()
@@ -316,6 +332,24 @@ class Bench:
         self._stand = None
         self.physics.hold(False)
         self.event("release")
+
+    def carry(self, roll_rad: float, pitch_rad: float, yaw_rad: float, height_m: float, seconds: float) -> None:
+        """The hand that holds the robot (`hold_at_pitch` first) carries it, stepping the bench,
+        to this attitude (body FLU -> world NWU, Z-Y-X: yaw, then pitch, then roll) with its
+        centre at this height, at an even pace over `seconds` of sim time: the IMU feels a
+        real motion, as when a person turns a vehicle in their hands."""
+        if not self.physics.held:
+            raise ValueError("carry(): the robot must be held (hold_at_pitch) before it is carried")
+        (x, y, z0), q0 = self.physics.hand_pose
+        start = _euler_zyx(q0)
+        goal = (roll_rad, pitch_rad, yaw_rad)
+        self.event("carry", roll_rad=roll_rad, pitch_rad=pitch_rad, yaw_rad=yaw_rad, height_m=height_m, seconds=seconds)
+        n = max(1, round(seconds / self.period_s))
+        for k in range(1, n + 1):
+            f = k / n
+            r, p, w = (a + (b - a) * f for a, b in zip(start, goal))
+            self.physics.move_hand((x, y, z0 + (height_m - z0) * f), _quat_zyx(r, p, w))
+            self.step()
 
     def stand(self, pitch_rad: float, config: StandConfig = StandConfig()) -> None:
         """Place the robot on its wheels at this pitch on a take-off stand (sim_server/stand.py):
@@ -354,6 +388,18 @@ class Bench:
     def fc_up(self) -> bool:
         """False from an injected FC kill until the restarted FC has been heard."""
         return self._fc_down_until_s is None and self._fc_booting_since is None
+
+    def _boot_gcs_frames(self, hil_frames: list) -> list:
+        """The FC's GCS frames now (the HIL link's when it has no GCS link). A GCS port that
+        comes up late (FcTarget.gcs_late) answers port-unreachable until it is open: not heard."""
+        if self.gcs is None:
+            return hil_frames
+        try:
+            return self.gcs.drain()
+        except PeerUnreachable:
+            if not self.target.gcs_late:
+                raise
+            return []
 
     def _restart_fc(self) -> None:
         try:
@@ -526,7 +572,12 @@ class Bench:
         if self._gcs_queue:
             gcs_msgs, self._gcs_queue = self._gcs_queue, []
             assert self.gcs is not None
-            self.gcs.send(gcs_msgs)  # before HIL_SENSOR: the FC takes it into this cycle
+            try:
+                self.gcs.send(gcs_msgs)  # before HIL_SENSOR: the FC takes it into this cycle
+            except PeerUnreachable:
+                if not self.target.gcs_late:
+                    raise
+                self.dropped_while_fc_down += len(gcs_msgs)  # its GCS port is not open yet
             self._said(gcs_msgs)
         if self._gcs_raw:
             raw, self._gcs_raw = self._gcs_raw, []
@@ -588,7 +639,7 @@ class Bench:
     def _hear_gcs(self, fc_up: bool) -> None:
         """The FC's GCS traffic of this cycle, which it sent before its reply."""
         if self.gcs is not None and fc_up:
-            self._hear(self.gcs.drain())
+            self._hear(self._boot_gcs_frames([]))
 
     def _exchange(self, t_us: int, fc_up: bool, hil_controls: list[float]) -> PlantControls:
         """After the FC's HIL reply: its GCS traffic of this cycle, and the servo and wheel

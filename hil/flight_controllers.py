@@ -48,6 +48,7 @@ class FcTarget(ABC):
     lockstep: bool = True
     own_gcs_links: bool = False   # can send its GCS traffic to given addresses itself (TargetOptions.gcs_urls)
     firmware: str = "doublebee"   # whose modes and parameters it speaks: plans mark another (pytest.mark.firmware)
+    gcs_late: bool = False        # its GCS link comes up in sim time, after the first periods (PX4's UDP MAVLink)
 
     def unavailable(self) -> str | None:
         """Why this target cannot run on this machine (a plan is skipped with it), or None."""
@@ -115,7 +116,7 @@ def register_target(name: str) -> Callable:
 
 
 # targets in modules of their own, imported when first asked for
-_LAZY_TARGETS = {"ardupilot-sitl": "hil.ardupilot"}
+_LAZY_TARGETS = {"ardupilot-sitl": "hil.ardupilot", "px4-sitl": "hil.px4"}
 
 
 def check_target_spec(spec: str) -> Callable[[str, Path, TargetOptions], FcTarget]:

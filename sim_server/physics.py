@@ -150,6 +150,17 @@ class DoubleBeePhysics:
             self.data.mocap_quat[self._hand_mocap] = self.data.xquat[self.chassis_id]
         self.data.eq_active[self._weld] = 1 if enabled else 0
 
+    def move_hand(self, position_m: tuple[float, float, float], quat_wxyz: tuple[float, float, float, float]) -> None:
+        """The hand that holds the chassis goes to this pose (world NWU; the chassis follows
+        through the weld, so the IMU feels the motion). Only while held."""
+        self.data.mocap_pos[self._hand_mocap] = position_m
+        self.data.mocap_quat[self._hand_mocap] = quat_wxyz
+
+    @property
+    def hand_pose(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Where the hand is: position (world NWU, m) and orientation (w, x, y, z)."""
+        return (tuple(self.data.mocap_pos[self._hand_mocap]), tuple(self.data.mocap_quat[self._hand_mocap]))
+
     @property
     def held(self) -> bool:
         return bool(self.data.eq_active[self._weld])

@@ -1,0 +1,142 @@
+"""Real PX4 firmware as the flight controller: PX4 SITL on the bench's HIL wire.
+
+`--fc px4-sitl[:DIR]` starts PX4 built for SITL (`DIR/bin/px4`, else $PX4_SITL_DIR, else
+../shared/px4) in a scratch folder of the run. PX4's simulator_mavlink connects to the bench as
+a TCP client on 4560 + instance, so the bench listens first (hil/flight_controllers.py
+TcpHilFc) and paces it with Gazebo's rule: free until PX4's first HIL_ACTUATOR_CONTROLS, then
+one reply a period (hil/pacing.py FreeRunLockstepPacing). The airframe comes from
+PX4_SYS_AUTOSTART and parameters from PX4_PARAM_* in its environment: IMU_INTEG_RATE is the
+bench's control rate, so PX4 answers every HIL_SENSOR, not once per 250 Hz integration step.
+PX4's ground-station MAVLink (UDP 18570 + instance) is the bench's GCS link. It comes up in sim
+time (PX4's clock is HIL_SENSOR's), and PX4 sends to the ground station it last heard from, so
+the bench neither waits for it nor fails while it is closed: the plan's ground station (its
+MANUAL_CONTROL keep-alive) is heard once PX4's port is open, and PX4 answers it from then on.
+
+The module links PX4's start scripts call (`px4-param`, `px4-ekf2`, ...) are made in the scratch
+folder's bin/, next to a link to the binary: a copied tree may have lost them.
+"""
+from __future__ import annotations
+
+import fcntl
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+from bridges.link import Link, open_link
+
+from .flight_controllers import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, process_health,
+                                 register_target)
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED_DIR = ROOT.parent / "shared" / "px4"
+SIM_BASE_PORT = 4560        # simulator_mavlink's TCP port, + instance
+GCS_BASE_PORT = 18570       # PX4's ground-station MAVLink, UDP, + instance
+AIRFRAME = "10016"          # none_iris: PX4's SITL quad; its motors on controls[0..3]
+MODULES = ("battery_simulator commander control_allocator dataman ekf2 flight_mode_manager land_detector listener "
+           "load_mon logger manual_control mavlink mc_att_control mc_hover_thrust_estimator mc_pos_control "
+           "mc_rate_control navigator param perf pwm_out_sim rc_update replay send_event sensors shutdown "
+           "simulator_mavlink system_power_simulator uorb ver work_queue").split()
+
+
+def find_px4(given: str = "") -> tuple[Path | None, list[str]]:
+    """The PX4 SITL folder (bin/px4, etc/) and where it was looked for."""
+    looked = []
+    for source, path in (("--fc", given), ("$PX4_SITL_DIR", os.environ.get("PX4_SITL_DIR", "")),
+                         ("shared", str(SHARED_DIR))):
+        if not path:
+            looked.append(f"{source} (not set)")
+            continue
+        looked.append(f"{source} {path}")
+        p = Path(path)
+        if (p / "bin" / "px4").is_file() and (p / "etc").is_dir():
+            return p, looked
+    return None, looked
+
+
+@register_target("px4-sitl")
+class Px4SitlFc(TcpHilFc):
+    """PX4 SITL, started by the bench, on the HIL wire over TCP."""
+
+    firmware = "px4"
+    gcs_late = True
+
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
+        self.options = options
+        self.lockstep = not options.realtime
+        self.dir, self.looked = find_px4(args)
+        self.workdir = workdir / "px4"
+        self.log_path = self.workdir / "px4.log"
+        self.proc: subprocess.Popen | None = None
+        self.link: Link | None = None
+        self.gcs: Link | None = None
+        self._lock = None
+        self.instance = 0
+        self.control_rate_hz = 400
+
+    def unavailable(self) -> str | None:
+        if self.dir is None:
+            return "PX4 SITL not found (bin/px4 and etc/); looked at: " + "; ".join(self.looked)
+        return None
+
+    def _pick_instance(self) -> int:
+        """The first instance no other bench holds (a lock file each), so runs can be side by side."""
+        for i in range(0, 10):
+            lock = open(Path(tempfile.gettempdir()) / f"doublebee-px4-sitl-{i}.lock", "w")
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                lock.close()
+                continue
+            self._lock = lock
+            return i
+        raise FcTargetError("PX4 SITL: no free instance (0-9)")
+
+    def open(self) -> FcLinks:
+        why = self.unavailable()
+        if why:
+            raise FcTargetError(why)
+        assert self.dir is not None
+        self.instance = self._pick_instance()
+        self.address = f"127.0.0.1:{SIM_BASE_PORT + self.instance}"
+        links = super().open()  # listening before PX4 starts: it waits for the simulator
+        if self.workdir.exists():
+            shutil.rmtree(self.workdir)  # eeprom/, dataman, log/: a run starts from the airframe alone
+        bindir = self.workdir / "bin"
+        bindir.mkdir(parents=True)
+        (bindir / "px4").symlink_to(self.dir / "bin" / "px4")
+        for m in MODULES:
+            (bindir / f"px4-{m}").symlink_to("px4")
+        shutil.copy(self.dir / "bin" / "px4-alias.sh", bindir / "px4-alias.sh")
+        env = dict(os.environ, PX4_SYS_AUTOSTART=AIRFRAME, PX4_SIM_MODEL="none_iris",
+                   PX4_PARAM_IMU_INTEG_RATE=str(self.control_rate_hz))
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen([str(bindir / "px4"), "-i", str(self.instance), "-d", str(self.dir / "etc")],
+                                     cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT)
+        self.gcs = open_link(f"udpout:127.0.0.1:{GCS_BASE_PORT + self.instance}")
+        return FcLinks(links.hil, self.gcs)
+
+    def health(self) -> str | None:
+        return process_health("PX4 SITL", self.proc, self.log_path)
+
+    def close(self) -> dict:
+        super().close()
+        if self.gcs is not None:
+            self.gcs.close()
+        if self.proc is not None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            self._log.close()
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+        return {}
+
+    def describe(self) -> str:
+        return f"PX4 SITL {self.dir or '(not found)'} on tcp {getattr(self, 'address', '(not open)')}"

@@ -1,0 +1,51 @@
+"""The PX4 SITL target (hil/px4.py) against the real binary: the bench listens, PX4 connects
+and says HEARTBEAT, the sim runs free until PX4's first HIL_ACTUATOR_CONTROLS and is lockstep
+from then on with every reply matched (IMU_INTEG_RATE set to the control rate), and PX4's own
+estimate, read from its ground-station port, agrees with the truth. The plans against PX4
+(issue 16) need HIL_GPS first: without it EKF2 has no aiding but its zero-velocity guess, and
+after a hand carries the robot from level to a held 30 deg roll it settles 2.4 deg off (27.6 deg,
+with or without the magnetometer); booted at that roll it is within 0.2 deg."""
+import math
+
+import pytest
+
+from hil import roll_pitch_deg, truth
+from hil.flight_controllers import FcTargetError
+from hil.px4 import Px4SitlFc, find_px4
+
+PX4_DIR, LOOKED = find_px4()
+needs_px4 = pytest.mark.skipif(PX4_DIR is None, reason="PX4 SITL not found; looked at: " + "; ".join(LOOKED))
+
+
+def test_missing_px4_names_the_three_places_looked(tmp_path, monkeypatch):
+    import hil.px4
+    monkeypatch.setenv("PX4_SITL_DIR", str(tmp_path / "env"))
+    monkeypatch.setattr(hil.px4, "SHARED_DIR", tmp_path / "shared")
+    target = Px4SitlFc(str(tmp_path / "given"), tmp_path)
+    why = target.unavailable()
+    assert why is not None and all(p in why for p in ("--fc " + str(tmp_path / "given"),
+                                                      "$PX4_SITL_DIR " + str(tmp_path / "env"),
+                                                      "shared " + str(tmp_path / "shared")))
+    with pytest.raises(FcTargetError, match="PX4 SITL not found"):
+        target.open()
+
+
+@needs_px4
+@pytest.mark.parametrize("roll_deg", [0.0, 30.0])
+def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_bench, roll_deg):
+    bench = make_bench(fc="px4-sitl")
+    bench.hold_at_pitch(0.0)
+    if roll_deg:
+        bench.carry(math.radians(roll_deg), 0.0, 0.0, 0.6, 0.25)  # held there while PX4 boots
+    bench.run_for(1.0)
+    pacing = bench.pacing
+    assert pacing.replying and pacing.free_periods > 0  # PX4 answered only once its outputs existed
+    rx = bench.endpoint.stats.frames_rx
+    bench.run_for(8.0)
+    # lockstep: a reply every period (IMU_INTEG_RATE 400), each matched to its HIL_SENSOR
+    assert bench.endpoint.stats.frames_rx - rx >= 8.0 * 400
+    v = bench.vehicle
+    assert v.heartbeats > 0 and not math.isnan(v.attitude.roll_rad)  # its GCS port heard the bench
+    r, p = roll_pitch_deg(truth(bench))
+    assert abs(math.degrees(v.attitude.roll_rad) - r) < 1.0     # aviation roll = the truth's roll
+    assert abs(-math.degrees(v.attitude.pitch_rad) - p) < 1.0   # aviation pitch = minus the truth's

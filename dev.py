@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Set up .venv/ and run the bench's main job or its tests. Needs only python3 and pip.
 
-    python3 dev.py run    # the default loopback suite (every plan), then the ArduPilot SITL plans; under runs/
+    python3 dev.py run    # the default loopback suite (every plan), then the ArduPilot and PX4 SITL plans; under runs/
     python3 dev.py test   # the unit and integration tests (tests/); pytest arguments pass through
     python3 dev.py bench  # hil bench: real-time factors and the per-period breakdown
 """
@@ -67,9 +67,10 @@ def main(argv: list[str]) -> int:
     try:
         if cmd == "run":
             sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", "--workers", "auto", *rest)
-            if not rest:  # and real ArduPilot on the same physics (skipped, saying where it looked, without a binary)
+            if not rest:  # and real ArduPilot and PX4 on the same physics (skipped, saying where it looked, without them)
                 sh(BIN / "hil", "run", "test_plans/ardupilot_*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot",
                    "--workers", "auto")
+                sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4")
         elif cmd == "test":
             # the plans are the main job (`run`): here the tests, unless told what to run
             sh(BIN / "python", "-m", "pytest", *(rest or ["-n", "auto", "tests"]))  # pytest-xdist: a worker a core

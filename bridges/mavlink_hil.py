@@ -7,6 +7,8 @@ map of HIL_ACTUATOR_CONTROLS and the lockstep contract are in docs/wire.md.
 """
 from __future__ import annotations
 
+import math
+
 import enum
 import struct
 from dataclasses import dataclass
@@ -260,6 +262,18 @@ def distance_sensor(time_us: int, range_m: float | None, min_m: float, max_m: fl
 
 def wheel_distance(time_us: int, distances_m: tuple[float, float]) -> mavlink.MAVLink_wheel_distance_message:
     return mavlink.MAVLink_wheel_distance_message(time_us, 2, list(distances_m) + [0.0] * 14)
+
+
+def hil_gps(time_us: int, lat_deg: float, lon_deg: float, alt_m: float, vel_ned_m_s: tuple[float, float, float],
+            eph_m: float, epv_m: float, satellites: int, fix_type: int = 3) -> mavlink.MAVLink_hil_gps_message:
+    """A GPS fix as PX4's simulator takes it: degE7, mm, cm, cm/s; course over ground in cdeg."""
+    vn, ve, vd = vel_ned_m_s
+    speed = math.hypot(vn, ve)
+    cog = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100) % 36000 if speed > 0.05 else 65535
+    return mavlink.MAVLink_hil_gps_message(time_us, fix_type, round(lat_deg * 1e7), round(lon_deg * 1e7),
+                                           round(alt_m * 1000), round(eph_m * 100), round(epv_m * 100),
+                                           round(speed * 100), round(vn * 100), round(ve * 100), round(vd * 100),
+                                           cog, satellites)
 
 
 def battery_status(cells: int, voltage_v: float, current_a: float, consumed_mah: float, energy_wh: float,

@@ -127,13 +127,18 @@ class MavlinkApi:
         if cmd == mavlink.MAV_CMD_DO_SET_MODE:
             try:
                 mode = Mode(int(msg.param2))
-            except ValueError:
-                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, f"Mode {int(msg.param2)} unknown")
+            except (ValueError, OverflowError):  # not a mode, or not even a number (inf, nan)
+                return self._ack(cmd, mavlink.MAV_RESULT_DENIED, f"Mode {msg.param2!r} unknown")
             reason = self._mode_refusal(mode)
             if reason:
                 return self._ack(cmd, mavlink.MAV_RESULT_DENIED, reason)
             self._enter(modes.entered_as(mode))
             return self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED)
+        # a message id or interval that is not a number (MAVSDK sends NaN in the params it leaves unused)
+        needed = {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: (msg.param1, msg.param2),
+                  mavlink.MAV_CMD_REQUEST_MESSAGE: (msg.param1,)}.get(cmd, ())
+        if not all(math.isfinite(v) for v in needed):
+            return self._ack(cmd, mavlink.MAV_RESULT_DENIED, "Message id or interval not a number")
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval = int(msg.param1), msg.param2
             if interval < 0:

@@ -30,6 +30,7 @@ from sim_server.actuators import PlantControls
 from devices.can_nodes import ActuatorNodes, CanTimeout
 from sim_server.physics import ground_truth_from_vector
 from sim_server.faults import SensorFaults
+from sim_server.gps import GpsModel
 from sim_server.plant import Plant
 from sim_server.sensors import Row
 from sim_server.stand import Stand, StandConfig
@@ -122,6 +123,7 @@ class Bench:
         self.plant = Plant(self.params, config.seed)    # sim_server/plant.py: actuators, physics, power, sensors
         self.physics = self.plant.physics
         self.sensor_faults = SensorFaults(config.seed)   # sim_server/faults.py: none until injected
+        self.gps = GpsModel(self.params, config.seed)     # sim_server/gps.py: HIL_GPS's fixes
         self.faults = FaultInjector(self)   # hil/fault_injector.py: every fault, one protocol
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
@@ -156,6 +158,7 @@ class Bench:
         c = self.params.physics.control_rate_hz
         self._range_div = round(c / self.params.sensors.rangefinder.rate_hz)
         self._enc_div = round(c / self.params.sensors.wheel_encoders.rate_hz)
+        self._gps_div = round(c / self.params.sensors.gps.rate_hz)
         self._batt_div = max(1, round(c / BATTERY_STATUS_HZ))
         self._next_heartbeat_us = 0
         self._fc_down_until_s: float | None = None  # the FC was killed; restarted at this sim time
@@ -597,8 +600,8 @@ class Bench:
             raise self._fc_error(t_us, str(exc)) from exc
 
     def _period_messages(self, t_us: int, s: list[float], fresh: frozenset[str], send_range: bool) -> list:
-        """The HIL link's schedule: HEARTBEAT at 1 Hz, the rangefinder, the wheel encoders and
-        the power module at their rates, and HIL_SENSOR every period, last. `s` is the plant's
+        """The HIL link's schedule: HEARTBEAT at 1 Hz, the rangefinder, the wheel encoders, the
+        GPS and the power module at their rates, and HIL_SENSOR every period, last. `s` is the plant's
         sensor row (sim_server/plant.py SENSOR_LAYOUT)."""
         cyc = self._cycle
         msgs: list = []
@@ -612,6 +615,10 @@ class Bench:
             msgs.append(hil.distance_sensor(t_us, None if math.isnan(rng) else rng, rp.min_m, rp.max_m))
         if cyc % self._enc_div == 0:
             msgs.append(hil.wheel_distance(t_us, s[Row.WHEELS]))
+        if cyc % self._gps_div == 0:  # PX4's position, home and declination; the emulated FC ignores it
+            g = self.gps.fix(self.plant.ground_truth())
+            msgs.append(hil.hil_gps(t_us, g.lat_deg, g.lon_deg, g.alt_m, g.vel_ned_m_s, g.eph_m, g.epv_m, g.satellites,
+                                    g.fix_type))
         if cyc % self._batt_div == 0:  # the power module: what the FC's battery monitor reads
             ps, cells = self.plant.power, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))

@@ -119,6 +119,18 @@ class RangefinderParams:
 
 
 @dataclass(frozen=True)
+class GpsParams:
+    home_lat_deg: float       # where the world's origin is on Earth (WGS-84)
+    home_lon_deg: float
+    home_alt_m: float         # above mean sea level
+    rate_hz: float
+    noise_m: float            # per-fix std, each horizontal axis
+    noise_alt_m: float        # per-fix std, vertical
+    vel_noise_m_s: float      # per-fix std, each axis
+    satellites: int
+
+
+@dataclass(frozen=True)
 class EncoderParams:
     scale_bias: float
     rate_hz: float
@@ -132,6 +144,7 @@ class SensorParams:
     baro: BaroParams
     rangefinder: RangefinderParams
     wheel_encoders: EncoderParams
+    gps: GpsParams
 
 
 @dataclass(frozen=True)
@@ -260,6 +273,7 @@ def _check(path: Path, p: VehicleParams) -> None:
         "physics.timestep_s": p.physics.timestep_s, "physics.control_rate_hz": p.physics.control_rate_hz,
         "sensors.rangefinder.rate_hz": p.sensors.rangefinder.rate_hz,
         "sensors.wheel_encoders.rate_hz": p.sensors.wheel_encoders.rate_hz,
+        "sensors.gps.rate_hz": p.sensors.gps.rate_hz,
         "propeller.diameter_m": p.propeller.diameter_m, "propeller.thrust_max_n": p.propeller.thrust_max_n,
         "wheel_motor.gear_ratio": p.wheel_motor.gear_ratio, "wheel_motor.kt_nm_per_a": p.wheel_motor.kt_nm_per_a,
         "wheel_motor.resistance_ohm": p.wheel_motor.resistance_ohm, "wheels.radius_m": p.wheels.radius_m,
@@ -299,7 +313,11 @@ def _check(path: Path, p: VehicleParams) -> None:
         eff = getattr(p.power, name)
         if not 0.0 < eff <= 1.0:
             raise ConfigError(path, f"power.{name}", f"{eff} outside (0, 1]")
-    for sname in ("rangefinder", "wheel_encoders"):
+    if not -90.0 <= p.sensors.gps.home_lat_deg <= 90.0:
+        raise ConfigError(path, "sensors.gps.home_lat_deg", f"{p.sensors.gps.home_lat_deg} outside -90..90")
+    if not -180.0 <= p.sensors.gps.home_lon_deg <= 180.0:
+        raise ConfigError(path, "sensors.gps.home_lon_deg", f"{p.sensors.gps.home_lon_deg} outside -180..180")
+    for sname in ("rangefinder", "wheel_encoders", "gps"):
         rate = getattr(p.sensors, sname).rate_hz
         div = p.physics.control_rate_hz / rate  # rate > 0: checked above
         if abs(div - round(div)) > 1e-9 or round(div) < 1:

@@ -161,3 +161,14 @@ def test_connect_requests_commands_and_ping(contract, make_bench):
     acks = [m for m in heard if m.get_type() == "COMMAND_ACK"]
     assert acks and all((a.target_system, a.target_component) == (hil.GCS_SYSTEM_ID, hil.GCS_COMPONENT_ID)
                         for a in acks)
+
+
+def test_hil_gps_at_its_rate_from_home_with_the_truth_in_its_units(contract, run):
+    from sim_server.vehicle import load_vehicle
+    g = load_vehicle().sensors.gps
+    fixes = [(t, m) for t, m in run["hil_tx"] if m.get_type() == "HIL_GPS"]
+    assert _rate(fixes, run["t_end"]) == pytest.approx(contract["hil_link"]["hil_gps_hz"], rel=0.05)
+    for _, m in fixes:  # balancing near the origin: home within the noise and the drift, in degE7, mm and cm/s
+        assert abs(m.lat * 1e-7 - g.home_lat_deg) * 111_320 < 5 * g.noise_m + 0.5
+        assert abs(m.alt / 1000 - g.home_alt_m) < 5 * g.noise_alt_m + 0.3
+        assert m.fix_type == 3 and m.satellites_visible == g.satellites and abs(m.vn) < 100

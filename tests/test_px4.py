@@ -1,10 +1,8 @@
 """The PX4 SITL target (hil/px4.py) against the real binary: the bench listens, PX4 connects
 and says HEARTBEAT, the sim runs free until PX4's first HIL_ACTUATOR_CONTROLS and is lockstep
 from then on with every reply matched (IMU_INTEG_RATE set to the control rate), and PX4's own
-estimate, read from its ground-station port, agrees with the truth. The plans against PX4
-(issue 16) need HIL_GPS first: without it EKF2 has no aiding but its zero-velocity guess, and
-after a hand carries the robot from level to a held 30 deg roll it settles 2.4 deg off (27.6 deg,
-with or without the magnetometer); booted at that roll it is within 0.2 deg."""
+estimate, read from its ground-station port, agrees with the truth, held level or booted at a
+30 deg roll. The carried sweep is the plan test_plans/test_px4_estimator_agrees.py."""
 import math
 
 import pytest
@@ -37,9 +35,9 @@ def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_b
     bench.hold_at_pitch(0.0)
     if roll_deg:
         bench.carry(math.radians(roll_deg), 0.0, 0.0, 0.6, 0.25)  # held there while PX4 boots
-    bench.run_for(1.0)
     pacing = bench.pacing
-    assert pacing.replying and pacing.free_periods > 0  # PX4 answered only once its outputs existed
+    bench.run_until(lambda: pacing.replying, 60.0, "PX4's first HIL_ACTUATOR_CONTROLS")
+    assert pacing.free_periods > 0  # PX4 answered only once its outputs existed, in wall time
     rx = bench.endpoint.stats.frames_rx
     bench.run_for(8.0)
     # lockstep: a reply every period (IMU_INTEG_RATE 400), each matched to its HIL_SENSOR

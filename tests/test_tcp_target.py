@@ -25,9 +25,10 @@ def test_a_firmware_connecting_over_tcp_is_run_free_until_it_replies_then_in_loc
     try:
         bench = make_bench(fc=f"tcpin:127.0.0.1:{port}")
         bench.hold_at_pitch(0.0)
-        bench.run_for(1.0)
         pacing = bench.pacing
-        assert pacing.replying and 1 <= pacing.free_periods < 400
+        # how many periods run free (none, if the reply is in by the first read) depends on the
+        # firmware's wall time; PX4, which needs sim time before it answers, is tests/test_px4.py
+        bench.run_until(lambda: pacing.replying, 60.0, "the firmware's first HIL_ACTUATOR_CONTROLS")
         sent, replies = bench.endpoint.stats.frames_tx, bench.endpoint.stats.frames_rx
         bench.run_for(1.0)  # lockstep now: one reply a period, every one matched to its HIL_SENSOR
         assert bench.endpoint.stats.frames_rx - replies >= 400

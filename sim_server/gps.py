@@ -1,0 +1,49 @@
+"""The GPS receiver model: a fix from the true position and velocity, with noise.
+
+The world's origin sits at the vehicle file's home (latitude, longitude, altitude); world NWU
+metres become WGS-84 degrees on a local tangent plane (ample for a bench's few hundred metres).
+Its noise has a random stream of its own (seed + seed_offset + GPS_STREAM), so the other
+sensors draw what they always drew. Plant terms only: which wire carries the fix is not known here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .physics import GroundTruth
+from .vehicle import VehicleParams
+
+EARTH_RADIUS_M = 6_378_137.0  # WGS-84 equatorial
+GPS_STREAM = 7919
+
+
+@dataclass(frozen=True)
+class GpsFix:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float                            # above mean sea level
+    vel_ned_m_s: tuple[float, float, float]
+    eph_m: float                            # horizontal accuracy (1 sigma)
+    epv_m: float
+    satellites: int
+    fix_type: int                           # 3: 3-D fix
+
+
+class GpsModel:
+    def __init__(self, params: VehicleParams, seed: int) -> None:
+        self.p = params.sensors.gps
+        self._rng = np.random.default_rng(seed + params.sensors.seed_offset + GPS_STREAM)
+
+    def fix(self, gt: GroundTruth) -> GpsFix:
+        g = self.p
+        n = self._rng.standard_normal(6)
+        north = gt.position_m[0] + n[0] * g.noise_m
+        east = -gt.position_m[1] + n[1] * g.noise_m
+        up = gt.position_m[2] + n[2] * g.noise_alt_m
+        lat = g.home_lat_deg + math.degrees(north / EARTH_RADIUS_M)
+        lon = g.home_lon_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(g.home_lat_deg))))
+        vx, vy, vz = gt.velocity_m_s
+        vel = (vx + n[3] * g.vel_noise_m_s, -vy + n[4] * g.vel_noise_m_s, -vz + n[5] * g.vel_noise_m_s)
+        return GpsFix(lat, lon, g.home_alt_m + up, vel, g.noise_m, g.noise_alt_m, g.satellites, 3)

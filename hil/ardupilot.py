@@ -45,7 +45,7 @@ def find_binary(given: str = "") -> tuple[Path | None, list[str]]:
         looked.append(f"{source} {path}")
         p = Path(path)
         if p.is_file() and os.access(p, os.X_OK):
-            return p, looked
+            return p.resolve(), looked
     return None, looked
 
 
@@ -83,7 +83,7 @@ class ArduPilotSitlFc(FcTarget):
         except ValueError as exc:
             raise FcTargetError(f"--fc ardupilot-sitl:{args}: {exc}") from None
         self.binary, self.looked = find_binary(given)
-        self.workdir = workdir / "ardupilot"
+        self.workdir = (workdir / "ardupilot").resolve()  # SITL runs there: a relative --out must not move its paths
         self.servo_map = DEFAULT_SERVO_MAP
         self.json_socket: socket.socket | None = None
         self.proc: subprocess.Popen | None = None

@@ -51,7 +51,7 @@ def find_px4(given: str = "") -> tuple[Path | None, list[str]]:
         looked.append(f"{source} {path}")
         p = Path(path)
         if (p / "bin" / "px4").is_file() and (p / "etc").is_dir():
-            return p, looked
+            return p.resolve(), looked
     return None, looked
 
 
@@ -66,7 +66,7 @@ class Px4SitlFc(TcpHilFc):
         self.options = options
         self.lockstep = not options.realtime
         self.dir, self.looked = find_px4(args)
-        self.workdir = workdir / "px4"
+        self.workdir = (workdir / "px4").resolve()  # PX4 runs there: a relative --out must not move its paths
         self.log_path = self.workdir / "px4.log"
         self.proc: subprocess.Popen | None = None
         self.link: Link | None = None

@@ -47,3 +47,11 @@ def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_b
     r, p = roll_pitch_deg(truth(bench))
     assert abs(math.degrees(v.attitude.roll_rad) - r) < 1.0     # aviation roll = the truth's roll
     assert abs(-math.degrees(v.attitude.pitch_rad) - p) < 1.0   # aviation pitch = minus the truth's
+
+
+def test_a_relative_out_folder_does_not_move_the_firmwares_paths():
+    from pathlib import Path
+    from hil.ardupilot import ArduPilotSitlFc
+    # the firmware starts with its scratch folder as cwd: paths relative to ours would miss
+    assert Px4SitlFc("", Path("runs/px4/plan")).workdir.is_absolute()
+    assert ArduPilotSitlFc("", Path("runs/ardupilot/plan")).workdir.is_absolute()

@@ -12,18 +12,17 @@ by side.
 """
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 import socket
 import subprocess
-import tempfile
 import time
 from pathlib import Path
 
 from bridges.link import Link, LinkError, open_link
 
-from .flight_controllers import FcLinks, FcTarget, FcTargetError, TargetOptions, process_health, register_target
+from .flight_controllers import (FcLinks, FcTarget, FcTargetError, TargetOptions, claim_instance, find_firmware,
+                                 process_health, register_target, stop_process)
 from .sitl_json import DEFAULT_SERVO_MAP
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,17 +35,7 @@ CONNECT_TIMEOUT_S = 20.0
 
 def find_binary(given: str = "") -> tuple[Path | None, list[str]]:
     """The SITL binary and where it was looked for: `given`, $ARDUPILOT_SITL, ../shared."""
-    looked = []
-    for source, path in (("--fc", given), ("$ARDUPILOT_SITL", os.environ.get("ARDUPILOT_SITL", "")),
-                         ("shared", str(SHARED_BINARY))):
-        if not path:
-            looked.append(f"{source} (not set)")
-            continue
-        looked.append(f"{source} {path}")
-        p = Path(path)
-        if p.is_file() and os.access(p, os.X_OK):
-            return p.resolve(), looked
-    return None, looked
+    return find_firmware(given, "ARDUPILOT_SITL", SHARED_BINARY, lambda p: p.is_file() and os.access(p, os.X_OK))
 
 
 def _tcp_port_free(port: int) -> bool:
@@ -104,22 +93,13 @@ class ArduPilotSitlFc(FcTarget):
         return None
 
     def _pick_instance(self) -> int:
-        """The first instance no other bench holds (a lock file each: SITL stops listening once
-        connected, so a port in use by another run can look free) whose ports are free."""
+        """SITL stops listening once connected, so a port in use by another run can look free:
+        the instance lock says which are taken, the port check adds SITLs of others."""
         if self.instance is not None:
             return self.instance
-        for i in range(0, 32):
-            lock = open(Path(tempfile.gettempdir()) / f"doublebee-ardupilot-sitl-{i}.lock", "w")
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                lock.close()
-                continue
-            if all(_tcp_port_free(SERIAL0_BASE_PORT + 10 * i + k) for k in (0, 2, 3)):
-                self._lock = lock  # held until close()
-                return i
-            lock.close()
-        raise FcTargetError("ArduPilot SITL: no free instance (TCP 5760 + 10 x N, N < 32)")
+        i, self._lock = claim_instance("ardupilot-sitl", 32, lambda i: all(
+            _tcp_port_free(SERIAL0_BASE_PORT + 10 * i + k) for k in (0, 2, 3)))
+        return i
 
     def open(self) -> FcLinks:
         why = self.unavailable()
@@ -162,16 +142,9 @@ class ArduPilotSitlFc(FcTarget):
     def close(self) -> dict:
         if self.gcs is not None:
             self.gcs.close()
-        if self.proc is not None:
-            self.proc.terminate()
-            try:
-                # SITL waiting in its JSON loop for physics that has stopped may not get to its
-                # SIGTERM handler: it has nothing to save that is not saved, so kill it soon
-                self.proc.wait(timeout=0.5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-            self._log.close()
+        # SITL waiting in its JSON loop for physics that has stopped may not get to its SIGTERM
+        # handler: it has nothing to save that is not saved, so it is killed soon
+        stop_process(self.proc, getattr(self, "_log", None), 0.5)
         if self.json_socket is not None:
             self.json_socket.close()
         if self._lock is not None:

@@ -6,14 +6,17 @@ Targets are registered by name, like python-can interfaces.
 """
 from __future__ import annotations
 
+import fcntl
 import importlib
 import json
+import os
 import subprocess
 import sys
+import tempfile
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import IO, Callable
 
 import can
 
@@ -105,6 +108,51 @@ def process_health(what: str, proc: subprocess.Popen | None, log_path: Path) -> 
     return f"{what} (pid {proc.pid}) exited with code {code}" + (f"; its log ends: {' | '.join(tail)}" if tail else "")
 
 
+def find_firmware(given: str, env_var: str, shared: Path, found: Callable[[Path], bool]) -> tuple[Path | None, list[str]]:
+    """A firmware build from `--fc` (given), else $env_var, else ../shared, the first that
+    `found` accepts (absolute), and where it was looked for, for a message that names them."""
+    looked = []
+    for source, path in (("--fc", given), ("$" + env_var, os.environ.get(env_var, "")), ("shared", str(shared))):
+        if not path:
+            looked.append(f"{source} (not set)")
+            continue
+        looked.append(f"{source} {path}")
+        if found(Path(path)):
+            return Path(path).resolve(), looked
+    return None, looked
+
+
+def claim_instance(name: str, count: int, usable: Callable[[int], bool] = lambda i: True) -> tuple[int, IO]:
+    """The first instance 0..count-1 of a firmware that no other bench on this machine holds (a
+    lock file each in the temp folder, held while the returned file is open) and that `usable`
+    accepts (its ports free), so runs can be side by side."""
+    for i in range(count):
+        lock = open(Path(tempfile.gettempdir()) / f"doublebee-{name}-{i}.lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        if usable(i):
+            return i, lock
+        lock.close()
+    raise FcTargetError(f"{name}: no free instance (0-{count - 1})")
+
+
+def stop_process(proc: subprocess.Popen | None, log: IO | None, grace_s: float) -> None:
+    """SIGTERM, then SIGKILL after grace_s; close its log."""
+    if proc is None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    if log is not None:
+        log.close()
+
+
 _TARGETS: dict[str, Callable[[str, Path, TargetOptions], FcTarget]] = {}
 
 
@@ -139,8 +187,22 @@ def make_target(spec: str, workdir: Path, options: TargetOptions = TargetOptions
     return check_target_spec(spec)(args, workdir, options)
 
 
+class OneLinkFc(FcTarget):
+    """A flight controller the bench reaches over one link it opens, and does not start."""
+
+    link: Link | None = None
+
+    def health(self) -> str | None:
+        return None  # the bench cannot see it but through its link
+
+    def close(self) -> dict:
+        if self.link is not None:
+            self.link.close()
+        return {}
+
+
 @register_target("serial")
-class SerialFc(FcTarget):
+class SerialFc(OneLinkFc):
     """A real flight controller on a serial port (a Cube Orange's USB): `serial:/dev/ttyACM0,921600`.
 
     Real hardware cannot lockstep, so the bench runs in real time. Ground-station traffic
@@ -155,14 +217,6 @@ class SerialFc(FcTarget):
     def open(self) -> FcLinks:
         self.link = open_link(self.url if "," in self.url else self.url + ",921600")
         return FcLinks(self.link)
-
-    def health(self) -> str | None:
-        return None
-
-    def close(self) -> dict:
-        if self.link is not None:
-            self.link.close()
-        return {}
 
     def describe(self) -> str:
         return f"flight controller on serial {self.url}"
@@ -278,7 +332,7 @@ class LoopbackFc(FcTarget):
 
 
 @register_target("tcpin")
-class TcpHilFc(FcTarget):
+class TcpHilFc(OneLinkFc):
     """Firmware that connects to the bench's HIL link as a TCP client: `tcpin:HOST:PORT`, with
     `,realtime` for the wall clock. PX4 SITL's simulator_mavlink does (TCP 4560), as can firmware
     on a companion link. The bench listens before the firmware starts and waits for its first
@@ -307,14 +361,6 @@ class TcpHilFc(FcTarget):
         except OSError as exc:
             raise FcTargetError(f"--fc tcpin:{self.address}: {exc}") from exc
         return FcLinks(self.link)
-
-    def health(self) -> str | None:
-        return None
-
-    def close(self) -> dict:
-        if self.link is not None:
-            self.link.close()
-        return {}
 
     def describe(self) -> str:
         return f"firmware connecting to tcp {self.address}"

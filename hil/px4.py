@@ -17,17 +17,15 @@ folder's bin/, next to a link to the binary: a copied tree may have lost them.
 """
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
 from bridges.link import Link, open_link
 
-from .flight_controllers import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, process_health,
-                                 register_target)
+from .flight_controllers import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, claim_instance, find_firmware,
+                                 process_health, register_target, stop_process)
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_DIR = ROOT.parent / "shared" / "px4"
@@ -41,18 +39,8 @@ MODULES = ("battery_simulator commander control_allocator dataman ekf2 flight_mo
 
 
 def find_px4(given: str = "") -> tuple[Path | None, list[str]]:
-    """The PX4 SITL folder (bin/px4, etc/) and where it was looked for."""
-    looked = []
-    for source, path in (("--fc", given), ("$PX4_SITL_DIR", os.environ.get("PX4_SITL_DIR", "")),
-                         ("shared", str(SHARED_DIR))):
-        if not path:
-            looked.append(f"{source} (not set)")
-            continue
-        looked.append(f"{source} {path}")
-        p = Path(path)
-        if (p / "bin" / "px4").is_file() and (p / "etc").is_dir():
-            return p.resolve(), looked
-    return None, looked
+    """The PX4 SITL folder (bin/px4, etc/) and where it was looked for: `given`, $PX4_SITL_DIR, ../shared."""
+    return find_firmware(given, "PX4_SITL_DIR", SHARED_DIR, lambda p: (p / "bin" / "px4").is_file() and (p / "etc").is_dir())
 
 
 @register_target("px4-sitl")
@@ -80,25 +68,12 @@ class Px4SitlFc(TcpHilFc):
             return "PX4 SITL not found (bin/px4 and etc/); looked at: " + "; ".join(self.looked)
         return None
 
-    def _pick_instance(self) -> int:
-        """The first instance no other bench holds (a lock file each), so runs can be side by side."""
-        for i in range(0, 10):
-            lock = open(Path(tempfile.gettempdir()) / f"doublebee-px4-sitl-{i}.lock", "w")
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                lock.close()
-                continue
-            self._lock = lock
-            return i
-        raise FcTargetError("PX4 SITL: no free instance (0-9)")
-
     def open(self) -> FcLinks:
         why = self.unavailable()
         if why:
             raise FcTargetError(why)
         assert self.dir is not None
-        self.instance = self._pick_instance()
+        self.instance, self._lock = claim_instance("px4-sitl", 10)
         self.address = f"127.0.0.1:{SIM_BASE_PORT + self.instance}"
         links = super().open()  # listening before PX4 starts: it waits for the simulator
         if self.workdir.exists():
@@ -125,14 +100,7 @@ class Px4SitlFc(TcpHilFc):
         super().close()
         if self.gcs is not None:
             self.gcs.close()
-        if self.proc is not None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=2)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-            self._log.close()
+        stop_process(self.proc, getattr(self, "_log", None), 2.0)
         if self._lock is not None:
             self._lock.close()
             self._lock = None

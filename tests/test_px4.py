@@ -1,8 +1,8 @@
 """The PX4 SITL target (hil/px4.py) against the real binary: the bench listens, PX4 connects
 and says HEARTBEAT, the sim runs free until PX4's first HIL_ACTUATOR_CONTROLS and is lockstep
 from then on with every reply matched (IMU_INTEG_RATE set to the control rate), and PX4's own
-estimate, read from its ground-station port, agrees with the truth, held level or booted at a
-30 deg roll. The carried sweep is the plan test_plans/test_px4_estimator_agrees.py."""
+estimate, read from its ground-station port, agrees with the truth, held upright or at 30 deg
+of pitch from boot. The carried sweep is the plan test_plans/test_px4_estimator_agrees.py."""
 import math
 
 import pytest
@@ -29,12 +29,12 @@ def test_missing_px4_names_the_three_places_looked(tmp_path, monkeypatch):
 
 
 @needs_px4
-@pytest.mark.parametrize("roll_deg", [0.0, 30.0])
-def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_bench, roll_deg):
+@pytest.mark.parametrize("pitch_deg", [0.0, 30.0])
+def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_bench, pitch_deg):
     bench = make_bench(fc="px4-sitl")
-    bench.hold_at_pitch(0.0)
-    if roll_deg:
-        bench.carry(math.radians(roll_deg), 0.0, 0.0, 0.6, 0.25)  # held there while PX4 boots
+    # held still from the first period: PX4 boots while the sim runs free, for as long as its
+    # boot takes in wall time, and an estimator that starts during a motion starts wrong
+    bench.hold_at_pitch(math.radians(pitch_deg))
     pacing = bench.pacing
     bench.run_until(lambda: pacing.replying, 60.0, "PX4's first HIL_ACTUATOR_CONTROLS")
     assert pacing.free_periods > 0  # PX4 answered only once its outputs existed, in wall time

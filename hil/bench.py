@@ -40,7 +40,7 @@ from .actuation import hil_throttle, plant_controls
 from .fault_injector import Fault, FaultInjector, LinkFault
 from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
 from .pacing import Pacing, make_pacing
-from .provenance import git_revision, package_versions, vehicle_metadata
+from .provenance import open_run_recording
 from .recorder import McapRecorder, RecordingError
 from .telemetry import TelemetryDecoder
 from .tlog import TlogWriter
@@ -165,6 +165,7 @@ class Bench:
         self._fc_booting_since: float | None = None # real time: restarted at this wall time, not heard yet
         self._boot_heard = [False, False]           # its HEARTBEAT heard on the HIL link, the GCS link
         self.dropped_while_fc_down = 0              # ground-station messages sent into the void meanwhile
+        self.gcs_unheard = 0                        # GCS messages sent before a late GCS port opened (gcs_late)
         self._stand: Stand | None = None            # a take-off stand, while the robot is on one
         self._started = False
 
@@ -219,14 +220,9 @@ class Bench:
 
     def _open(self) -> None:
         if self.config.record:
-            self.recorder = McapRecorder(self.mcap_path, {
+            self.recorder = open_run_recording(self.mcap_path, self.params, {
                 "vehicle": str(self.params.source), "seed": str(self.config.seed), "fc": self.config.fc,
-                "plan": self.config.plan, "gcs_client": self.config.gcs_client, "firmware": self.target.firmware,
-                "git_revision": git_revision(),
-                "timestep_s": repr(self.params.physics.timestep_s),
-                "control_rate_hz": repr(self.params.physics.control_rate_hz)},
-                extra_metadata={"vehicle": vehicle_metadata(self.params.source), "versions": package_versions()},
-                attachments={"vehicle.toml": ("application/toml", Path(self.params.source).read_bytes())})
+                "plan": self.config.plan, "gcs_client": self.config.gcs_client, "firmware": self.target.firmware})
             self.tlog = TlogWriter(self.config.out_dir / "gcs.tlog")
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
@@ -580,7 +576,7 @@ class Bench:
             except PeerUnreachable:
                 if not self.target.gcs_late:
                     raise
-                self.dropped_while_fc_down += len(gcs_msgs)  # its GCS port is not open yet
+                self.gcs_unheard += len(gcs_msgs)  # its GCS port is not open yet
             self._said(gcs_msgs)
         if self._gcs_raw:
             raw, self._gcs_raw = self._gcs_raw, []
@@ -695,11 +691,9 @@ class Bench:
     def _after_step(self) -> None:
         self._cycle += 1
         if self._stand is not None:
-            gt = self.plant.ground_truth()
-            phase = self._stand.tick(gt)
-            if phase is not None:
-                self.event("stand", phase=phase, thrust_n=round(sum(gt.thrust_n), 3),
-                           height_m=round(gt.position_m[2], 4))
+            changed = self._stand.tick(self.plant.ground_truth())
+            if changed is not None:
+                self.event("stand", **changed)
         for fn, out in self._traces:
             out.append((self.physics.time_s, fn(self)))
 

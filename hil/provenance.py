@@ -10,10 +10,24 @@ import subprocess
 import tomllib
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .recorder import McapRecorder
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("doublebee-hil", "mujoco", "numpy", "pymavlink", "mcap", "protobuf", "python-can", "dronecan",
             "mavsdk", "rerun-sdk", "foxglove-schemas-protobuf")
+
+
+def open_run_recording(path: Path, params: Any, run: dict[str, str]) -> "McapRecorder":
+    """run.mcap with the run's metadata (`run`, plus the revision and the physics rates), the
+    vehicle file's provenance and the package versions, and the vehicle file attached."""
+    from .recorder import McapRecorder
+    return McapRecorder(path, {**run, "git_revision": git_revision(), "timestep_s": repr(params.physics.timestep_s),
+                               "control_rate_hz": repr(params.physics.control_rate_hz)},
+                        extra_metadata={"vehicle": vehicle_metadata(params.source), "versions": package_versions()},
+                        attachments={"vehicle.toml": ("application/toml", Path(params.source).read_bytes())})
 
 
 def git_revision(root: Path = ROOT) -> str:

@@ -152,8 +152,7 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     from sim_server.plant import Plant
     from hil.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
     from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
-    from .provenance import git_revision, package_versions, vehicle_metadata
-    from .recorder import McapRecorder
+    from .provenance import open_run_recording
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")
     host = host or "127.0.0.1"
@@ -164,12 +163,8 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     mcap = cfg.out_dir / "run.mcap"
     with contextlib.ExitStack() as stack:
-        rec = stack.enter_context(McapRecorder(mcap, {
-            "vehicle": str(params.source), "seed": str(cfg.seed), "fc": cfg.fc, "plan": "serve",
-            "git_revision": git_revision(), "timestep_s": repr(params.physics.timestep_s),
-            "control_rate_hz": repr(params.physics.control_rate_hz)},
-            extra_metadata={"vehicle": vehicle_metadata(params.source), "versions": package_versions()},
-            attachments={"vehicle.toml": ("application/toml", Path(params.source).read_bytes())}))
+        rec = stack.enter_context(open_run_recording(mcap, params, {
+            "vehicle": str(params.source), "seed": str(cfg.seed), "fc": cfg.fc, "plan": "serve", "firmware": "ardupilot"}))
         srv = SitlJsonServer(plant, servo_map, host=host, port=int(port or 9002),
                              initial_pitch_rad=math.radians(cfg.pitch_deg), stand=cfg.stand, recorder=rec)
         stack.callback(srv.close)

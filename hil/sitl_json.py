@@ -227,9 +227,9 @@ class SitlJsonServer:
 
     def _tick_stand(self, gt: GroundTruth) -> None:
         assert self.stand is not None
-        phase = self.stand.tick(gt)
-        if phase is not None:
-            self._event("stand", phase=phase, thrust_n=round(sum(gt.thrust_n), 3), height_m=round(gt.position_m[2], 4))
+        changed = self.stand.tick(gt)
+        if changed is not None:
+            self._event("stand", **changed)
 
     def _event(self, kind: str, **fields: object) -> None:
         if self.recorder is not None:

@@ -55,8 +55,15 @@ class Stand:
         if self.stood_at_m is None:
             self.stood_at_m = float(self.physics.data.xpos[self.physics.chassis_id][2])
 
-    def tick(self, gt: "GroundTruth") -> str | None:
-        """After a physics step: "release" or "catch" when the stand lets go or catches."""
+    def tick(self, gt: "GroundTruth") -> dict | None:
+        """After a physics step: when the stand lets go or catches, the event's fields
+        (phase "release" or "catch", the thrust and the height then); else None."""
+        phase = self._phase(gt)
+        if phase is None:
+            return None
+        return {"phase": phase, "thrust_n": round(sum(gt.thrust_n), 3), "height_m": round(gt.position_m[2], 4)}
+
+    def _phase(self, gt: "GroundTruth") -> str | None:
         thrust_n = gt.thrust_n[0] + gt.thrust_n[1]
         c = self.config
         if self.holding:

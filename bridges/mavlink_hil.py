@@ -276,6 +276,20 @@ def hil_gps(time_us: int, lat_deg: float, lon_deg: float, alt_m: float, vel_ned_
                                            cog, satellites)
 
 
+def hil_state_quaternion(time_us: int, quat_ned_frd: tuple[float, float, float, float],
+                         rates_frd_rad_s: tuple[float, float, float], lat_deg: float, lon_deg: float, alt_m: float,
+                         vel_ned_m_s: tuple[float, float, float], accel_frd_m_s2: tuple[float, float, float],
+                         airspeed_m_s: float) -> mavlink.MAVLink_hil_state_quaternion_message:
+    """The true state, as a simulator sends it to a firmware that asks (PX4 logs it as ground
+    truth): attitude body FRD -> NED, degE7, mm, cm/s, mG."""
+    cms = [max(-32767, min(32767, round(v * 100))) for v in vel_ned_m_s]
+    mg = [max(-32767, min(32767, round(a / 9.80665 * 1000))) for a in accel_frd_m_s2]
+    air = max(0, min(65535, round(airspeed_m_s * 100)))
+    return mavlink.MAVLink_hil_state_quaternion_message(
+        time_us, list(quat_ned_frd), *rates_frd_rad_s, round(lat_deg * 1e7), round(lon_deg * 1e7), round(alt_m * 1000),
+        *cms, air, air, *mg)
+
+
 def battery_status(cells: int, voltage_v: float, current_a: float, consumed_mah: float, energy_wh: float,
                    soc: float, battery_id: int = 0) -> mavlink.MAVLink_battery_status_message:
     """The pack as a power module reports it: consumed mAh and hJ, remaining %."""

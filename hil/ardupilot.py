@@ -73,7 +73,7 @@ class ArduPilotSitlFc(FcTarget):
             raise FcTargetError(f"--fc ardupilot-sitl:{args}: {exc}") from None
         self.binary, self.looked = find_binary(given)
         self.workdir = (workdir / "ardupilot").resolve()  # SITL runs there: a relative --out must not move its paths
-        self.servo_map = DEFAULT_SERVO_MAP
+        self.output_map = DEFAULT_SERVO_MAP
         self.json_socket: socket.socket | None = None
         self.proc: subprocess.Popen | None = None
         self.gcs: Link | None = None

@@ -34,9 +34,8 @@ from sim_server.gps import GpsModel
 from sim_server.plant import Plant
 from sim_server.sensors import Row
 from sim_server.stand import Stand, StandConfig
-from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
 
-from .actuation import hil_throttle, plant_controls
 from .fault_injector import Fault, FaultInjector, LinkFault
 from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
 from .pacing import Pacing, make_pacing
@@ -48,6 +47,8 @@ from .vehicle import GcsPeer, make_client
 
 
 BATTERY_STATUS_HZ = 10.0   # the power module's report to the FC, as a battery monitor samples
+_HIL_STATE_QUATERNION = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+SIM_STREAMS = {_HIL_STATE_QUATERNION: "HIL_STATE_QUATERNION"}  # what the FC may ask the simulator for
 TF_RATE_HZ = 100.0   # /tf, foxglove.FrameTransforms: enough for a 3-D view, a quarter of the control rate
 _PROTO_KEYS = {"fc_state", "setpoints", "sticks"}
 
@@ -128,6 +129,8 @@ class Bench:
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
         self.target: FcTarget = make_target(config.fc, config.out_dir, TargetOptions(
             signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
+        # which FC output drives which actuator: the firmware's own order, else the vehicle file's
+        self.outputs = load_outputs(self.target.output_map) if self.target.output_map else self.params.outputs
         self.pacing: Pacing = make_pacing(self, self.target.pacing)  # hil/pacing.py: lockstep, real time, SITL
         self.vehicle: GcsPeer = make_client(config.gcs_client, self)
         self.timing = Timing()
@@ -150,11 +153,13 @@ class Bench:
         self._gcs_raw: list[tuple[bytes, int]] = []  # frames packed by another codec (MAVSDK), relayed
         self.fc_stats: dict = {}
         self._queue: list[mavlink.MAVLink_message] = []
-        self._cycle = 0                 # periods stepped: the bench's clock (time_us)
+        self._cycle = 0                 # periods stepped: with the start, the bench's clock (time_us)
         self._period_us = round(self.physics.control_period_s * 1e6)
         if abs(self._period_us - self.physics.control_period_s * 1e6) > 1e-6:
             raise ValueError(f"{config.vehicle_path}: [physics] control period {self.physics.control_period_s} s "
                              f"is not a whole number of microseconds (HIL_SENSOR.time_usec counts them)")
+        self._start_us = self.pacing.start_periods * self._period_us
+        self.physics.start_clock(self._start_us * 1e-6)
         c = self.params.physics.control_rate_hz
         self._range_div = round(c / self.params.sensors.rangefinder.rate_hz)
         self._enc_div = round(c / self.params.sensors.wheel_encoders.rate_hz)
@@ -167,6 +172,9 @@ class Bench:
         self.dropped_while_fc_down = 0              # ground-station messages sent into the void meanwhile
         self.gcs_unheard = 0                        # GCS messages sent before a late GCS port opened (gcs_late)
         self._stand: Stand | None = None            # a take-off stand, while the robot is on one
+        # streams the FC asked of the simulator (SET_MESSAGE_INTERVAL on the HIL link): id -> (interval, next) us
+        self.sim_streams: dict[int, tuple[int, int]] = {}
+        self.hil_link_other = 0                     # FC frames on a HIL link of its own, neither commands nor requests
         self._started = False
 
     # --- life cycle ----------------------------------------------------------------------
@@ -180,7 +188,7 @@ class Bench:
     def time_us(self) -> int:
         """Sim time now, µs: the bench's clock, an integer count of whole periods, never a float
         rounded at each use (HIL_SENSOR.time_usec, log times, fault times)."""
-        return self._cycle * self._period_us
+        return self._start_us + self._cycle * self._period_us
 
     @property
     def period_s(self) -> float:
@@ -298,7 +306,10 @@ class Bench:
                     time.sleep(0.01)  # the new process has not opened its end of the pty yet
                     continue
                 raise FcLinkError(f"{self.target.describe()}: link closed before the first HEARTBEAT ({exc})") from exc
-            self._hear(gcs_frames)
+            for f in frames:  # a request for a simulator stream may come with the hello (PX4's)
+                self._hil_other(f)
+            if self.gcs is not None:  # a shared link's GCS frames were heard just now
+                self._hear(gcs_frames)
             heard_hil = heard_hil or any(f.msg.get_type() == "HEARTBEAT" for f in frames)
             # a GCS link that comes up in sim time (PX4's) is heard in the periods, not before them
             heard_gcs = heard_gcs or self.target.gcs_late or any(f.msg.get_type() == "HEARTBEAT" for f in gcs_frames)
@@ -615,12 +626,59 @@ class Bench:
             g = self.gps.fix(self.plant.ground_truth())
             msgs.append(hil.hil_gps(t_us, g.lat_deg, g.lon_deg, g.alt_m, g.vel_ned_m_s, g.eph_m, g.epv_m, g.satellites,
                                     g.fix_type))
+        hsq = self.sim_streams.get(_HIL_STATE_QUATERNION)
+        if hsq is not None and t_us >= hsq[1]:  # asked for by the FC: PX4 logs it as ground truth
+            self.sim_streams[_HIL_STATE_QUATERNION] = (hsq[0], t_us + hsq[0])
+            msgs.append(self._hil_state(t_us, s))
         if cyc % self._batt_div == 0:  # the power module: what the FC's battery monitor reads
             ps, cells = self.plant.power, self.params.battery.cells
             msgs.append(hil.battery_status(cells, ps.voltage_v, ps.current_a, ps.consumed_mah, ps.energy_wh, ps.soc))
         msgs.append(hil.hil_sensor(t_us, s[Row.ACCEL], s[Row.GYRO], s[Row.MAG], s[Row.PRESSURE],
                                    s[Row.PRESSURE_ALT], s[Row.TEMPERATURE], hil.fields_updated(fresh)))
         return msgs
+
+    def _hil_state(self, t_us: int, s: list[float]) -> mavlink.MAVLink_hil_state_quaternion_message:
+        """HIL_STATE_QUATERNION from the truth, turned from FLU/NWU into FRD/NED (docs/frames.md: a
+        half turn about x each), with the accelerometer's specific force as sent."""
+        gt = self.plant.ground_truth()
+        w, x, y, z = gt.quat_wxyz
+        p, q, r = gt.rates_rad_s
+        vn, vw, vu = gt.velocity_m_s
+        lat, lon, alt = self.gps.true_position(gt)
+        return hil.hil_state_quaternion(t_us, (w, x, -y, -z), (p, -q, -r), lat, lon, alt, (vn, -vw, -vu),
+                                        tuple(s[Row.ACCEL]), math.hypot(vn, vw, vu))
+
+    def _hil_other(self, frame: hil.RxFrame) -> None:
+        """An FC frame on the HIL link that is not its command. A request for a simulator stream
+        (PX4's SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION, to the simulator or to all) is the
+        bench's to answer, on this link. The rest is the ground station's when the FC shares this
+        link with it (a Cube's USB port); on a HIL link of its own (PX4's simulator link, with its
+        one HEARTBEAT on connect) it stays there, counted: a ground station must not see it."""
+        msg = frame.msg
+        if (msg.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_LONG
+                and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+                and msg.target_component in (0, hil.SIM_COMPONENT_ID) and msg.param1 in SIM_STREAMS):
+            self._set_stream(msg)
+        elif self.gcs is None:
+            self._hear([frame])
+        else:
+            self.hil_link_other += 1
+
+    def _set_stream(self, cmd: mavlink.MAVLink_command_long_message) -> None:
+        """SET_MESSAGE_INTERVAL for a stream the simulator sends: interval in us, rounded to whole
+        periods (at least one); 0 is the bench's default (every period), -1 stops it. Acked on
+        the HIL link, and an event."""
+        msg_id, interval = int(cmd.param1), cmd.param2
+        if interval < 0:
+            self.sim_streams.pop(msg_id, None)
+            every = 0
+        else:
+            every = max(1, round(interval / self._period_us)) * self._period_us
+            self.sim_streams[msg_id] = (every, self.time_us)
+        self._queue.append(mavlink.MAVLink_command_ack_message(
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
+            cmd.get_srcSystem(), cmd.get_srcComponent()))
+        self.event("sim_stream", message=SIM_STREAMS[msg_id], asked_interval_us=interval, interval_us=every)
 
     def _record(self, t_us: int, sent: list[float]) -> None:
         """While the FC computes its cycle: what is pending (frames sent and received, last
@@ -650,7 +708,7 @@ class Bench:
         self._hear_gcs(fc_up)
         nodes = self.can_nodes
         if nodes is None:
-            return plant_controls(hil_controls)
+            return self.outputs.plant_controls(hil_controls)
         tc = time.perf_counter()
         try:
             nodes.take_commands(t_us, block=self.pacing.lockstep and fc_up)
@@ -660,7 +718,7 @@ class Bench:
         tilt_range = self.params.servo.range_rad
         measured = (nodes.measured_tilt_rad.get(0), nodes.measured_tilt_rad.get(1))
         controls = PlantControls(  # thrust from HIL; the servos and wheels from their CAN nodes
-            throttle=hil_throttle(hil_controls),
+            throttle=self.outputs.plant_controls(hil_controls).throttle,
             # a real servo's measured angle replaces the modelled servo's command
             tilt_units=(nodes.tilt_units[0] if measured[0] is None else measured[0] / tilt_range,
                         nodes.tilt_units[1] if measured[1] is None else measured[1] / tilt_range),

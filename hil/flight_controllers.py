@@ -52,6 +52,7 @@ class FcTarget(ABC):
     own_gcs_links: bool = False   # can send its GCS traffic to given addresses itself (TargetOptions.gcs_urls)
     firmware: str = "doublebee"   # whose modes and parameters it speaks: plans mark another (pytest.mark.firmware)
     gcs_late: bool = False        # its GCS link comes up in sim time, after the first periods (PX4's UDP MAVLink)
+    output_map: Path | None = None  # its own output order ([outputs] file); else the vehicle file's
 
     def unavailable(self) -> str | None:
         """Why this target cannot run on this machine (a plan is skipped with it), or None."""

@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import sched
 from bridges.link import LOCKSTEP_SPIN_S, Link, LinkClosedError, LinkError, Wait
 
-from .sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer, SitlRateError
+from .sitl_json import SitlJsonServer, SitlRateError
 
 if TYPE_CHECKING:
     from .bench import Bench
@@ -50,6 +50,9 @@ NO_CONTROLS = [0.0] * 16  # no FC: no PWM, the propellers' ESCs stop
 
 class Pacing(ABC):
     lockstep: ClassVar[bool]
+    # the bench's clock starts this many periods in: a firmware reads HIL time_usec 0 as "no
+    # time yet" (PX4), so the first HIL_SENSOR carries one period
+    start_periods: ClassVar[int] = 1
 
     def __init__(self, bench: "Bench") -> None:
         self.bench = bench
@@ -122,8 +125,8 @@ class LockstepPacing(Pacing):
                     if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
                         if msg.time_usec == t_us:
                             found = msg.controls
-                    elif b.gcs is None:  # with a GCS link the pilot listens there only
-                        b._hear([f])
+                    else:
+                        b._hil_other(f)
                 if found is not None:
                     self.last_controls = list(found)
                     return self.last_controls
@@ -158,8 +161,8 @@ class FreeRunLockstepPacing(LockstepPacing):
             if f.msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
                 self.replying = True
                 self.last_controls = list(f.msg.controls)
-            elif b.gcs is None:
-                b._hear([f])
+            else:
+                b._hil_other(f)
         self.free_periods += not self.replying
         return self.last_controls
 
@@ -331,8 +334,8 @@ class RealtimePacing(Pacing):
                 self.last_controls = list(msg.controls)
                 self._unanswered_since = None
                 answered = answered or msg.time_usec == t_us
-            elif b.gcs is None:
-                b._hear([f])
+            else:
+                b._hil_other(f)
         return answered
 
     def stats(self) -> dict:
@@ -372,6 +375,7 @@ class SitlJsonPacing(Pacing):
     applied and stepped as it comes (hil/sitl_json.py), then SITL's MAVLink of the period."""
 
     lockstep = True
+    start_periods = 0  # SITL's JSON clock starts at 0, as its own physics backends do
 
     def __init__(self, bench: "Bench") -> None:
         super().__init__(bench)
@@ -382,7 +386,7 @@ class SitlJsonPacing(Pacing):
         sock = getattr(b.target, "json_socket", None)
         if sock is None:
             raise LinkError(f"{b.target.describe()}: no JSON physics socket to serve")
-        self.server = SitlJsonServer(b.plant, ServoMap.load(getattr(b.target, "servo_map", DEFAULT_SERVO_MAP)),
+        self.server = SitlJsonServer(b.plant, b.outputs,
                                      sock=sock, recorder=b.recorder, bench_rate_hz=b.params.physics.control_rate_hz)
 
     def begin(self, sim_time_s: float) -> None:

@@ -32,6 +32,7 @@ SHARED_DIR = ROOT.parent / "shared" / "px4"
 SIM_BASE_PORT = 4560        # simulator_mavlink's TCP port, + instance
 GCS_BASE_PORT = 18570       # PX4's ground-station MAVLink, UDP, + instance
 AIRFRAME = "10016"          # none_iris: PX4's SITL quad; its motors on controls[0..3]
+OUTPUTS = ROOT / "fixtures" / "px4" / "none_iris_outputs.toml"  # which of them drives what here
 MODULES = ("battery_simulator commander control_allocator dataman ekf2 flight_mode_manager land_detector listener "
            "load_mon logger manual_control mavlink mc_att_control mc_hover_thrust_estimator mc_pos_control "
            "mc_rate_control navigator param perf pwm_out_sim rc_update replay send_event sensors shutdown "
@@ -62,6 +63,7 @@ class Px4SitlFc(TcpHilFc):
         self._lock = None
         self.instance = 0
         self.control_rate_hz = 400
+        self.output_map = OUTPUTS
 
     def unavailable(self) -> str | None:
         if self.dir is None:
@@ -92,6 +94,15 @@ class Px4SitlFc(TcpHilFc):
                                      stderr=subprocess.STDOUT)
         self.gcs = open_link(f"udpout:127.0.0.1:{GCS_BASE_PORT + self.instance}")
         return FcLinks(links.hil, self.gcs)
+
+    def shell(self, module: str, *args: str, timeout_s: float = 10.0) -> str:
+        """A PX4 shell command against this running instance (`listener vehicle_attitude`,
+        `commander check`): what it printed."""
+        if self.proc is None or self.proc.poll() is not None:
+            raise FcTargetError(f"{self.describe()}: not running, cannot run `{module} {' '.join(args)}`")
+        cmd = [str(self.workdir / "bin" / f"px4-{module}"), "--instance", str(self.instance), *args]
+        done = subprocess.run(cmd, cwd=self.workdir, capture_output=True, text=True, timeout=timeout_s)
+        return done.stdout + done.stderr
 
     def health(self) -> str | None:
         return process_health("PX4 SITL", self.proc, self.log_path)

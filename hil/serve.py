@@ -150,8 +150,8 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     `--fc sitl-json[:HOST[:PORT]]`, default 127.0.0.1:9002. SITL paces the physics: one step per
     servo frame, so there is no clock here. Recorded into cfg.out_dir/run.mcap."""
     from sim_server.plant import Plant
-    from hil.sitl_json import DEFAULT_SERVO_MAP, ServoMap, SitlJsonServer
-    from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
+    from hil.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
+    from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
     from .provenance import open_run_recording
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")
@@ -159,7 +159,7 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     params = load_vehicle(cfg.vehicle_path or DEFAULT_VEHICLE)
     plant = Plant(params, cfg.seed)
     ph = plant.physics
-    servo_map = ServoMap.load(cfg.servo_map or DEFAULT_SERVO_MAP)
+    servo_map = load_outputs(cfg.servo_map or DEFAULT_SERVO_MAP)
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     mcap = cfg.out_dir / "run.mcap"
     with contextlib.ExitStack() as stack:

@@ -28,17 +28,15 @@ import math
 import socket
 import struct
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sim_server.actuators import PlantControls
+from sim_server.actuators import OutputMap, PlantControls
 import hil_core
 
 from sim_server.physics import GROUND_TRUTH_LAYOUT, GroundTruth, ground_truth_from_vector
 from sim_server.plant import SENSOR_LAYOUT, Plant
 from sim_server.stand import Stand, StandConfig
-from sim_server.vehicle import ConfigError
 
 from .recorder import McapRecorder
 
@@ -46,47 +44,12 @@ MAGIC_16, MAGIC_32 = 18458, 29569
 _PKT_16 = struct.Struct("<HHI16H")
 _PKT_32 = struct.Struct("<HHI32H")
 DEFAULT_SERVO_MAP = Path(__file__).resolve().parent.parent / "fixtures" / "sitl" / "servo_map.toml"
-ACTUATORS = ("thrust_left", "thrust_right", "tilt_left", "tilt_right", "wheel_left", "wheel_right")
 PLACEHOLDER_US = 1000  # what SITL sends on every channel until its outputs are ready
 
 
 def is_placeholder(pwm: tuple[int, ...]) -> bool:
     """SITL's frame before its outputs exist: 1000 us on every channel."""
     return all(us == PLACEHOLDER_US for us in pwm)
-
-
-@dataclass
-class ServoMap:
-    """Which SITL output (1-based, as SERVOn) drives which actuator."""
-    channels: dict[str, int]
-
-    @classmethod
-    def load(cls, path: Path = DEFAULT_SERVO_MAP) -> "ServoMap":
-        try:
-            raw = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(path, "<file>", "not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(path, "<syntax>", str(exc)) from None
-        ch = raw.get("channels", {})
-        for name in ACTUATORS:
-            v = ch.get(name)
-            if not isinstance(v, int) or not 1 <= v <= 32:
-                raise ConfigError(path, f"channels.{name}", f"expected an output number 1..32, got {v!r}")
-        extra = set(ch) - set(ACTUATORS)
-        if extra:
-            raise ConfigError(path, f"channels.{sorted(extra)[0]}", f"unknown actuator (expected {list(ACTUATORS)})")
-        return cls({k: ch[k] for k in ACTUATORS})
-
-    def plant_controls(self, pwm: tuple[int, ...]) -> PlantControls:
-        """PWM (1000-2000 us) -> the plant's controls: throttle 0..1 from 1000-2000 us, tilt
-        and wheel duty -1..1 about 1500 us; an output not driven (0 us) gives 0."""
-        n = len(pwm)
-        us = [pwm[self.channels[a] - 1] if self.channels[a] <= n else 0 for a in ACTUATORS]
-        thrust = [0.0 if u == 0 else min(1.0, max(0.0, (u - 1000) / 1000.0)) for u in us[:2]]
-        rest = [0.0 if u == 0 else min(1.0, max(-1.0, (u - 1500) / 500.0)) for u in us[2:]]
-        return PlantControls(throttle=(thrust[0], thrust[1]), tilt_units=(rest[0], rest[1]),
-                             wheel_duty=(rest[2], rest[3]))
 
 
 @dataclass
@@ -114,7 +77,7 @@ class SitlJsonServer:
     clock: `bench_rate_hz` is its control rate, which SITL's frame rate must be a whole
     multiple of, and a SITL restart is an event, not a reset of the world."""
 
-    def __init__(self, plant: Plant, servo_map: ServoMap, host: str = "127.0.0.1", port: int = 9002,
+    def __init__(self, plant: Plant, servo_map: OutputMap, host: str = "127.0.0.1", port: int = 9002,
                  initial_pitch_rad: float = 0.0, stand: StandConfig | None = None,
                  recorder: McapRecorder | None = None, sock: socket.socket | None = None,
                  bench_rate_hz: float | None = None) -> None:

@@ -42,8 +42,20 @@ class GpsModel:
         north = gt.position_m[0] + n[0] * g.noise_m
         east = -gt.position_m[1] + n[1] * g.noise_m
         up = gt.position_m[2] + n[2] * g.noise_alt_m
-        lat = g.home_lat_deg + math.degrees(north / EARTH_RADIUS_M)
-        lon = g.home_lon_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(g.home_lat_deg))))
+        lat, lon, alt = self.geodetic(north, east, up)
         vx, vy, vz = gt.velocity_m_s
         vel = (vx + n[3] * g.vel_noise_m_s, -vy + n[4] * g.vel_noise_m_s, -vz + n[5] * g.vel_noise_m_s)
-        return GpsFix(lat, lon, g.home_alt_m + up, vel, g.noise_m, g.noise_alt_m, g.satellites, 3)
+        return GpsFix(lat, lon, alt, vel, g.noise_m, g.noise_alt_m, g.satellites, 3)
+
+    def true_position(self, gt: GroundTruth) -> tuple[float, float, float]:
+        """Where the vehicle truly is: latitude, longitude (deg) and altitude above sea level (m),
+        without the receiver's noise (ground truth for a firmware's log, never a fix)."""
+        x, y, z = gt.position_m
+        return self.geodetic(x, -y, z)
+
+    def geodetic(self, north_m: float, east_m: float, up_m: float) -> tuple[float, float, float]:
+        """Metres from home on the local tangent plane -> degrees and metres above sea level."""
+        g = self.p
+        lat = g.home_lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+        lon = g.home_lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(g.home_lat_deg))))
+        return lat, lon, g.home_alt_m + up_m

@@ -130,6 +130,10 @@ class DoubleBeePhysics:
         mujoco.mj_resetData(self.model, self.data)
         mujoco.mj_forward(self.model, self.data)
 
+    def start_clock(self, time_s: float) -> None:
+        """Sim time now, before the first step (the bench starts its clock one period in)."""
+        self.data.time = time_s
+
     def place_on_wheels(self, pitch_rad: float) -> None:
         """Put the robot at rest with both wheels touching the floor, pitched about the axle."""
         wh = self.params.wheels

@@ -12,6 +12,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .actuators import OutputMap, OutputMapError
+
 DEFAULT_VEHICLE = Path(__file__).resolve().parent.parent / "fixtures" / "vehicles" / "doublebee.toml"
 
 
@@ -210,6 +212,7 @@ class VehicleParams:
     power: PowerParams
     battery: BatteryParams
     physics: PhysicsParams
+    outputs: OutputMap      # which FC output drives which actuator (sim_server/actuators.py)
     source: str = field(default="<memory>", compare=False)
 
     @property
@@ -219,6 +222,8 @@ class VehicleParams:
 
 def _convert(path: Path, name: str, tp: typing.Any, value: typing.Any) -> typing.Any:
     """Convert one TOML value to the annotated type, or raise ConfigError naming it."""
+    if tp is OutputMap:
+        return _output_map(path, name, value)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(path, name, f"expected a table, got {type(value).__name__}")
@@ -323,6 +328,33 @@ def _check(path: Path, p: VehicleParams) -> None:
         if abs(div - round(div)) > 1e-9 or round(div) < 1:
             raise ConfigError(path, f"sensors.{sname}.rate_hz",
                               f"{rate} Hz does not divide the control rate {p.physics.control_rate_hz} Hz")
+
+
+def _output_map(path: Path, name: str, value: typing.Any) -> OutputMap:
+    if not isinstance(value, dict):
+        raise ConfigError(path, name, f"expected a table, got {type(value).__name__}")
+    try:
+        return OutputMap.from_table(value)
+    except OutputMapError as exc:
+        raise ConfigError(path, f"{name}{exc.field}", exc.reason) from None
+
+
+def load_outputs(path: str | Path) -> OutputMap:
+    """An output map of its own file (its `[outputs]` table): a firmware's output order, such as
+    fixtures/px4/*.toml or ArduPilot SITL's servo outputs, fixtures/sitl/servo_map.toml."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(path, "<file>", "not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, "<syntax>", str(exc)) from None
+    extra = set(raw) - {"outputs"}
+    if extra:
+        raise ConfigError(path, sorted(extra)[0], "unknown table (expected [outputs])")
+    if "outputs" not in raw:
+        raise ConfigError(path, "outputs", "missing")
+    return _output_map(path, "outputs.", raw["outputs"])
 
 
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:

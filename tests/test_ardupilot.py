@@ -9,9 +9,9 @@ import pytest
 from hil import ardupilot
 from hil.ardupilot import ArduPilotSitlFc, find_binary
 from hil.flight_controllers import FcTargetError
-from hil.sitl_json import MAGIC_16, ServoMap, SitlJsonServer, SitlRateError
+from hil.sitl_json import DEFAULT_SERVO_MAP, MAGIC_16, SitlJsonServer, SitlRateError
 from sim_server.plant import Plant
-from sim_server.vehicle import load_vehicle
+from sim_server.vehicle import load_outputs, load_vehicle
 
 BINARY, LOOKED = find_binary()
 needs_sitl = pytest.mark.skipif(BINARY is None, reason="ArduPilot SITL binary not found; looked at: " + "; ".join(LOOKED))
@@ -38,7 +38,7 @@ def test_bad_target_options_are_refused_in_one_line(tmp_path):
 
 
 def test_sitl_frames_must_divide_the_bench_period():
-    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), ServoMap.load(), port=0, bench_rate_hz=400.0)
+    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), load_outputs(DEFAULT_SERVO_MAP), port=0, bench_rate_hz=400.0)
     pkt = struct.pack("<HHI16H", MAGIC_16, 1000, 0, *([1500] * 16))
     with pytest.raises(SitlRateError, match="1000 frames/s.*SIM_RATE_HZ to 1200"):
         srv.handle(pkt)

@@ -117,10 +117,12 @@ def test_an_fc_restart_loses_no_period_and_replays_the_same(make_bench):
     msgs = runs["a"]
     gt = [t for topic, t, *_ in msgs if topic == "/sim/ground_truth"]
     assert len(gt) == round(1.1 / 0.0025) and set(b - a for a, b in zip(gt, gt[1:])) == {2_500_000}
-    down = [t for topic, t, _, data in msgs if topic == "/hil/mavlink/tx" and 0.5e9 <= t < 0.8e9]
+    start = gt[0]  # the clock starts one period in (docs/wire.md)
+    assert start == 2_500_000
+    down = [t for topic, t, _, data in msgs if topic == "/hil/mavlink/tx" and start + 0.5e9 <= t < start + 0.8e9]
     assert not down  # no HIL frame written while the FC was gone
-    after = [t for topic, t, *_ in msgs if topic == "/hil/mavlink/rx" and t >= 0.8e9]
-    assert after and min(after) == 800_000_000  # the new FC answers from the period it is back
+    after = [t for topic, t, *_ in msgs if topic == "/hil/mavlink/rx" and t >= start + 0.8e9]
+    assert after and min(after) == start + 800_000_000  # the new FC answers from the period it is back
     from hil.runfile import read_run
     run = read_run(b.mcap_path)
     kinds = [(e["event"], e.get("target")) for e in run.events]

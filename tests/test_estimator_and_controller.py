@@ -8,7 +8,6 @@ from bridges.mavlink_hil import Mode
 from ci.estimator import MahonyFilter
 from ci.fc import FlightController
 from ci.params import ParamStore
-from hil.actuation import plant_controls
 from sim_server.plant import Plant
 from sim_server.vehicle import load_vehicle
 from pymavlink.dialects.v20 import common as mavlink
@@ -59,7 +58,7 @@ def _closed_loop(seconds, params=None):
             fc.handle(hil.wheel_distance(x.time_us, x.wheel_distance_m))
         (reply, *_) = fc.handle(hil.hil_sensor(x.time_us, x.accel_frd_m_s2, x.gyro_frd_rad_s, x.mag_frd_gauss,
                                                x.abs_pressure_hpa, x.pressure_alt_m, x.temperature_c))
-        plant.actuate(plant_controls(reply.controls))
+        plant.actuate(plant.params.outputs.plant_controls(reply.controls))
         plant.step(ph.time_s)
         if i > 480:
             est_err.append(abs(fc.ahrs.pitch_paper_rad() - ph.pitch_rad()))

@@ -51,6 +51,12 @@ def run(tmp_path_factory):
 
 def test_static_parts_match_the_code(contract):
     assert contract["channels"] == {"thrust": list(hil.CH_THRUST), "tilt": list(hil.CH_TILT), "wheel": list(hil.CH_WHEEL)}
+    from sim_server.vehicle import load_vehicle
+    outputs = load_vehicle().outputs  # the bench reads the emulated FC's outputs by the vehicle file's map
+    for name, chans in contract["channels"].items():
+        assert [outputs.index_of(f"{name}_{side}") for side in ("left", "right")] == chans
+    from hil.bench import SIM_STREAMS
+    assert set(contract["hil_link"]["sim_streams_on_request"]) == set(SIM_STREAMS.values())
     assert contract["modes"] == {m.name: int(m) for m in hil.Mode}
     assert contract["mavlink"]["fc_compid"] == hil.FC_COMPONENT_ID and contract["mavlink"]["sim_compid"] == hil.SIM_COMPONENT_ID
     assert contract["hil_link"]["fields_updated"] == hil.FIELDS_ALL_SIM
@@ -71,6 +77,7 @@ def test_static_parts_match_the_code(contract):
 
 def test_one_reply_per_hil_sensor_with_its_time_and_the_lockstep_flag(contract, run):
     sensors = [m for _, m in run["hil_tx"] if m.get_type() == "HIL_SENSOR"]
+    assert sensors[0].time_usec == contract["hil_link"]["first_time_usec"]  # 0 is "no time yet" to PX4
     replies = [m for _, m in run["hil_rx"] if m.get_type() == contract["hil_link"]["fc_replies_per_hil_sensor"]]
     assert [m.time_usec for m in replies] == [m.time_usec for m in sensors]
     bit = 1 << contract["hil_link"]["lockstep_flag_bit"]
@@ -172,3 +179,37 @@ def test_hil_gps_at_its_rate_from_home_with_the_truth_in_its_units(contract, run
         assert abs(m.lat * 1e-7 - g.home_lat_deg) * 111_320 < 5 * g.noise_m + 0.5
         assert abs(m.alt / 1000 - g.home_alt_m) < 5 * g.noise_alt_m + 0.3
         assert m.fix_type == 3 and m.satellites_visible == g.satellites and abs(m.vn) < 100
+
+
+def test_hil_state_quaternion_on_request_in_frd_ned_at_whole_periods(make_bench):
+    """A firmware's SET_MESSAGE_INTERVAL for HIL_STATE_QUATERNION on the HIL link (PX4 sends it
+    on connect, at 5000 us, to component 0) starts the stream at whole periods, acked on the HIL
+    link; -1 stops it. The real PX4 taking it as its ground truth: tests/test_px4.py."""
+    import math
+    b = make_bench()
+    b.hold_at_pitch(math.radians(30.0))
+    ask = lambda us: mavlink.MAVLink_command_long_message(0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                          mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, us, 0, 0, 0, 0, 0)
+    b._hil_other(hil.RxFrame(ask(5000.0), b""))
+    b.run_for(0.1)
+    b._hil_other(hil.RxFrame(ask(-1.0), b""))
+    t_stop = b.time_us
+    b.run_for(0.05)
+    b.close()
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    sent = []
+    with open(b.mcap_path, "rb") as f:
+        for _, ch, msg in make_reader(f).iter_messages(topics=["/hil/mavlink/tx"]):
+            sent += [m for m in mav.parse_buffer(msg.data) or [] if m.get_type() in ("HIL_STATE_QUATERNION", "COMMAND_ACK")]
+    hsq = [m for m in sent if m.get_type() == "HIL_STATE_QUATERNION"]
+    acks = [m for m in sent if m.get_type() == "COMMAND_ACK"]
+    assert len(acks) == 2 and all(a.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and a.result == 0 for a in acks)
+    times = [m.time_usec for m in hsq]
+    assert len(times) == 20 and set(b - a for a, b in zip(times, times[1:])) == {5000} and times[-1] < t_stop
+    w, x, y, z = hsq[-1].attitude_quaternion  # body FRD -> NED: held at 30 deg nose-up
+    pitch_ned = math.degrees(math.asin(2 * (w * y - z * x)))
+    roll_ned = math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
+    # the paper's pitch is minus the aviation pitch (docs/frames.md), as PX4's estimate has it
+    assert abs(pitch_ned + 30.0) < 0.2 and abs(roll_ned) < 0.2
+    assert abs(hsq[-1].lat * 1e-7 - b.params.sensors.gps.home_lat_deg) < 1e-6  # at home, no GPS noise

@@ -125,8 +125,9 @@ def test_dronecan_reassembly_survives_any_frames(frames):
 @pytest.fixture(scope="module")
 def sitl_server():
     from sim_server.plant import Plant
-    from hil.sitl_json import ServoMap, SitlJsonServer
-    srv = SitlJsonServer(Plant(load_vehicle(DEFAULT_VEHICLE), 1), ServoMap.load(), port=0)
+    from hil.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
+    from sim_server.vehicle import load_outputs
+    srv = SitlJsonServer(Plant(load_vehicle(DEFAULT_VEHICLE), 1), load_outputs(DEFAULT_SERVO_MAP), port=0)
     yield srv
     srv.close()
 

@@ -4,13 +4,16 @@ from then on with every reply matched (IMU_INTEG_RATE set to the control rate), 
 estimate, read from its ground-station port, agrees with the truth, held upright or at 30 deg
 of pitch from boot. The carried sweep is the plan test_plans/test_px4_estimator_agrees.py."""
 import math
+import re
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from hil import roll_pitch_deg, truth
 from hil.flight_controllers import FcTargetError
 from hil.px4 import Px4SitlFc, find_px4
 
+HSQ = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 PX4_DIR, LOOKED = find_px4()
 needs_px4 = pytest.mark.skipif(PX4_DIR is None, reason="PX4 SITL not found; looked at: " + "; ".join(LOOKED))
 
@@ -47,6 +50,14 @@ def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_b
     r, p = roll_pitch_deg(truth(bench))
     assert abs(math.degrees(v.attitude.roll_rad) - r) < 1.0     # aviation roll = the truth's roll
     assert abs(-math.degrees(v.attitude.pitch_rad) - p) < 1.0   # aviation pitch = minus the truth's
+    # PX4 asked for HIL_STATE_QUATERNION at 200 Hz on connect, and logs it as its ground truth
+    assert bench.sim_streams[HSQ][0] == 5000
+    gt = bench.target.shell("listener", "vehicle_attitude_groundtruth")
+    q = [float(x) for x in re.search(r"q: \[([^]]+)\]", gt).group(1).split(",")]
+    w, x, y, z = q  # body FRD -> NED
+    px4_roll = math.degrees(math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
+    px4_pitch = math.degrees(math.asin(2 * (w * y - z * x)))
+    assert abs(px4_roll - r) < 0.1 and abs(-px4_pitch - p) < 0.1  # the same frames as its estimate
 
 
 def test_a_relative_out_folder_does_not_move_the_firmwares_paths():

@@ -11,13 +11,13 @@ import threading
 import pytest
 
 from sim_server.plant import Plant
-from hil.sitl_json import MAGIC_16, MAGIC_32, ServoMap, SitlJsonServer, quaternion_is_unit
-from sim_server.vehicle import ConfigError, load_vehicle
+from hil.sitl_json import DEFAULT_SERVO_MAP, MAGIC_16, MAGIC_32, SitlJsonServer, quaternion_is_unit
+from sim_server.vehicle import load_outputs, load_vehicle
 
 
 @pytest.fixture
 def server():
-    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), ServoMap.load(), port=0, initial_pitch_rad=-math.pi / 2)
+    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), load_outputs(DEFAULT_SERVO_MAP), port=0, initial_pitch_rad=-math.pi / 2)
     stop = threading.Event()
 
     def loop():
@@ -105,23 +105,16 @@ def test_bad_packets_are_counted_not_fatal(server):
     assert server.stats.bad_packets == 2
 
 
-def test_a_bad_servo_map_names_the_field(tmp_path):
-    p = tmp_path / "map.toml"
-    p.write_text("[channels]\nthrust_left = 1\nthrust_right = 2\ntilt_left = 40\ntilt_right = 4\nwheel_left = 5\nwheel_right = 6\n")
-    with pytest.raises(ConfigError, match="map.toml: channels.tilt_left: expected an output number 1..32, got 40"):
-        ServoMap.load(p)
-
-
 def test_the_servo_map_gives_plant_controls():
     from sim_server.actuators import PlantControls
     pwm = [1500] * 16
     pwm[:6] = [1250, 2200, 1000, 1750, 0, 1500]  # thrust clamped at 1, wheel_left not driven
-    assert ServoMap.load().plant_controls(tuple(pwm)) == PlantControls(
+    assert load_outputs(DEFAULT_SERVO_MAP).plant_controls(tuple(pwm)) == PlantControls(
         throttle=(0.25, 1.0), tilt_units=(-1.0, 0.5), wheel_duty=(0.0, 0.0))
 
 
 def _upright_server(**kw):
-    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), ServoMap.load(), port=0, initial_pitch_rad=0.0, **kw)
+    srv = SitlJsonServer(Plant(load_vehicle(), seed=1), load_outputs(DEFAULT_SERVO_MAP), port=0, initial_pitch_rad=0.0, **kw)
     sock = _peer(srv.port)
 
     def send(k, pwm, rate):

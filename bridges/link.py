@@ -318,6 +318,12 @@ class TcpInLink(_TcpStream):
     def connected(self) -> bool:
         return self._sock is not self._server
 
+    def accept(self, timeout_s: float) -> bool:
+        """Wait up to timeout_s for the client; whether it has connected."""
+        if not self.connected and select.select([self._server], [], [], timeout_s)[0]:
+            self._read_ready()
+        return self.connected
+
     def _read_ready(self) -> bytes:
         if not self.connected:
             self._sock, _ = self._server.accept()

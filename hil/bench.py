@@ -84,7 +84,7 @@ class BenchConfig:
     seed: int = 1
     vehicle_path: Path = DEFAULT_VEHICLE
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
-    reply_window_s: float = 0.0005  # real time: how long a period waits for its own reply before going on
+    reply_window_s: float | None = None  # real time: how long a period waits for its own reply; None: the target's
     stall_timeout_s: float = 0.1    # real time: no reply for this long (wall = sim) and the FC is stalled
     connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
     record: bool = True
@@ -623,9 +623,10 @@ class Bench:
         if cyc % self._enc_div == 0:
             msgs.append(hil.wheel_distance(t_us, s[Row.WHEELS]))
         if cyc % self._gps_div == 0:  # PX4's position, home and declination; the emulated FC ignores it
-            g = self.gps.fix(self.plant.ground_truth())
-            msgs.append(hil.hil_gps(t_us, g.lat_deg, g.lon_deg, g.alt_m, g.vel_ned_m_s, g.eph_m, g.epv_m, g.satellites,
-                                    g.fix_type))
+            g = self.sensor_faults.apply_gps(self.gps.fix(self.plant.ground_truth()))
+            if g is not None:
+                msgs.append(hil.hil_gps(t_us, g.lat_deg, g.lon_deg, g.alt_m, g.vel_ned_m_s, g.eph_m, g.epv_m,
+                                        g.satellites, g.fix_type))
         hsq = self.sim_streams.get(_HIL_STATE_QUATERNION)
         if hsq is not None and t_us >= hsq[1]:  # asked for by the FC: PX4 logs it as ground truth
             self.sim_streams[_HIL_STATE_QUATERNION] = (hsq[0], t_us + hsq[0])

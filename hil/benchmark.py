@@ -169,17 +169,23 @@ def _quantile_ms(xs: list[float], q: float) -> float:
 
 def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
                            vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
-    """The ground-recovery scenario on the wall clock: period error and round-trip statistics."""
+    """On the wall clock: period error, round trips, and the periods that went on with an older
+    command (its reply missed the target's window). The emulated FC runs the ground-recovery
+    scenario; another firmware (PX4) boots held upright and is measured from its first reply."""
     with tempfile.TemporaryDirectory() as tmp:
         # a measurement, not a stall test: a hiccup of the machine shows in the figures (max
         # period error, missed deadlines) instead of ending the run at the 100 ms stall limit
-        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0))
+        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0, realtime=True))
         with b:
-            stand_up_and_arm(b, pitch_deg=-20.0)  # the ground-recovery scenario's start
             pacing = b.pacing
             assert isinstance(pacing, RealtimePacing), f"{fc}: not a real-time target"
+            if b.target.firmware == "doublebee":
+                stand_up_and_arm(b, pitch_deg=-20.0)  # the ground-recovery scenario's start
+            else:
+                b.hold_at_pitch(0.0)
+                b.run_until(lambda: pacing.replies > 0, 60.0, f"{fc}: the firmware's first HIL_ACTUATOR_CONTROLS")
             n0, r0 = len(pacing.errors_s), len(pacing.rtt_s)
-            missed0 = pacing.missed_deadlines
+            missed0, stale0 = pacing.missed_deadlines, pacing.stale_commands
             b.run_for(sim_s)
     # after the bench's run, in the same process, for as long
     floor = realtime_floor(1.0 / b.physics.control_period_s, sim_s)
@@ -190,6 +196,8 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
             "period_err_max_ms": max(errors) * 1e3 if errors else math.nan,
             "rtt_p50_ms": _quantile_ms(rtt, 0.5), "rtt_p99_ms": _quantile_ms(rtt, 0.99),
             "missed_deadlines": pacing.missed_deadlines - missed0, "policy": pacing.policy,
+            "stale_commands": pacing.stale_commands - stale0, "reply_window_ms": pacing.reply_window_s * 1e3,
+            "fc": b.target.describe(), "firmware": b.target.firmware,
             "rate_hz": 1.0 / b.physics.control_period_s,
             "floor_periods": floor["periods"], "floor_p50_ms": floor["err_p50_ms"], "floor_p99_ms": floor["err_p99_ms"],
             "floor_max_ms": floor["err_max_ms"], "floor_missed": floor["missed"], "floor_late_1ms": floor["late_1ms"],
@@ -292,16 +300,19 @@ def format_realtime_alone_report(r: dict) -> str:
 
 def format_realtime_report(r: dict) -> str:
     return "\n".join([
-        f"real time, {r['rate_hz']:.0f} Hz sensor packets on the wall clock, emulated FC without lockstep, pty link:",
+        f"real time, {r['rate_hz']:.0f} Hz sensor packets on the wall clock, without lockstep: {r['fc']}",
         f"  {r['periods']} periods, {r['replies']} replies matched to their HIL_SENSOR, {r['missed_deadlines']} missed deadlines",
+        f"  {r['stale_commands']} periods went on with an older command (their reply came after the "
+        f"{r['reply_window_ms']:.2f} ms window)",
         f"  period error p50 {r['period_err_p50_ms']:.3f} ms, p99 {r['period_err_p99_ms']:.3f} ms, max {r['period_err_max_ms']:.3f} ms",
         f"  round trip (HIL_SENSOR written -> its HIL_ACTUATOR_CONTROLS read) p50 {r['rtt_p50_ms']:.3f} ms, p99 {r['rtt_p99_ms']:.3f} ms",
-        f"  pitch at the end {r['pitch_deg']:.2f} deg (balancing on the latest command received)",
+        f"  pitch at the end {r['pitch_deg']:.2f} deg "
+        + ("(balancing on the latest command received)" if r["firmware"] == "doublebee" else "(held upright)"),
         f"  native floor of this machine, same run after it: an empty {r['rate_hz']:.0f} Hz loop "
         f"({r['floor_policy']}, sleep then spin {r['floor_spin_ms']:.1f} ms), {r['floor_periods']} periods: "
         f"error p50 {r['floor_p50_ms']:.3f} ms, p99 {r['floor_p99_ms']:.3f} ms, max {r['floor_max_ms']:.3f} ms, "
         f"{r['floor_late_1ms']} over 1 ms late, {r['floor_missed']} missed (late by over a period, plus the skipped)",
         f"period_err_p99_ms={r['period_err_p99_ms']:.3f} floor_p99_ms={r['floor_p99_ms']:.3f} "
         f"missed={r['missed_deadlines']} floor_missed={r['floor_missed']} "
-        f"rtt_p50_ms={r['rtt_p50_ms']:.3f} rtt_p99_ms={r['rtt_p99_ms']:.3f}",
+        f"rtt_p50_ms={r['rtt_p50_ms']:.3f} rtt_p99_ms={r['rtt_p99_ms']:.3f} stale={r['stale_commands']}",
     ])

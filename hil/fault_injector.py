@@ -62,8 +62,9 @@ def _one_of(what: str, value: str, allowed: tuple[str, ...] | list[str]) -> None
 
 @dataclass
 class SensorFault(Fault):
-    """`imu`, `mag`, `baro` or `range`: `off`, `stuck`, extra `noise` of std `value`, a `bias`
-    of `value` (SI units of the sensor); applied in the sim from the next sensor sample."""
+    """`imu`, `mag`, `baro`, `range` or `gps`: `off`, `stuck`, extra `noise` of std `value`, a
+    `bias` of `value` (SI units of the sensor; the GPS's in metres); applied in the sim from the
+    next sensor sample (the GPS's from its next fix; `off` sends none: GPS-denied)."""
     target: ClassVar[str] = "sensor"
     sensor: str
     kind: str

@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,7 @@ from typing import IO, Callable
 import can
 
 from bridges.can.hub import CanHub, HubBus, parse_scale
-from bridges.link import Link, PtyLink, UdpInLink, open_link
+from bridges.link import Link, PtyLink, TcpInLink, UdpInLink, open_link
 
 
 class FcTargetError(RuntimeError):
@@ -53,6 +54,7 @@ class FcTarget(ABC):
     firmware: str = "doublebee"   # whose modes and parameters it speaks: plans mark another (pytest.mark.firmware)
     gcs_late: bool = False        # its GCS link comes up in sim time, after the first periods (PX4's UDP MAVLink)
     output_map: Path | None = None  # its own output order ([outputs] file); else the vehicle file's
+    reply_window_s: float = 0.0005  # real time: how long a period waits for its reply (its round trip, measured)
 
     def unavailable(self) -> str | None:
         """Why this target cannot run on this machine (a plan is skipped with it), or None."""
@@ -354,14 +356,33 @@ class TcpHilFc(OneLinkFc):
 
     @property
     def pacing(self) -> str:
-        return "lockstep-free-start" if self.lockstep else "realtime"
+        return "lockstep-free-start" if self.lockstep else "realtime-free-start"
+
+    ACCEPT_TIMEOUT_S = 30.0  # wall time for the firmware to connect
 
     def open(self) -> FcLinks:
+        self.listen()
+        self.await_client()
+        assert self.link is not None
+        return FcLinks(self.link)
+
+    def listen(self) -> None:
         try:
             self.link = open_link(f"tcpin:{self.address}")
         except OSError as exc:
             raise FcTargetError(f"--fc tcpin:{self.address}: {exc}") from exc
-        return FcLinks(self.link)
+
+    def await_client(self) -> None:
+        """The firmware's connection, before the clock starts: a real-time pacing's native thread
+        takes the connected socket, not the listener."""
+        link = self.link
+        assert isinstance(link, TcpInLink)
+        deadline = time.monotonic() + self.ACCEPT_TIMEOUT_S
+        while not link.accept(0.1):
+            why = self.health()
+            if why or time.monotonic() > deadline:
+                raise FcTargetError(f"{self.describe()}: no firmware connected within "
+                                    f"{self.ACCEPT_TIMEOUT_S:g} s" + (f": {why}" if why else ""))
 
     def describe(self) -> str:
         return f"firmware connecting to tcp {self.address}"

@@ -29,6 +29,7 @@ exchange, actuators and physics step.
 from __future__ import annotations
 
 import math
+import os
 import time
 from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, ClassVar
@@ -212,6 +213,8 @@ class RealtimePacing(Pacing):
     def __init__(self, bench: "Bench") -> None:
         super().__init__(bench)
         self.period_s = bench.physics.control_period_s
+        window = bench.config.reply_window_s
+        self.reply_window_s = bench.target.reply_window_s if window is None else window
         self.writer: hil_core.DeadlineWriter | None = None
         self.link: DeadlineLink | None = None
         self._anchor: tuple[int, float] | None = None   # (wall ns, sim s) of the first period
@@ -221,6 +224,8 @@ class RealtimePacing(Pacing):
         self.passed_deadlines = 0         # deadlines the schedule moved past after a pause
         self.rtt_s: list[float] = []      # HIL_SENSOR written -> its reply read (native stamps)
         self.stale_commands = 0           # periods that went on with an older period's command
+        self.replies = 0                  # HIL_ACTUATOR_CONTROLS taken
+        self.free_periods = 0             # periods before the FC's first reply, while `booting`
         self._sent_ns: dict[int, int] = {}  # time_usec -> when its frames were written
         # stall detection: since when the FC has left frames unanswered. It starts at the first
         # write after the last reply, so a pause of the bench itself (nothing written) is no stall
@@ -235,6 +240,11 @@ class RealtimePacing(Pacing):
             return "not started"
         return f"deadline writer {self.writer.policy}, period thread {self._sched.note}"
 
+    @property
+    def booting(self) -> bool:
+        """The FC's unanswered periods are its boot (FreeStartRealtimePacing), not stale commands."""
+        return False
+
     def attach(self) -> None:
         b = self.bench
         assert b.endpoint is not None
@@ -244,6 +254,7 @@ class RealtimePacing(Pacing):
         except (OSError, ValueError) as exc:
             raise LinkError(f"link {inner.url}: real time needs a file descriptor to write at deadlines ({exc})") from exc
         reply = (_HIL_ACTUATOR_CONTROLS, mavlink.MAVLink_hil_actuator_controls_message.crc_extra)
+        os.set_blocking(fd, False)  # the thread reads until EAGAIN: a blocking socket (tcpin) would hold it
         self.writer = hil_core.DeadlineWriter(fd, self.period_s, reply, name=inner.url)
         self.link = DeadlineLink(inner, self.writer)
         b.endpoint.link = self.link
@@ -279,7 +290,7 @@ class RealtimePacing(Pacing):
         seq = link.last_seq if link.last_seq is not None else writer.submit(b"", self._deadline_ns)  # pace alone
         try:  # one wait: the write at the deadline, then this period's reply or the window's end
             _, written_ns, _ = writer.wait_reply(seq, self.WRITE_TIMEOUT_S, t_us if fc_up else None,
-                                                 b.config.reply_window_s)
+                                                 self.reply_window_s)
         except (OSError, TimeoutError) as exc:
             raise b._fc_error(t_us, str(exc)) from exc
         self.errors_s += writer.take_errors()
@@ -305,7 +316,9 @@ class RealtimePacing(Pacing):
             sent = self._sent_ns.pop(time_usec, None)
             if sent is not None:
                 self.rtt_s.append((arrived_ns - sent) * 1e-9)
-        if not answered:
+        if self.booting:
+            self.free_periods += 1
+        elif not answered:
             self.stale_commands += 1
         if t_us >= self._next_stats_us:
             self._next_stats_us = t_us + 1_000_000
@@ -315,7 +328,7 @@ class RealtimePacing(Pacing):
                 del self._sent_ns[k]
         now = time.monotonic()
         since = self._unanswered_since
-        if since is not None and now - since > b.config.stall_timeout_s:
+        if since is not None and not self.booting and now - since > b.config.stall_timeout_s:
             raise b._fc_error(t_us, f"stalled: no reply for {now - since:.3f} s of frames written "
                                     f"(limit {b.config.stall_timeout_s} s, real time)")
         reason = b.target.health()
@@ -333,6 +346,7 @@ class RealtimePacing(Pacing):
             if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
                 self.last_controls = list(msg.controls)
                 self._unanswered_since = None
+                self.replies += 1
                 answered = answered or msg.time_usec == t_us
             else:
                 b._hil_other(f)
@@ -368,6 +382,15 @@ class RealtimePacing(Pacing):
         if self._sched is not None:
             sched.restore(self._sched)
             self._sched = None
+
+
+class FreeStartRealtimePacing(RealtimePacing):
+    """Real time for firmware that answers only once its outputs exist (PX4): until its first
+    HIL_ACTUATOR_CONTROLS, unanswered periods are its boot, neither a stall nor stale commands."""
+
+    @property
+    def booting(self) -> bool:
+        return self.replies == 0
 
 
 class SitlJsonPacing(Pacing):
@@ -426,7 +449,8 @@ class SitlJsonPacing(Pacing):
 
 
 _PACINGS: dict[str, type[Pacing]] = {"lockstep": LockstepPacing, "lockstep-free-start": FreeRunLockstepPacing,
-                                     "realtime": RealtimePacing, "sitl-json": SitlJsonPacing}
+                                     "realtime": RealtimePacing, "realtime-free-start": FreeStartRealtimePacing,
+                                     "sitl-json": SitlJsonPacing}
 
 
 def make_pacing(bench: "Bench", name: str) -> Pacing:

@@ -50,6 +50,9 @@ class Px4SitlFc(TcpHilFc):
 
     firmware = "px4"
     gcs_late = True
+    # real time: its round trip over TCP here is 0.27 ms p50, 0.57 ms p99 (`hil bench --realtime
+    # --fc px4-sitl`), past the emulated FC's 0.5 ms; 1 ms is twice that, well inside a 2.5 ms period
+    reply_window_s = 0.001
 
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         self.options = options
@@ -77,7 +80,7 @@ class Px4SitlFc(TcpHilFc):
         assert self.dir is not None
         self.instance, self._lock = claim_instance("px4-sitl", 10)
         self.address = f"127.0.0.1:{SIM_BASE_PORT + self.instance}"
-        links = super().open()  # listening before PX4 starts: it waits for the simulator
+        self.listen()  # before PX4 starts: it waits for the simulator
         if self.workdir.exists():
             shutil.rmtree(self.workdir)  # eeprom/, dataman, log/: a run starts from the airframe alone
         bindir = self.workdir / "bin"
@@ -92,8 +95,9 @@ class Px4SitlFc(TcpHilFc):
         self.proc = subprocess.Popen([str(bindir / "px4"), "-i", str(self.instance), "-d", str(self.dir / "etc")],
                                      cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
                                      stderr=subprocess.STDOUT)
+        self.await_client()
         self.gcs = open_link(f"udpout:127.0.0.1:{GCS_BASE_PORT + self.instance}")
-        return FcLinks(links.hil, self.gcs)
+        return FcLinks(self.link, self.gcs)
 
     def shell(self, module: str, *args: str, timeout_s: float = 10.0) -> str:
         """A PX4 shell command against this running instance (`listener vehicle_attitude`,

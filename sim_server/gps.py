@@ -7,6 +7,7 @@ sensors draw what they always drew. Plant terms only: which wire carries the fix
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -29,6 +30,12 @@ class GpsFix:
     epv_m: float
     satellites: int
     fix_type: int                           # 3: 3-D fix
+
+    def moved(self, north_m: float, east_m: float) -> "GpsFix":
+        """The same fix with its position moved by metres on the local tangent plane."""
+        lat = self.lat_deg + math.degrees(north_m / EARTH_RADIUS_M)
+        lon = self.lon_deg + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(self.lat_deg))))
+        return dataclasses.replace(self, lat_deg=lat, lon_deg=lon)
 
 
 class GpsModel:

@@ -40,7 +40,7 @@ def test_faults_start_and_end_at_their_sim_times_and_are_recorded_alike(make_ben
 
 
 @pytest.mark.parametrize("fault, why", [
-    (SensorFault("gps", "off"), "unknown 'gps'"),
+    (SensorFault("lidar", "off"), "unknown 'lidar'"),
     (SensorFault("imu", "melted"), "unknown 'melted'"),
     (SensorFault("imu", "bias", float("nan")), "value must be finite"),
     (ActuatorFault(thrust_scale=(3.0, 1.0)), "thrust_scale"),
@@ -85,3 +85,41 @@ def test_a_restart_is_not_ended_by_hand(make_bench):
     assert not b.fc_up and r not in b.faults.active
     b.run_for(0.2)
     assert b.fc_up
+
+
+def test_gps_faults_act_on_the_fix_the_bench_sends(make_bench):
+    """`off` sends no HIL_GPS (GPS-denied); `bias` moves the fix north by its metres; `stuck`
+    repeats the position while time goes on; the end of a fault sends the truth's fix again."""
+    import math
+    from mcap.reader import make_reader
+    from pymavlink.dialects.v20 import common as mavlink
+    from hil import SensorFault
+    from sim_server.gps import EARTH_RADIUS_M
+    b = make_bench()
+    b.hold_at_pitch(0.0)
+    b.run_for(0.5)
+    off = b.inject(SensorFault("gps", "off"), for_s=0.5)
+    b.run_for(0.5)
+    bias = b.inject(SensorFault("gps", "bias", 10.0), for_s=0.5)
+    b.run_for(0.5)
+    b.physics.move_hand((1.0, 0.0, 0.3), (1.0, 0.0, 0.0, 0.0))  # carried 1 m north while the fix is stuck
+    b.inject(SensorFault("gps", "stuck"), for_s=0.5)
+    b.run_for(0.5)
+    b.run_for(0.5)
+    b.close()
+    assert off and bias
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    fixes = []
+    with open(b.mcap_path, "rb") as f:
+        for _, _, msg in make_reader(f).iter_messages(topics=["/hil/mavlink/tx"]):
+            fixes += [(msg.log_time * 1e-9, m) for m in mav.parse_buffer(msg.data) or [] if m.get_type() == "HIL_GPS"]
+    home = b.params.sensors.gps.home_lat_deg
+    north = lambda m: math.radians(m.lat * 1e-7 - home) * EARTH_RADIUS_M
+    phase = lambda lo, hi: [m for t, m in fixes if lo + 0.05 < t < hi - 0.05]
+    assert len(phase(0.0, 0.5)) >= 3 and phase(0.5, 1.0) == []          # off: none sent
+    assert all(8.0 < north(m) < 12.0 for m in phase(1.0, 1.5))            # bias: 10 m north (noise 0.3 m)
+    stuck = phase(1.5, 2.0)
+    assert len({m.lat for m in stuck}) == 1 and abs(north(stuck[0])) < 2.0  # stuck where it was, not 1 m on
+    assert stuck[0].time_usec < stuck[-1].time_usec
+    assert all(north(m) > 0.0 for m in phase(2.0, 2.5))                    # ended: the truth's 1 m north again

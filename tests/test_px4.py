@@ -66,3 +66,19 @@ def test_a_relative_out_folder_does_not_move_the_firmwares_paths():
     # the firmware starts with its scratch folder as cwd: paths relative to ours would miss
     assert Px4SitlFc("", Path("runs/px4/plan")).workdir.is_absolute()
     assert ArduPilotSitlFc("", Path("runs/ardupilot/plan")).workdir.is_absolute()
+
+
+@needs_px4
+def test_real_px4_in_real_time_boots_free_then_answers_within_its_window(make_bench):
+    """Real time over TCP: PX4's unanswered boot is neither a stall nor stale commands
+    (FreeStartRealtimePacing); once it answers, its replies are matched within the PX4 target's
+    reply window. How many land inside the window is a figure: `hil bench --realtime --fc px4-sitl`."""
+    from hil.pacing import FreeStartRealtimePacing
+    bench = make_bench(fc="px4-sitl", realtime=True, stall_timeout_s=1.0)
+    pacing = bench.pacing
+    assert isinstance(pacing, FreeStartRealtimePacing) and pacing.reply_window_s == bench.target.reply_window_s
+    bench.hold_at_pitch(0.0)
+    bench.run_until(lambda: pacing.replies > 0, 60.0, "PX4's first HIL_ACTUATOR_CONTROLS")
+    assert pacing.stale_commands == 0  # its boot counted as free periods instead
+    bench.run_for(2.0)
+    assert pacing.replies >= 400 and len(pacing.rtt_s) >= 400  # matched to their HIL_SENSOR by time_usec

@@ -44,5 +44,5 @@ def test_bad_tcpin_specs_are_refused_in_one_line(tmp_path):
         make_target("tcpin:", tmp_path)
     with pytest.raises(FcTargetError, match="unknown option 'fast'"):
         make_target("tcpin:127.0.0.1:4560,fast", tmp_path)
-    assert make_target("tcpin:127.0.0.1:4560,realtime", tmp_path).pacing == "realtime"
+    assert make_target("tcpin:127.0.0.1:4560,realtime", tmp_path).pacing == "realtime-free-start"
     assert make_target("tcpin:127.0.0.1:4560", tmp_path).pacing == "lockstep-free-start"

@@ -37,6 +37,11 @@ class Mode(enum.IntEnum):
     TRANSITION = 3
     AERIAL = 4
 
+    @property
+    def do_set_mode(self) -> tuple[int, int]:
+        """DO_SET_MODE's param2 (custom mode) and param3 (custom sub-mode)."""
+        return int(self), 0
+
 # HIL_SENSOR.fields_updated: accel (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
 # pressure_alt (11), temperature (12). No airspeed sensor, so diff_pressure (10) is never set.
 FIELDS_ACCEL = 0b111

@@ -8,7 +8,7 @@ TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (type che
 
 # the same list as hil.plan.__all__ (tests/test_plan_api.py checks it)
 __all__ = [
-    "Mode", "CopterMode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
+    "Mode", "CopterMode", "Px4Mode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
@@ -31,7 +31,7 @@ def __dir__() -> list:
 
 if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
     from .plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode, FcRestart,
-                       LinkFault, LinkFaults, SensorFault, MavCmd, MavResult, Mode, StandConfig, arm_when_ready,
+                       LinkFault, Px4Mode, LinkFaults, SensorFault, MavCmd, MavResult, Mode, StandConfig, arm_when_ready,
                        overshoot, period_s,
                        pitch_deg, rms, roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s,
                        truth, window)

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
     from .bench import Bench
 
 __all__ = [
-    "Mode", "CopterMode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
+    "Mode", "CopterMode", "Px4Mode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
@@ -60,6 +60,28 @@ class CopterMode(enum.IntEnum):
     LOITER = 5
     RTL = 6
     LAND = 9
+
+    @property
+    def do_set_mode(self) -> tuple[int, int]:
+        """DO_SET_MODE's param2 (custom mode) and param3 (custom sub-mode)."""
+        return int(self), 0
+
+
+class Px4Mode(enum.IntEnum):
+    """PX4's flight modes as its HEARTBEAT.custom_mode carries them: the main mode in bits 16-23,
+    the sub-mode (of AUTO) in bits 24-31 (PX4's px4_custom_mode.h); DO_SET_MODE takes them apart."""
+    MANUAL = 1 << 16
+    ALTCTL = 2 << 16
+    POSCTL = 3 << 16
+    AUTO_LOITER = 4 << 16 | 3 << 24
+    AUTO_RTL = 4 << 16 | 5 << 24
+    AUTO_LAND = 4 << 16 | 6 << 24
+    ACRO = 5 << 16
+    STABILIZED = 7 << 16
+
+    @property
+    def do_set_mode(self) -> tuple[int, int]:
+        return (int(self) >> 16) & 0xFF, (int(self) >> 24) & 0xFF
 
 
 class MavResult(enum.IntEnum):

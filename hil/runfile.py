@@ -40,9 +40,9 @@ def mode_names(run: RunData) -> dict[int, str]:
     """HEARTBEAT.custom_mode -> name, in the recorded firmware's own modes (DoubleBee's by
     default; ArduCopter's for a run of `--fc ardupilot-sitl`)."""
     from bridges.mavlink_hil import Mode
-    from .plan import CopterMode
+    from .plan import CopterMode, Px4Mode
     firmware = run.metadata.get("run", {}).get("firmware", "doublebee")
-    return {int(m): m.name for m in (CopterMode if firmware == "ardupilot" else Mode)}
+    return {int(m): m.name for m in {"ardupilot": CopterMode, "px4": Px4Mode}.get(firmware, Mode)}
 
 
 def read_run(path: Path | str) -> RunData:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import struct
 from dataclasses import dataclass
 from abc import ABC, abstractmethod
 from typing import Any, Callable, Protocol
@@ -115,10 +116,12 @@ class GroundStation(GcsPeer):
             raise VehicleCommandError(f"command {command} refused: {_RESULTS.get(result, result)}{last}")
 
     def set_mode(self, mode: Mode) -> None:
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
+        """A mode of the FC's firmware (Mode, CopterMode, Px4Mode: each knows its DO_SET_MODE params)."""
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *mode.do_set_mode)
 
     def try_set_mode(self, mode: Mode) -> int:
-        return self.try_command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode))
+        return self.try_command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                *mode.do_set_mode)
 
 
 _CLIENTS: dict[str, Callable[[BenchPort], GcsPeer]] = {}
@@ -176,6 +179,21 @@ def sticks_to_manual_control(roll: float, pitch: float, throttle: float, yaw: fl
             round(clamp(throttle, 0, 1) * 1000), round(clamp(yaw, -1, 1) * 1000))
 
 
+# integer parameters, as PX4 sends them: their bytes in param_value's float (MAVLink's bytewise encoding)
+_BYTEWISE = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b", mavlink.MAV_PARAM_TYPE_UINT16: "<H",
+             mavlink.MAV_PARAM_TYPE_INT16: "<h", mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
+
+
+def param_value(msg: mavlink.MAVLink_param_value_message, autopilot: int | None) -> float:
+    """A PARAM_VALUE's value. PX4 packs integers bytewise into the float; ArduPilot and the
+    emulated FC send every value as a plain float (C cast)."""
+    fmt = _BYTEWISE.get(msg.param_type)
+    if fmt is None or autopilot != mavlink.MAV_AUTOPILOT_PX4:
+        return msg.param_value
+    raw = struct.pack("<f", msg.param_value)
+    return float(struct.unpack_from(fmt, raw)[0])
+
+
 @register_client("pymavlink")
 class Vehicle(GroundStation):
     """The bench's own ground station: pymavlink messages, queued to the next period."""
@@ -188,11 +206,13 @@ class Vehicle(GroundStation):
         self.heartbeats = 0
         self.last_heartbeat_s = math.nan   # sim time of the FC's last HEARTBEAT heard
         self.landed_state: int | None = None
+        self.autopilot: int | None = None  # HEARTBEAT.autopilot: how its PARAM_VALUEs encode integers
         self.attitude = Attitude()
         self.status_texts: list[str] = []
         self.params: dict[str, float] = {}
         self.mode_changes: list[tuple[float, Mode]] = []   # (sim time, new mode) as heard
         self.named_values: dict[str, list[tuple[float, float]]] = {}  # NAMED_VALUE_FLOAT history
+        self.last: dict[str, mavlink.MAVLink_message] = {}  # the last message of each type heard (HOME_POSITION, ...)
         self._acks: dict[int, int] = {}
         self._sticks = (0, 0, 0, 0)      # MANUAL_CONTROL x, y, z, r
         self._sticks_due_us = 0
@@ -200,6 +220,7 @@ class Vehicle(GroundStation):
     # --- telemetry ---------------------------------------------------------------------
     def on_message(self, msg: mavlink.MAVLink_message) -> None:
         t = msg.get_type()
+        self.last[t] = msg
         if t == "HEARTBEAT" and msg.get_srcComponent() == hil.FC_COMPONENT_ID:
             self.heartbeats += 1
             self.last_heartbeat_s = self._bench.time_s
@@ -212,6 +233,7 @@ class Vehicle(GroundStation):
                 self.mode_changes.append((self._bench.time_s, mode))
             self.mode = mode
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.autopilot = msg.autopilot
         elif t == "COMMAND_ACK":
             self._acks[msg.command] = msg.result
         elif t == "STATUSTEXT":
@@ -227,7 +249,7 @@ class Vehicle(GroundStation):
             self.named_values.setdefault(name.rstrip("\x00"), []).append((self._bench.time_s, msg.value))
         elif t == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
-            self.params[name.rstrip("\x00")] = msg.param_value
+            self.params[name.rstrip("\x00")] = param_value(msg, self.autopilot)
 
     def on_period(self, t_us: int) -> None:
         """Called by the bench at each period start: keep the sticks alive."""

@@ -72,6 +72,7 @@ class Plant:
              "thrust_reference_voltage_v": params.power.thrust_reference_voltage_v,
              "tilt_rate_max_rad_s": params.servo.rate_max_rad_s,
              "baro_bias_hpa": baro_bias, "range_bias_m": rng_bias, "sea_level_hpa": s.baro.sea_level_hpa,
+             "ground_alt_m": s.gps.home_alt_m,
              "temperature_c": s.baro.temperature_c, "range_min_m": s.rangefinder.min_m,
              "range_max_m": s.rangefinder.max_m, "encoder_counts_per_rad": wm.encoder_counts_per_rev / (2 * math.pi),
              "metres_per_count": 2 * math.pi * params.wheels.radius_m / wm.encoder_counts_per_rev},

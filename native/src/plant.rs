@@ -222,6 +222,7 @@ struct Sensors {
     enc_scale: [f64; 2],
     mag_world_nwu: [f64; 3],
     sea_level_hpa: f64,
+    ground_alt_m: f64, // the world origin's altitude above sea level (the GPS's home)
     temperature_c: f64,
     range_min_m: f64,
     range_max_m: f64,
@@ -374,7 +375,7 @@ impl Plant {
             acc_bias: arr(v("accel_bias", 3)?), gyr_bias: arr(v("gyro_bias", 3)?), mag_bias: arr(v("mag_bias", 3)?),
             baro_bias: c("baro_bias_hpa")?, rng_bias: c("range_bias_m")?, enc_scale: arr(v("encoder_scale", 2)?),
             mag_world_nwu: arr(v("mag_world_nwu_gauss", 3)?), sea_level_hpa: c("sea_level_hpa")?,
-            temperature_c: c("temperature_c")?, range_min_m: c("range_min_m")?, range_max_m: c("range_max_m")?,
+            ground_alt_m: c("ground_alt_m")?, temperature_c: c("temperature_c")?, range_min_m: c("range_min_m")?, range_max_m: c("range_max_m")?,
             counts_per_rad: c("encoder_counts_per_rad")?, metres_per_count: c("metres_per_count")?,
             noise: Vec::new(), row: 0,
         };
@@ -502,7 +503,7 @@ impl Plant {
         let mag_flu = [r(0) * fx + r(3) * fy + r(6) * fz, r(1) * fx + r(4) * fy + r(7) * fz,
                        r(2) * fx + r(5) * fy + r(8) * fz];
         let mag = [mag_flu[0] + mb[0] + nz[6], -mag_flu[1] + mb[1] + nz[7], -mag_flu[2] + mb[2] + nz[8]];
-        let alt_m = a.get(a.qpos, 2);
+        let alt_m = s.ground_alt_m + a.get(a.qpos, 2); // above sea level, as the GPS has it
         let pressure = s.sea_level_hpa * (1.0 - 2.25577e-5 * alt_m).powf(5.25588) + s.baro_bias + nz[9];
         let pressure_alt = 44330.77 * (1.0 - (pressure / s.sea_level_hpa).powf(0.190263));
         let raw = sd(ix.sensor_range);

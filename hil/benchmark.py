@@ -31,7 +31,7 @@ from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from .bench import Bench, BenchConfig
-from .pacing import RealtimePacing
+from .pacing import FreeRunLockstepPacing, RealtimePacing
 from .pilot import stand_up_and_arm
 from .floor import lockstep_floor, realtime_floor
 
@@ -251,6 +251,53 @@ def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE
 
 
 SITL_SPEEDUPS = (1, 5, 10, 100)
+
+
+CARRY_SWEEP = [(30, 0, 0), (-30, 0, 0), (0, 30, 0), (0, -30, 0), (0, 0, 90), (0, 0, 0)]  # deg: roll, pitch, yaw
+
+
+def run_free_start_benchmark(sim_s: float = 30.0, fc: str = "px4-sitl", vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
+    """Lockstep with firmware that boots free (PX4): held still while it boots, then carried
+    through the estimator plan's sweep (+-30 deg of roll and pitch, a quarter yaw turn) for
+    sim_s; the real-time factor from its first reply on, and its replies, each matched to its
+    own HIL_SENSOR. The machine's lockstep floor (the same model, a pty peer) in the same run."""
+    with tempfile.TemporaryDirectory() as tmp:
+        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path))
+        with b:
+            pacing = b.pacing
+            assert isinstance(pacing, FreeRunLockstepPacing), f"{fc}: not a free-start lockstep target"
+            b.hold_at_pitch(0.0)
+            w0 = time.perf_counter()
+            b.run_until(lambda: pacing.replying, 60.0, f"{fc}: the firmware's first HIL_ACTUATOR_CONTROLS")
+            boot_wall_s, boot_sim_s = time.perf_counter() - w0, b.time_s
+            b.reset_timing()
+            m0, u0 = pacing.matched, pacing.unmatched
+            move_s = sim_s / (2 * len(CARRY_SWEEP))
+            while b.timing.sim_s < sim_s - 1e-9:
+                for roll, pitch, yaw in CARRY_SWEEP:
+                    b.carry(math.radians(roll), math.radians(pitch), math.radians(yaw), 0.6, move_s)
+                    b.run_for(move_s)
+        floor = lockstep_floor(b.physics, FLOOR_PERIODS // 2)
+    tm = b.timing
+    return {"fc": b.target.describe(), "sim_s": tm.sim_s, "wall_s": tm.wall_s, "rtf_full": b.real_time_factor,
+            "periods": tm.cycles, "matched": pacing.matched - m0, "unmatched": pacing.unmatched - u0,
+            "free_periods": pacing.free_periods, "boot_wall_s": boot_wall_s, "boot_sim_s": boot_sim_s,
+            "rtf_floor": floor["rtf"], "floor_ratio": b.real_time_factor / floor["rtf"]}
+
+
+def format_free_start_report(r: dict) -> str:
+    return "\n".join([
+        f"lockstep, free start: {r['fc']}",
+        f"  boot: {r['free_periods']} periods run free ({r['boot_sim_s']:.2f} s sim in {r['boot_wall_s']:.2f} s wall) "
+        f"until its first HIL_ACTUATOR_CONTROLS",
+        f"  then carried through the estimator plan's sweep: {r['sim_s']:.1f} s sim in {r['wall_s']:.2f} s wall, "
+        f"{r['rtf_full']:.2f}x real time",
+        f"  replies: {r['matched']} of {r['periods']} periods matched to their own HIL_SENSOR, "
+        f"{r['unmatched']} with another period's time",
+        f"  lockstep floor of this machine (the same model, a pty peer that answers at once): {r['rtf_floor']:.1f}x",
+        f"rtf_full={r['rtf_full']:.2f} replies_matched={r['matched']}/{r['periods']} unmatched={r['unmatched']} "
+        f"rtf_floor={r['rtf_floor']:.1f} floor_ratio={r['floor_ratio']:.3f}",
+    ])
 
 
 def run_sitl_benchmark(sim_s: float = 20.0, fc: str = "ardupilot-sitl", speedups: tuple[int, ...] = SITL_SPEEDUPS,

@@ -73,13 +73,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
         print(format_realtime_report(run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
         return 0
+    from . import benchmark as bm
     from .flight_controllers import make_target
-    if make_target(args.fc, Path(tempfile.gettempdir())).pacing == "sitl-json":  # the firmware paces itself
-        from .benchmark import format_sitl_report, run_sitl_benchmark
-        print(format_sitl_report(run_sitl_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)))
-        return 0
-    r = run_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)
-    print(format_report(r))
+    # what a lockstep run measures depends on how the target is paced (hil/pacing.py)
+    run, fmt, seconds = {"sitl-json": (bm.run_sitl_benchmark, bm.format_sitl_report, 20.0),  # SITL paces itself
+                         "lockstep-free-start": (bm.run_free_start_benchmark, bm.format_free_start_report, 30.0),
+                         }.get(make_target(args.fc, Path(tempfile.gettempdir())).pacing,
+                               (run_benchmark, format_report, 20.0))
+    print(fmt(run(sim_s=args.seconds or seconds, fc=args.fc, **kw)))
     return 0
 
 

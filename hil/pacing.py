@@ -103,6 +103,8 @@ class LockstepPacing(Pacing):
     def __init__(self, bench: "Bench") -> None:
         super().__init__(bench)
         self.waiter = hil_core.Waiter(LOCKSTEP_SPIN_S)  # spins for the reply while that pays
+        self.matched = 0     # periods whose reply came with their own time_usec
+        self.unmatched = 0   # HIL_ACTUATOR_CONTROLS with another period's time_usec (skipped)
 
     def begin(self, sim_time_s: float) -> None:
         return None
@@ -126,9 +128,12 @@ class LockstepPacing(Pacing):
                     if msg.get_msgId() == _HIL_ACTUATOR_CONTROLS:
                         if msg.time_usec == t_us:
                             found = msg.controls
+                        else:
+                            self.unmatched += 1
                     else:
                         b._hil_other(f)
                 if found is not None:
+                    self.matched += 1
                     self.last_controls = list(found)
                     return self.last_controls
             elif time.perf_counter() >= deadline:

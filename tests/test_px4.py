@@ -82,3 +82,17 @@ def test_real_px4_in_real_time_boots_free_then_answers_within_its_window(make_be
     assert pacing.stale_commands == 0  # its boot counted as free periods instead
     bench.run_for(2.0)
     assert pacing.replies >= 400 and len(pacing.rtt_s) >= 400  # matched to their HIL_SENSOR by time_usec
+
+
+@needs_px4
+def test_hil_bench_with_px4_prints_its_lockstep_figures_with_every_reply_matched():
+    import subprocess
+    import sys
+    from pathlib import Path
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "--fc", "px4-sitl", "--seconds", "3"],
+                       cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    fields = dict(kv.split("=") for kv in r.stdout.strip().splitlines()[-1].split())
+    assert list(fields) == ["rtf_full", "replies_matched", "unmatched", "rtf_floor", "floor_ratio"]
+    matched, periods = (int(x) for x in fields["replies_matched"].split("/"))
+    assert matched == periods == 3 * 400 and fields["unmatched"] == "0"

@@ -47,7 +47,7 @@ def test_hil_bench_realtime_prints_the_figures_line():
     assert r.returncode == 0, r.stderr
     last = r.stdout.strip().splitlines()[-1]
     keys = [kv.split("=")[0] for kv in last.split()]
-    assert keys == ["period_err_p99_ms", "floor_p99_ms", "missed", "floor_missed", "rtt_p50_ms", "rtt_p99_ms"]
+    assert keys == ["period_err_p99_ms", "floor_p99_ms", "missed", "floor_missed", "rtt_p50_ms", "rtt_p99_ms", "stale"]
     assert all(float(kv.split("=")[1]) >= 0 for kv in last.split())
 
 

@@ -4,9 +4,11 @@
 ../shared/px4) in a scratch folder of the run. PX4's simulator_mavlink connects to the bench as
 a TCP client on 4560 + instance, so the bench listens first (hil/flight_controllers.py
 TcpHilFc) and paces it with Gazebo's rule: free until PX4's first HIL_ACTUATOR_CONTROLS, then
-one reply a period (hil/pacing.py FreeRunLockstepPacing). The airframe comes from
-PX4_SYS_AUTOSTART and parameters from PX4_PARAM_* in its environment: IMU_INTEG_RATE is the
-bench's control rate, so PX4 answers every HIL_SENSOR, not once per 250 Hz integration step.
+one reply a period (hil/pacing.py FreeRunLockstepPacing). The airframe is PX4's multicopter
+defaults (PX4_SYS_AUTOSTART 10016) with a parameter file of fixtures/px4/ over them, given as
+PX4_PARAM_* in its environment (`,airframe=NAME`: NAME.params and NAME_outputs.toml, the output
+map; DoubleBee's bicopter by default, none_iris for PX4's quad as shipped). IMU_INTEG_RATE is
+the bench's control rate, so PX4 answers every HIL_SENSOR, not once per 250 Hz integration step.
 PX4's ground-station MAVLink (UDP 18570 + instance) is the bench's GCS link. It comes up in sim
 time (PX4's clock is HIL_SENSOR's), and PX4 sends to the ground station it last heard from, so
 the bench neither waits for it nor fails while it is closed: the plan's ground station (its
@@ -32,11 +34,51 @@ SHARED_DIR = ROOT.parent / "shared" / "px4"
 SIM_BASE_PORT = 4560        # simulator_mavlink's TCP port, + instance
 GCS_BASE_PORT = 18570       # PX4's ground-station MAVLink, UDP, + instance
 AIRFRAME = "10016"          # none_iris: PX4's SITL quad; its motors on controls[0..3]
-OUTPUTS = ROOT / "fixtures" / "px4" / "none_iris_outputs.toml"  # which of them drives what here
+FIXTURES = ROOT / "fixtures" / "px4"  # NAME_outputs.toml (which output drives what) and NAME.params
+DEFAULT_AIRFRAME = "doublebee_bicopter"  # DoubleBee's aerial mode; none_iris is PX4's quad, unchanged
 MODULES = ("battery_simulator commander control_allocator dataman ekf2 flight_mode_manager land_detector listener "
            "load_mon logger manual_control mavlink mc_att_control mc_hover_thrust_estimator mc_pos_control "
            "mc_rate_control navigator param perf pwm_out_sim rc_update replay send_event sensors shutdown "
            "simulator_mavlink system_power_simulator uorb ver work_queue").split()
+
+
+def _parse(args: str) -> tuple[str, str]:
+    """`[DIR][,airframe=NAME]` -> (DIR or "", NAME: DoubleBee's bicopter by default)."""
+    folder, airframe = "", DEFAULT_AIRFRAME
+    for i, item in enumerate(a for a in args.split(",") if a):
+        key, eq, value = item.partition("=")
+        if not eq and i == 0:
+            folder = item
+        elif key == "airframe" and value:
+            airframe = value
+        else:
+            raise FcTargetError(f"--fc px4-sitl:{args}: unknown option {item!r} (px4-sitl[:DIR][,airframe=NAME])")
+    if not (FIXTURES / f"{airframe}_outputs.toml").is_file():
+        known = sorted(p.name[:-len("_outputs.toml")] for p in FIXTURES.glob("*_outputs.toml"))
+        raise FcTargetError(f"--fc px4-sitl: airframe {airframe!r}: no {FIXTURES / (airframe + '_outputs.toml')} "
+                            f"(known: {', '.join(known)})")
+    return folder, airframe
+
+
+def load_params(path: Path) -> dict[str, str]:
+    """A PX4 parameter file: `NAME VALUE` a line, `#` comments; the values as PX4 takes them."""
+    out: dict[str, str] = {}
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise FcTargetError(f"{path}: not found") from None
+    for n, line in enumerate(lines, 1):
+        words = line.split("#", 1)[0].split()
+        if not words:
+            continue
+        if len(words) != 2 or not words[0].replace("_", "").isalnum() or not words[0].isupper():
+            raise FcTargetError(f"{path}:{n}: expected `NAME VALUE`, got {line.strip()!r}")
+        try:
+            float(words[1])
+        except ValueError:
+            raise FcTargetError(f"{path}:{n}: {words[0]}: value {words[1]!r} is not a number") from None
+        out[words[0]] = words[1]
+    return out
 
 
 def find_px4(given: str = "") -> tuple[Path | None, list[str]]:
@@ -57,7 +99,10 @@ class Px4SitlFc(TcpHilFc):
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         self.options = options
         self.lockstep = not options.realtime
-        self.dir, self.looked = find_px4(args)
+        folder, self.airframe = _parse(args)
+        self.dir, self.looked = find_px4(folder)
+        self.output_map = FIXTURES / f"{self.airframe}_outputs.toml"
+        self.params = load_params(FIXTURES / f"{self.airframe}.params")
         self.workdir = (workdir / "px4").resolve()  # PX4 runs there: a relative --out must not move its paths
         self.log_path = self.workdir / "px4.log"
         self.proc: subprocess.Popen | None = None
@@ -66,7 +111,6 @@ class Px4SitlFc(TcpHilFc):
         self._lock = None
         self.instance = 0
         self.control_rate_hz = 400
-        self.output_map = OUTPUTS
 
     def unavailable(self) -> str | None:
         if self.dir is None:
@@ -89,7 +133,9 @@ class Px4SitlFc(TcpHilFc):
         for m in MODULES:
             (bindir / f"px4-{m}").symlink_to("px4")
         shutil.copy(self.dir / "bin" / "px4-alias.sh", bindir / "px4-alias.sh")
+        # the airframe's parameters over 10016's multicopter defaults; PX4 applies PX4_PARAM_* last
         env = dict(os.environ, PX4_SYS_AUTOSTART=AIRFRAME, PX4_SIM_MODEL="none_iris",
+                   **{f"PX4_PARAM_{k}": v for k, v in self.params.items()},
                    PX4_PARAM_IMU_INTEG_RATE=str(self.control_rate_hz))
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen([str(bindir / "px4"), "-i", str(self.instance), "-d", str(self.dir / "etc")],
@@ -122,4 +168,5 @@ class Px4SitlFc(TcpHilFc):
         return {}
 
     def describe(self) -> str:
-        return f"PX4 SITL {self.dir or '(not found)'} on tcp {getattr(self, 'address', '(not open)')}"
+        return (f"PX4 SITL {self.dir or '(not found)'} ({self.airframe}) on tcp "
+                f"{getattr(self, 'address', '(not open)')}")

@@ -7,7 +7,10 @@ MAVProxy) and a second, API link to 127.0.0.1:14540, where MAVSDK listens by def
 - a serial FC (a Cube on USB): the bench shares the port with the HIL traffic, so it routes
   every non-HIL frame between the port and the two UDP links, as mavlink-router would;
 - sitl-json: ArduPilot SITL is the FC and drives the physics over UDP 9002; its MAVLink ports
-  are its own (sim_vehicle.py starts MAVProxy with `--out 127.0.0.1:14550`).
+  are its own (sim_vehicle.py starts MAVProxy with `--out 127.0.0.1:14550`);
+- px4-sitl: PX4 sends to 14550 and 14540 itself from its own ports (18570, 14580) and answers
+  whoever it hears. The router stays silent, having heard nothing of PX4 (which talks to the
+  ground station, not to the bench), so a ground station sees the vehicle once.
 The run is recorded; Ctrl-C closes the recording cleanly.
 """
 from __future__ import annotations

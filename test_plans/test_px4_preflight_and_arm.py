@@ -3,9 +3,8 @@ where the vehicle file puts the world, its preflight checks pass (SYS_STATUS's p
 and it arms in Stabilized and in Position, then disarms by itself, landed, once
 COM_DISARM_PRFLT has passed without a take-off. Run with `--fc px4-sitl` (docs/wire.md).
 
-The robot stands upright on a take-off stand, so PX4 sees a vehicle at rest on the ground.
-PX4's airframe is its SITL quad (none_iris): its two front motors drive the two propellers
-(fixtures/px4/none_iris_outputs.toml), which at idle thrust never lift it off the stand.
+The robot stands upright on a take-off stand, so PX4 sees a vehicle at rest on the ground; at
+idle thrust the propellers never lift it off the stand (airframe fixtures/px4/doublebee_bicopter).
 
 What this plan found: the barometer read sea-level pressure while HIL_GPS put the world at
 488 m, so EKF2's baro innovations were 25 m after 20 s, PX4 refused Position with "height

@@ -96,3 +96,22 @@ def test_hil_bench_with_px4_prints_its_lockstep_figures_with_every_reply_matched
     assert list(fields) == ["rtf_full", "replies_matched", "unmatched", "rtf_floor", "floor_ratio"]
     matched, periods = (int(x) for x in fields["replies_matched"].split("/"))
     assert matched == periods == 3 * 400 and fields["unmatched"] == "0"
+
+
+def test_px4_airframe_options_and_parameter_files_are_checked_in_one_line(tmp_path):
+    from hil.px4 import DEFAULT_AIRFRAME, FIXTURES, load_params
+    t = Px4SitlFc("", tmp_path)
+    assert t.airframe == DEFAULT_AIRFRAME == "doublebee_bicopter"
+    assert t.params["CA_AIRFRAME"] == "8" and t.output_map == FIXTURES / "doublebee_bicopter_outputs.toml"
+    assert Px4SitlFc(",airframe=none_iris", tmp_path).params == {}
+    with pytest.raises(FcTargetError, match="airframe 'hexa': no .*hexa_outputs.toml .known: doublebee_bicopter, none_iris"):
+        Px4SitlFc(",airframe=hexa", tmp_path)
+    with pytest.raises(FcTargetError, match=r"unknown option 'speed=2' \(px4-sitl\[:DIR\]\[,airframe=NAME\]\)"):
+        Px4SitlFc(",speed=2", tmp_path)
+    bad = tmp_path / "bad.params"
+    bad.write_text("# ok\nCA_AIRFRAME 8\nMC_ROLL_P fast\n")
+    with pytest.raises(FcTargetError, match=r"bad.params:3: MC_ROLL_P: value 'fast' is not a number"):
+        load_params(bad)
+    bad.write_text("CA_AIRFRAME = 8\n")
+    with pytest.raises(FcTargetError, match=r"bad.params:1: expected `NAME VALUE`"):
+        load_params(bad)

@@ -70,7 +70,7 @@ def main(argv: list[str]) -> int:
             if not rest:  # and real ArduPilot and PX4 on the same physics (skipped, saying where it looked, without them)
                 sh(BIN / "hil", "run", "test_plans/ardupilot_*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot",
                    "--workers", "auto")
-                sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4")
+                sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4", "--workers", "auto")
         elif cmd == "test":
             # the plans are the main job (`run`): here the tests, unless told what to run
             sh(BIN / "python", "-m", "pytest", *(rest or ["-n", "auto", "tests"]))  # pytest-xdist: a worker a core

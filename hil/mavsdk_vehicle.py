@@ -30,7 +30,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
-from .vehicle import STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError, register_client
+from .vehicle import (PARAM_TIMEOUT_S, STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError,
+                      register_client)
 
 WALL_TIMEOUT_S = 2.0   # MAVSDK's threads answer in well under a millisecond; this is for a stuck core
 MAVSDK_SYSID, MAVSDK_COMPID = 245, 190  # MAVSDK's own ground-station ids (MAV_COMP_ID_MISSIONPLANNER)
@@ -324,12 +325,12 @@ class MavsdkVehicle(GroundStation):
             raise error
         return value
 
-    def get_param(self, name: str, timeout_s: float = 1.0) -> float:
+    def get_param(self, name: str, timeout_s: float = PARAM_TIMEOUT_S) -> float:
         return float(self._blocking(lambda: self._param.get_param_float(name),
                                     lambda m: m.get_type() in ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST"),
                                     _param_value_of(name), f"param get {name}", timeout_s))
 
-    def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> None:
+    def set_param(self, name: str, value: float, timeout_s: float = PARAM_TIMEOUT_S) -> None:
         self._blocking(lambda: self._param.set_param_float(name, float(value)),
                        lambda m: m.get_type() == "PARAM_SET", _param_value_of(name), f"param set {name}", timeout_s)
 

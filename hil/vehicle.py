@@ -51,6 +51,9 @@ class VehicleCommandError(RuntimeError):
 
 _RESULTS = {v: k for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 STICK_PERIOD_US = 50_000  # MANUAL_CONTROL keep-alive, 20 Hz like a ground station's joystick
+# sim time to wait for a PARAM_VALUE: the emulated FC answers in a period; PX4 SITL reads its MAVLink
+# in a thread of its own on the wall clock, so in lockstep at 7x real time 1 s of sim is 0.14 s of wall
+PARAM_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -103,10 +106,10 @@ class GroundStation(GcsPeer):
     def set_sticks(self, roll: float = 0.0, pitch: float = 0.0, throttle: float = 0.0, yaw: float = 0.0) -> None: ...
 
     @abstractmethod
-    def get_param(self, name: str, timeout_s: float = 1.0) -> float: ...
+    def get_param(self, name: str, timeout_s: float = PARAM_TIMEOUT_S) -> float: ...
 
     @abstractmethod
-    def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> None: ...
+    def set_param(self, name: str, value: float, timeout_s: float = PARAM_TIMEOUT_S) -> None: ...
 
     def command(self, command: int, *params: float, timeout_s: float = 1.0) -> None:
         """Send COMMAND_LONG and wait, in sim time, for an ACCEPTED ack."""
@@ -207,6 +210,7 @@ class Vehicle(GroundStation):
         self.last_heartbeat_s = math.nan   # sim time of the FC's last HEARTBEAT heard
         self.landed_state: int | None = None
         self.autopilot: int | None = None  # HEARTBEAT.autopilot: how its PARAM_VALUEs encode integers
+        self.target_system = hil.FC_SYSTEM_ID  # the system commands go to: the autopilot's, once heard
         self.attitude = Attitude()
         self.status_texts: list[str] = []
         self.params: dict[str, float] = {}
@@ -234,6 +238,7 @@ class Vehicle(GroundStation):
             self.mode = mode
             self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             self.autopilot = msg.autopilot
+            self.target_system = msg.get_srcSystem()  # PX4 SITL's instance N is system N + 1
         elif t == "COMMAND_ACK":
             self._acks[msg.command] = msg.result
         elif t == "STATUSTEXT":
@@ -256,7 +261,7 @@ class Vehicle(GroundStation):
         if t_us >= self._sticks_due_us:
             self._sticks_due_us = t_us + STICK_PERIOD_US
             x, y, z, r = self._sticks
-            self._bench.queue(mavlink.MAVLink_manual_control_message(hil.FC_SYSTEM_ID, x, y, z, r, 0))
+            self._bench.queue(mavlink.MAVLink_manual_control_message(self.target_system, x, y, z, r, 0))
 
     # --- commands ------------------------------------------------------------------------
     def on_frames(self, frames: list) -> None:
@@ -267,7 +272,7 @@ class Vehicle(GroundStation):
         """Send COMMAND_LONG, wait for its ack in sim time, return the MAV_RESULT."""
         p = list(params) + [0.0] * (7 - len(params))
         self._acks.pop(command, None)
-        self._bench.queue(mavlink.MAVLink_command_long_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, command, 0, *p))
+        self._bench.queue(mavlink.MAVLink_command_long_message(self.target_system, hil.FC_COMPONENT_ID, command, 0, *p))
         self._bench.event("command", command=command, params=p)
         self._bench.run_until(lambda: command in self._acks, timeout_s, f"COMMAND_ACK for command {command}")
         return self._acks[command]
@@ -284,24 +289,24 @@ class Vehicle(GroundStation):
         self._sticks_due_us = 0  # now
 
     # --- parameters ------------------------------------------------------------------------
-    def get_param(self, name: str, timeout_s: float = 1.0) -> float:
+    def get_param(self, name: str, timeout_s: float = PARAM_TIMEOUT_S) -> float:
         self.params.pop(name, None)
-        self._bench.queue(mavlink.MAVLink_param_request_read_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID,
+        self._bench.queue(mavlink.MAVLink_param_request_read_message(self.target_system, hil.FC_COMPONENT_ID,
                                                                      name.encode(), -1))
         self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE {name}")
         return self.params[name]
 
-    def set_param(self, name: str, value: float, timeout_s: float = 1.0) -> None:
+    def set_param(self, name: str, value: float, timeout_s: float = PARAM_TIMEOUT_S) -> None:
         self.params.pop(name, None)
-        self._bench.queue(mavlink.MAVLink_param_set_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID, name.encode(),
+        self._bench.queue(mavlink.MAVLink_param_set_message(self.target_system, hil.FC_COMPONENT_ID, name.encode(),
                                                             float(value), mavlink.MAV_PARAM_TYPE_REAL32))
         self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE echo of {name}")
         if not math.isclose(self.params[name], value, rel_tol=1e-6, abs_tol=1e-9):
             raise VehicleCommandError(f"PARAM_SET {name}={value}: FC reports {self.params[name]}")
 
-    def list_params(self, timeout_s: float = 1.0) -> dict[str, float]:
+    def list_params(self, timeout_s: float = PARAM_TIMEOUT_S) -> dict[str, float]:
         self.params.clear()
-        self._bench.queue(mavlink.MAVLink_param_request_list_message(hil.FC_SYSTEM_ID, hil.FC_COMPONENT_ID))
+        self._bench.queue(mavlink.MAVLink_param_request_list_message(self.target_system, hil.FC_COMPONENT_ID))
         self._bench.run_for(0.0025)
         self._bench.run_until(lambda: len(self.params) > 0, timeout_s, "PARAM_VALUE list")
         return dict(self.params)

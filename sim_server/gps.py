@@ -39,16 +39,25 @@ class GpsFix:
 
 
 class GpsModel:
+    """Fixes at the GPS's rate. The position error is a first-order Gauss-Markov process per axis
+    (std noise_m, noise_alt_m; correlation time noise_correlation_s), as a receiver's error
+    wanders; the velocity error is white."""
+
     def __init__(self, params: VehicleParams, seed: int) -> None:
-        self.p = params.sensors.gps
+        self.p = g = params.sensors.gps
         self._rng = np.random.default_rng(seed + params.sensors.seed_offset + GPS_STREAM)
+        self._keep = math.exp(-1.0 / (g.rate_hz * g.noise_correlation_s))  # of the error, fix to fix
+        self._std = np.array([g.noise_m, g.noise_m, g.noise_alt_m])
+        self._error = self._rng.standard_normal(3) * self._std  # north, east, up: stationary from the start
 
     def fix(self, gt: GroundTruth) -> GpsFix:
+        """The next fix (call once per fix period)."""
         g = self.p
         n = self._rng.standard_normal(6)
-        north = gt.position_m[0] + n[0] * g.noise_m
-        east = -gt.position_m[1] + n[1] * g.noise_m
-        up = gt.position_m[2] + n[2] * g.noise_alt_m
+        self._error = self._keep * self._error + math.sqrt(1.0 - self._keep ** 2) * self._std * n[:3]
+        north = gt.position_m[0] + self._error[0]
+        east = -gt.position_m[1] + self._error[1]
+        up = gt.position_m[2] + self._error[2]
         lat, lon, alt = self.geodetic(north, east, up)
         vx, vy, vz = gt.velocity_m_s
         vel = (vx + n[3] * g.vel_noise_m_s, -vy + n[4] * g.vel_noise_m_s, -vz + n[5] * g.vel_noise_m_s)

@@ -126,8 +126,9 @@ class GpsParams:
     home_lon_deg: float
     home_alt_m: float         # above mean sea level
     rate_hz: float
-    noise_m: float            # per-fix std, each horizontal axis
-    noise_alt_m: float        # per-fix std, vertical
+    noise_m: float            # std of the position error, each horizontal axis
+    noise_alt_m: float        # std of the position error, vertical
+    noise_correlation_s: float  # the error's correlation time: a receiver's error wanders, it is not white
     vel_noise_m_s: float      # per-fix std, each axis
     satellites: int
 
@@ -279,6 +280,7 @@ def _check(path: Path, p: VehicleParams) -> None:
         "sensors.rangefinder.rate_hz": p.sensors.rangefinder.rate_hz,
         "sensors.wheel_encoders.rate_hz": p.sensors.wheel_encoders.rate_hz,
         "sensors.gps.rate_hz": p.sensors.gps.rate_hz,
+        "sensors.gps.noise_correlation_s": p.sensors.gps.noise_correlation_s,
         "propeller.diameter_m": p.propeller.diameter_m, "propeller.thrust_max_n": p.propeller.thrust_max_n,
         "wheel_motor.gear_ratio": p.wheel_motor.gear_ratio, "wheel_motor.kt_nm_per_a": p.wheel_motor.kt_nm_per_a,
         "wheel_motor.resistance_ohm": p.wheel_motor.resistance_ohm, "wheels.radius_m": p.wheels.radius_m,

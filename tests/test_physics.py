@@ -126,3 +126,23 @@ def test_thrust_lags_the_command(plant, ph):
     assert plant.actuate(PlantControls(throttle=(u, u)))[0] == pytest.approx(5.0)
     _run(plant, tau, PlantControls(throttle=(u, u)))
     assert plant.ground_truth().thrust_n[0] == pytest.approx(5.0 * (1 - math.exp(-1)), rel=0.05)
+
+
+def test_the_gps_error_wanders_with_its_correlation_time_not_white():
+    """The receiver's position error: std noise_m over a long run, but from one fix to the next
+    it moves by only sqrt(2 (1 - a)) of that (a = exp(-period / correlation time)), as a real
+    receiver's does; a white error would read as metres a second of drift."""
+    import math
+    import numpy as np
+    from sim_server.gps import EARTH_RADIUS_M, GpsModel
+    from sim_server.physics import GroundTruth
+    from sim_server.vehicle import load_vehicle
+    params = load_vehicle()
+    g = params.sensors.gps
+    model = GpsModel(params, seed=5)
+    still = GroundTruth(0.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0,
+                        (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0))
+    north = np.array([math.radians(model.fix(still).lat_deg - g.home_lat_deg) * EARTH_RADIUS_M for _ in range(60000)])
+    a = math.exp(-1.0 / (g.rate_hz * g.noise_correlation_s))
+    assert north.std() == pytest.approx(g.noise_m, rel=0.25)  # 100 minutes: about 200 correlation times
+    assert np.diff(north).std() == pytest.approx(g.noise_m * math.sqrt(2 * (1 - a)), rel=0.05)

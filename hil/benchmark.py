@@ -14,6 +14,7 @@ and the rest (SITL's own loop, two UDP hops and two wake-ups).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -251,6 +252,36 @@ def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE
 
 
 SITL_SPEEDUPS = (1, 5, 10, 100)
+
+
+def run_campaign_benchmark(campaign: Path, plans: str | None = None, seeds: str = "1-4") -> dict:
+    """The same slice of a campaign (its first plan unless told, seeds 1-4) with one Ray worker
+    and with two, in the same run: runs per minute each, and the ratio (the scaling here)."""
+    from .campaign import load_campaign, run_campaign
+    c = load_campaign(campaign, plans=plans, seeds=seeds)
+    if plans is None:
+        c = dataclasses.replace(c, plans=c.plans[:1])
+    out = {"plans": [Path(p).stem.removeprefix("test_") for p in c.plans], "seeds": list(c.seeds),
+           "variants": [v.name for v in c.variants], "runs": len(c.runs())}
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            summary = run_campaign(c, Path(tmp), workers=workers, say=lambda s: None)
+            wall = time.perf_counter() - t0
+        out[f"runs_per_min_{workers}"] = summary["runs"] / wall * 60.0
+        out[f"wall_s_{workers}"] = wall
+    out["scaling"] = out["runs_per_min_2"] / out["runs_per_min_1"]
+    return out
+
+
+def format_campaign_report(r: dict) -> str:
+    return "\n".join([
+        f"campaign slice: {', '.join(r['plans'])} x seeds {r['seeds'][0]}-{r['seeds'][-1]} x "
+        f"{len(r['variants'])} variants = {r['runs']} runs, local Ray, Ray's start included",
+        f"  1 worker: {r['wall_s_1']:.1f} s, {r['runs_per_min_1']:.1f} runs/min",
+        f"  2 workers: {r['wall_s_2']:.1f} s, {r['runs_per_min_2']:.1f} runs/min",
+        f"runs_per_min_1={r['runs_per_min_1']:.2f} runs_per_min_2={r['runs_per_min_2']:.2f} scaling={r['scaling']:.2f}",
+    ])
 
 
 CARRY_SWEEP = [(30, 0, 0), (-30, 0, 0), (0, 30, 0), (0, -30, 0), (0, 0, 90), (0, 0, 0)]  # deg: roll, pitch, yaw

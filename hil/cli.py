@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
+import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -40,8 +42,27 @@ def resolve_plans(arg: str) -> list[str]:
     raise SystemExit(f"hil run: no plan matches {arg!r}")
 
 
+def _exit_with_parent() -> None:
+    """A campaign's run (hil/campaign.py): SIGTERM when the worker that started it dies, checked
+    against a parent that died before the request, and SIGTERM as Ctrl-C, so the plan's teardown
+    closes its bench and FC."""
+    parent = os.environ.get("HIL_EXIT_WITH_PARENT")
+    if not parent:
+        return
+    import ctypes
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    if os.getppid() != int(parent):
+        raise SystemExit(130)
+
+    def as_ctrl_c(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, as_ctrl_c)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import pytest
+    _exit_with_parent()
     plans = [p for a in args.plans for p in resolve_plans(a)] or [str(PLAN_DIR if PLAN_DIR.is_dir() else PROJECT_PLANS)]
     out = Path(args.out)
     pytest_args = [*plans, "--fc", args.fc, "--out", str(out), "--seed", str(args.seed),
@@ -62,6 +83,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .benchmark import format_realtime_report, format_report, run_benchmark, run_realtime_benchmark
     kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
+    if args.campaign:
+        from .benchmark import format_campaign_report, run_campaign_benchmark
+        print(format_campaign_report(run_campaign_benchmark(Path(args.campaign))))
+        return 0
     if args.no_fc and not args.realtime:
         print("hil bench: --no-fc measures the bench alone in real time; add --realtime", file=sys.stderr)
         return 2
@@ -81,6 +106,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
                          }.get(make_target(args.fc, Path(tempfile.gettempdir())).pacing,
                                (run_benchmark, format_report, 20.0))
     print(fmt(run(sim_s=args.seconds or seconds, fc=args.fc, **kw)))
+    return 0
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from .campaign import load_campaign, run_campaign
+    c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
+    out = Path(args.out)
+    summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=args.resume,
+                           tty=sys.stderr.isatty())
+    for g in summary["groups"]:
+        lo, hi = g["wilson95"]
+        print(f"  {g['plan']:<32} {g['variant']:<16} {g['passed']:>3}/{g['runs']:<3} pass {g['pass_rate']:>5.0%} "
+              f"(95 % {lo:.0%}-{hi:.0%}); worst seed {g['worst']['seed']}")
+    print(f"campaign: {out}/campaign.json, campaign.csv, campaign.html")
+    if summary["below_min_pass_rate"]:
+        print(f"campaign: below min_pass_rate {summary['min_pass_rate']}: {', '.join(summary['below_min_pass_rate'])}",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -184,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--vehicle", help="vehicle parameter file (its [physics] sets the rates)")
     b.add_argument("--realtime", action="store_true",
                    help="wall-clock mode, as with real hardware: period error and round-trip statistics")
+    b.add_argument("--campaign", metavar="FILE",
+                   help="runs per minute of a campaign's slice (its first plan, seeds 1-4) with 1 and 2 Ray workers")
     b.add_argument("--no-fc", action="store_true",
                    help="with --realtime: the bench alone, against a peer that only echoes (its own CPU a period)")
     b.set_defaults(func=cmd_bench)
@@ -237,6 +282,16 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("report", help="report.json of a run of the suite")
     t.add_argument("--out", help="write here (default: stdout)")
     t.set_defaults(func=cmd_paper_table)
+    c = sub.add_parser("campaign", help="plans x seeds x variants on Ray, with pass rates and statistics "
+                                        "(docs/campaigns.md)")
+    c.add_argument("campaign", help="a campaign file, such as fixtures/campaigns/paper_robustness.yaml")
+    c.add_argument("--out", default="runs/campaign", help="results folder (default %(default)s)")
+    c.add_argument("--address", help="an existing Ray cluster (ray start --head; default: Ray on this machine)")
+    c.add_argument("--workers", type=int, help="local Ray: runs at once (default: one a core)")
+    c.add_argument("--plans", metavar="PATTERN", help="only these plans of the campaign file (a quick look)")
+    c.add_argument("--seeds", metavar="A-B", help="only these seeds")
+    c.add_argument("--resume", action="store_true", help="skip the runs already done in --out")
+    c.set_defaults(func=cmd_campaign)
     args = ap.parse_args(argv)
     # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it
     # then waits for the rest, which is normal on a stream. Keep real errors only.
@@ -248,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     from .flight_controllers import FcTargetError
     try:
         return args.func(args)
-    except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError, ValueError) as exc:
+    except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError, ValueError) as exc:  # CampaignError too
         print(f"hil: {exc}", file=sys.stderr)  # one line, no traceback: the message names what and where
         return 2
     except KeyboardInterrupt:

@@ -136,9 +136,10 @@ class LockstepPacing(Pacing):
                     self.matched += 1
                     self.last_controls = list(found)
                     return self.last_controls
-            elif time.perf_counter() >= deadline:
-                raise b._fc_error(t_us, f"no reply within {b.config.fc_timeout_s} s (wall)")
-            else:
+            if time.perf_counter() >= deadline:  # also when frames flow but none is this period's reply
+                raise b._fc_error(t_us, f"no reply within {b.config.fc_timeout_s} s (wall); "
+                                        f"{self.unmatched} replies so far for another period")
+            if not frames:
                 reason = b.target.health()
                 if reason:
                     raise b._fc_error(t_us, reason)
@@ -391,11 +392,22 @@ class RealtimePacing(Pacing):
 
 class FreeStartRealtimePacing(RealtimePacing):
     """Real time for firmware that answers only once its outputs exist (PX4): until its first
-    HIL_ACTUATOR_CONTROLS, unanswered periods are its boot, neither a stall nor stale commands."""
+    HIL_ACTUATOR_CONTROLS, unanswered periods are its boot, neither a stall nor stale commands,
+    for up to BOOT_TIMEOUT_S of wall time."""
+
+    BOOT_TIMEOUT_S = 30.0
 
     @property
     def booting(self) -> bool:
         return self.replies == 0
+
+    def _latest(self, t_us: int) -> list[float]:
+        out = super()._latest(t_us)
+        since = self._unanswered_since
+        if self.booting and since is not None and time.monotonic() - since > self.BOOT_TIMEOUT_S:
+            raise self.bench._fc_error(t_us, f"no HIL_ACTUATOR_CONTROLS within {self.BOOT_TIMEOUT_S:g} s (wall) "
+                                             f"of the first HIL_SENSOR: it never finished booting")
+        return out
 
 
 class SitlJsonPacing(Pacing):

@@ -134,9 +134,9 @@ class Px4SitlFc(TcpHilFc):
             (bindir / f"px4-{m}").symlink_to("px4")
         shutil.copy(self.dir / "bin" / "px4-alias.sh", bindir / "px4-alias.sh")
         # the airframe's parameters over 10016's multicopter defaults; PX4 applies PX4_PARAM_* last
-        env = dict(os.environ, PX4_SYS_AUTOSTART=AIRFRAME, PX4_SIM_MODEL="none_iris",
-                   **{f"PX4_PARAM_{k}": v for k, v in self.params.items()},
-                   PX4_PARAM_IMU_INTEG_RATE=str(self.control_rate_hz))
+        env = dict(os.environ, PX4_SYS_AUTOSTART=AIRFRAME, PX4_SIM_MODEL="none_iris")
+        env.update({f"PX4_PARAM_{k}": v for k, v in self.params.items()})
+        env["PX4_PARAM_IMU_INTEG_RATE"] = str(self.control_rate_hz)  # the bench's rate, whatever the file says
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen([str(bindir / "px4"), "-i", str(self.instance), "-d", str(self.dir / "etc")],
                                      cwd=self.workdir, env=env, stdin=subprocess.DEVNULL, stdout=self._log,

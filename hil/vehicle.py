@@ -217,6 +217,7 @@ class Vehicle(GroundStation):
         self.mode_changes: list[tuple[float, Mode]] = []   # (sim time, new mode) as heard
         self.named_values: dict[str, list[tuple[float, float]]] = {}  # NAMED_VALUE_FLOAT history
         self.last: dict[str, mavlink.MAVLink_message] = {}  # the last message of each type heard (HOME_POSITION, ...)
+        self.param_types: dict[str, int] = {}  # PARAM_VALUE.param_type by name, as the FC reports it
         self._acks: dict[int, int] = {}
         self._sticks = (0, 0, 0, 0)      # MANUAL_CONTROL x, y, z, r
         self._sticks_due_us = 0
@@ -255,6 +256,7 @@ class Vehicle(GroundStation):
         elif t == "PARAM_VALUE":
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
             self.params[name.rstrip("\x00")] = param_value(msg, self.autopilot)
+            self.param_types[name.rstrip("\x00")] = msg.param_type
 
     def on_period(self, t_us: int) -> None:
         """Called by the bench at each period start: keep the sticks alive."""
@@ -297,9 +299,19 @@ class Vehicle(GroundStation):
         return self.params[name]
 
     def set_param(self, name: str, value: float, timeout_s: float = PARAM_TIMEOUT_S) -> None:
+        """PARAM_SET, echoed. To PX4 an integer parameter goes bytewise in its own type (read first)."""
+        if self.autopilot == mavlink.MAV_AUTOPILOT_PX4 and name not in self.param_types:
+            self.get_param(name, timeout_s)
+        ptype = self.param_types.get(name, mavlink.MAV_PARAM_TYPE_REAL32)
+        wire = float(value)
+        if self.autopilot == mavlink.MAV_AUTOPILOT_PX4 and ptype in _BYTEWISE:
+            if value != int(value):
+                raise VehicleCommandError(f"PARAM_SET {name}={value}: an integer parameter")
+            raw = struct.pack(_BYTEWISE[ptype], int(value)).ljust(4, b"\0")
+            wire = struct.unpack("<f", raw)[0]
         self.params.pop(name, None)
         self._bench.queue(mavlink.MAVLink_param_set_message(self.target_system, hil.FC_COMPONENT_ID, name.encode(),
-                                                            float(value), mavlink.MAV_PARAM_TYPE_REAL32))
+                                                            wire, ptype))
         self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE echo of {name}")
         if not math.isclose(self.params[name], value, rel_tol=1e-6, abs_tol=1e-9):
             raise VehicleCommandError(f"PARAM_SET {name}={value}: FC reports {self.params[name]}")

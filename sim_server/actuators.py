@@ -105,7 +105,7 @@ class OutputMap:
         out: dict[str, float] = {}
         for o in self.outputs:
             v = values[o.index] if o.index < len(values) else self.undriven
-            if v is None or v == self.undriven:
+            if v is None or v == self.undriven or not math.isfinite(v):  # NaN would saturate to full throw
                 continue
             out[o.actuator] = o.unit(v)
         return out

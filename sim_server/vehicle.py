@@ -359,15 +359,24 @@ def load_outputs(path: str | Path) -> OutputMap:
     return _output_map(path, "outputs.", raw["outputs"])
 
 
-def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
-    """Load and check a vehicle file."""
+def read_vehicle_table(path: str | Path = DEFAULT_VEHICLE) -> dict:
+    """A vehicle file's TOML tables, unchecked (to change a field and check the result)."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(path, "<file>", "not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<syntax>", str(exc)) from None
+
+
+def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
+    """Load and check a vehicle file."""
+    return vehicle_from_table(read_vehicle_table(path), Path(path))
+
+
+def vehicle_from_table(raw: dict, path: Path) -> VehicleParams:
+    """Check a vehicle file's tables (`path` names them in errors) and build its parameters."""
     params = _build(path, "", VehicleParams, raw)
     params = dataclasses.replace(params, source=str(path))
     _check(path, params)

@@ -1,0 +1,159 @@
+"""`hil campaign` (hil/campaign.py): campaign files checked in one line, a small campaign through
+local Ray whose aggregates are recomputed here from each run's own report.json, --resume, and a
+run whose bench is killed (kill -9) retried by Ray while the campaign finishes."""
+import csv
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.campaign import CampaignError, load_campaign, quantile, run_campaign, wilson
+from hil.campaign_report import write_results
+
+SMALL = """
+name: small
+plans: [mode_switch_rules, faults_can_node_lost]
+seeds: {from: 1, to: 3}
+variants:
+  nominal: {}
+  heavy_soft:
+    vehicle: {vehicle.mass_total_kg: 3.058, battery.soc_initial: 0.5}
+    params: {GND_KV: 0.1}
+min_pass_rate: 0.5
+"""
+
+
+def _file(tmp_path: Path, text: str, name: str = "c.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("body, field, why", [
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {}}\nworkers: 3\n", "workers", "unknown field"),
+    ("seeds: [1]\nvariants: {a: {}}\n", "plans", "missing"),
+    ("plans: [no_such_plan]\nseeds: [1]\nvariants: {a: {}}\n", "plans", "no plan 'no_such_plan'"),
+    ("plans: [ground_recovery]\nseeds: [1.5]\nvariants: {a: {}}\n", "seeds", "expected a list of integers"),
+    ("plans: [ground_recovery]\nseeds: {from: 4, to: 2}\nvariants: {a: {}}\n", "seeds", "empty range"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {gains: {}}}\n", "variants.a.gains", "unknown field"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {vehicle: {vehicle.mass_kg: 3}}}\n",
+     "variants.a.vehicle.vehicle.mass_kg", "no field 'vehicle.mass_kg'"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {vehicle: {battery.soc_initial: 1.5}}}\n",
+     "variants.a.vehicle: battery.soc_initial", "1.5 outside 0..1"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {params: {GND_KX: 1}}}\n", "variants.a.params.GND_KX",
+     "unknown FC parameter"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {}}\nmin_pass_rate: 2\n", "min_pass_rate", "in 0..1"),
+    ("plans: [ground_recovery\n", "<syntax>", ""),
+])
+def test_a_bad_campaign_file_fails_at_once_naming_the_file_and_the_field(tmp_path, body, field, why):
+    p = _file(tmp_path, body)
+    with pytest.raises(CampaignError) as exc:
+        load_campaign(p)
+    msg = str(exc.value)
+    assert msg.startswith(f"{p}: {field}: ") and why in msg and "\n" not in msg, msg
+
+
+def test_plans_and_seeds_on_the_command_line_narrow_a_campaign(tmp_path):
+    c = load_campaign(_file(tmp_path, SMALL), plans="mode_switch_rules", seeds="2-3")
+    assert [Path(p).name for p in c.plans] == ["test_mode_switch_rules.py"] and c.seeds == (2, 3)
+    assert len(c.runs()) == 1 * 2 * 2
+    with pytest.raises(ValueError, match="expected A-B"):
+        load_campaign(_file(tmp_path, SMALL), seeds="two")
+
+
+def test_wilson_interval_and_quantiles():
+    lo, hi = wilson(3, 3)
+    assert lo == pytest.approx(0.4385, abs=1e-4) and hi == 1.0
+    lo, hi = wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson(16, 32)
+    assert lo == pytest.approx(0.3359, abs=1e-3) and hi == pytest.approx(0.6641, abs=1e-3)
+    xs = [3.0, 1.0, 4.0, 1.5, 9.0, 2.6]
+    for q in (0.05, 0.5, 0.95):
+        assert quantile(xs, q) == pytest.approx(float(np.quantile(xs, q)))
+
+
+def test_a_pass_rate_below_the_campaigns_floor_is_reported(tmp_path):
+    c = load_campaign(_file(tmp_path, SMALL))
+    m = lambda v: [{"name": "x", "value": v, "unit": "s", "low": None, "high": 2.0, "passed": v <= 2.0}]
+    recs = [{"key": f"nominal/ground/seed-{s}", "plan": "ground", "variant": "nominal", "seed": s,
+             "passed": v <= 2.0, "skipped": False, "measurements": m(v), "dir": str(tmp_path / str(s)),
+             "recording": None} for s, v in ((1, 1.0), (2, 2.5), (3, 2.4))]
+    summary = write_results(c, recs, tmp_path / "out")
+    g = summary["groups"][0]
+    assert g["pass_rate"] == pytest.approx(1 / 3) and summary["below_min_pass_rate"] == ["ground/nominal"]
+    assert g["worst"]["seed"] == 2  # failed, and the furthest past its limit
+    assert "below min_pass_rate: ground/nominal" in (tmp_path / "out" / "campaign.html").read_text()
+
+
+def _reports(out: Path) -> dict[str, dict]:
+    """Each run's own report.json, by run key."""
+    found = {}
+    for rep in out.glob("runs/*/*/seed-*/report.json"):
+        v, p, s = rep.parent.relative_to(out / "runs").parts
+        found[f"{v}/{p}/{s}"] = json.loads(rep.read_text())["plans"][0]
+    return found
+
+
+def _kill_one_bench(out: Path, seed: int, killed: list[int]) -> None:
+    """kill -9 of the first bench of this seed to start, mid-run."""
+    deadline = time.monotonic() + 120
+    while not killed and time.monotonic() < deadline:
+        ps = subprocess.run(["pgrep", "-f", f"hil.cli run .* --seed {seed} .*{out}"], capture_output=True, text=True)
+        pids = [int(p) for p in ps.stdout.split()]
+        if pids:
+            time.sleep(1.0)  # in its plan by now
+            os.kill(pids[0], signal.SIGKILL)
+            killed.append(pids[0])
+        time.sleep(0.05)
+
+
+def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_kill_and_resumes(tmp_path):
+    c = load_campaign(_file(tmp_path, SMALL))
+    out = tmp_path / "out"
+    killed: list[int] = []
+    killer = threading.Thread(target=_kill_one_bench, args=(out, 2, killed), daemon=True)
+    killer.start()
+    summary = run_campaign(c, out, workers=2, say=lambda s: None)
+    killer.join()
+    # the killed run was retried by Ray and ran whole: no run is counted as died
+    assert killed, "no bench of seed 2 was seen to kill"
+    records = [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
+    assert len(records) == 12 and not any(str(r.get("error") or "").startswith("died") for r in records)
+    reports = _reports(out)
+    assert len(reports) == 2 * 3 * 2 == summary["runs"]
+    for g in summary["groups"]:
+        mine = {k: r for k, r in reports.items() if k.startswith(f"{g['variant']}/{g['plan']}/")}
+        assert g["runs"] == len(mine) == 3 and g["passed"] == sum(r["passed"] for r in mine.values())
+        for m in g["measurements"]:
+            vals = [x["value"] for r in mine.values() for x in r["measurements"] if x["name"] == m["name"]]
+            assert m["n"] == len(vals) == 3
+            assert (m["min"], m["max"]) == (min(vals), max(vals)) and m["p50"] == pytest.approx(float(np.median(vals)))
+            assert m["within"] == sum(x["passed"] for r in mine.values() for x in r["measurements"]
+                                      if x["name"] == m["name"]) / 3
+    # the variant ran on its own vehicle file and FC parameters
+    run = out / "runs" / "heavy_soft" / "mode_switch_rules" / "seed-1"
+    assert "mass_total_kg = 3.058" in (run / "vehicle.toml").read_text()
+    meta = json.loads((run / "report.json").read_text())["meta"]
+    assert meta["fc"] == "loopback:GND_KV=0.1" and meta["vehicle"] == str(run / "vehicle.toml")
+    with open(out / "campaign.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == sum(len(r["measurements"]) for r in reports.values())
+    page = (out / "campaign.html").read_text()
+    assert "mode_switch_rules" in page and "heavy_soft" in page and "hil view" in page and "<svg" in page
+
+    # --resume: nothing left to run; one record gone, only that run runs again
+    said: list[str] = []
+    first = (out / "campaign.json").read_text()
+    run_campaign(c, out, workers=2, resume=True, say=said.append)
+    assert "0 to run" in said[0] and (out / "campaign.json").read_text() == first  # from the records kept
+    (run / "record.json").unlink()
+    said.clear()
+    run_campaign(c, out, workers=2, resume=True, say=said.append)
+    assert "11 done before, 1 to run" in said[0] and (run / "record.json").exists()

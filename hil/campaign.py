@@ -21,6 +21,7 @@ import itertools
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -251,6 +252,8 @@ def died_record(spec: RunSpec, out_dir: Path, why: str) -> dict:
 
 
 # --- the campaign on Ray -------------------------------------------------------------------
+def _as_ctrl_c(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 @dataclass
 class Progress:
     total: int
@@ -286,6 +289,8 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
             ray.init(address=address, log_to_driver=False)  # each worker has the bench installed (docs/campaigns.md)
         else:
             ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+        # SIGTERM (a batch scheduler, kill) stops it as Ctrl-C does; after ray.init, which sets its own
+        signal.signal(signal.SIGTERM, _as_ctrl_c)
         task = ray.remote(num_cpus=1, max_retries=1, retry_exceptions=[RunDied])(run_one)
         pending = {task.remote(s, c.variant(s.variant), c.fc, str(out / "runs" / s.key)): s for s in todo}
         try:
@@ -309,7 +314,8 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
         except KeyboardInterrupt:
             for ref in pending:
                 ray.cancel(ref, force=True)  # its bench gets SIGTERM from the dying worker (_die_with_parent)
-            say(f"\ncampaign: stopped; {prog.done} runs kept in {out}/runs (hil campaign ... --resume {out})")
+            say(f"\ncampaign: stopped; {prog.done} runs kept in {out}/runs (go on: hil campaign "
+                f"{c.source} --resume {out})")
             raise
         finally:
             if tty:

@@ -112,8 +112,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_campaign(args: argparse.Namespace) -> int:
     from .campaign import load_campaign, run_campaign
     c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
-    out = Path(args.out)
-    summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=args.resume,
+    out = Path(args.resume or args.out)
+    summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=bool(args.resume),
                            tty=sys.stderr.isatty())
     for g in summary["groups"]:
         lo, hi = g["wilson95"]
@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--workers", type=int, help="local Ray: runs at once (default: one a core)")
     c.add_argument("--plans", metavar="PATTERN", help="only these plans of the campaign file (a quick look)")
     c.add_argument("--seeds", metavar="A-B", help="only these seeds")
-    c.add_argument("--resume", action="store_true", help="skip the runs already done in --out")
+    c.add_argument("--resume", metavar="DIR", help="go on with the campaign in DIR (its --out): skip the runs done")
     c.set_defaults(func=cmd_campaign)
     args = ap.parse_args(argv)
     # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it

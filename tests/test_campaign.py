@@ -101,10 +101,10 @@ def _reports(out: Path) -> dict[str, dict]:
     return found
 
 
-def _kill_one_bench(out: Path, seed: int, killed: list[int]) -> None:
-    """kill -9 of the first bench of this seed to start, mid-run."""
-    deadline = time.monotonic() + 120
-    while not killed and time.monotonic() < deadline:
+def _kill_one_bench(out: Path, seed: int, killed: list[int], finished: threading.Event) -> None:
+    """kill -9 of the first bench of this seed to start, mid-run (however long the machine takes
+    to get there: no wall-time limit, only the campaign's end)."""
+    while not killed and not finished.is_set():
         ps = subprocess.run(["pgrep", "-f", f"hil.cli run .* --seed {seed} .*{out}"], capture_output=True, text=True)
         pids = [int(p) for p in ps.stdout.split()]
         if pids:
@@ -118,10 +118,14 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     c = load_campaign(_file(tmp_path, SMALL))
     out = tmp_path / "out"
     killed: list[int] = []
-    killer = threading.Thread(target=_kill_one_bench, args=(out, 2, killed), daemon=True)
+    finished = threading.Event()
+    killer = threading.Thread(target=_kill_one_bench, args=(out, 2, killed, finished), daemon=True)
     killer.start()
-    summary = run_campaign(c, out, workers=2, say=lambda s: None)
-    killer.join()
+    try:
+        summary = run_campaign(c, out, workers=2, say=lambda s: None)
+    finally:
+        finished.set()
+        killer.join()
     # the killed run was retried by Ray and ran whole: no run is counted as died
     assert killed, "no bench of seed 2 was seen to kill"
     records = [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]

@@ -86,7 +86,8 @@ class BenchConfig:
     fc_timeout_s: float = 2.0       # wall time to wait for one FC reply before failing
     reply_window_s: float | None = None  # real time: how long a period waits for its own reply; None: the target's
     stall_timeout_s: float = 0.1    # real time: no reply for this long (wall = sim) and the FC is stalled
-    connect_timeout_s: float = 10.0  # wall time to wait for the FC's first HEARTBEAT
+    connect_timeout_s: float = 30.0  # wall time for the FC's first HEARTBEAT: a loaded machine (a campaign's
+                                     # workers beside two busy loops) took over 10 s to start the emulated FC
     record: bool = True
     real_can_nodes: tuple[str, ...] = ()  # CAN nodes that are real hardware: not emulated, measured
     gcs_client: str = "pymavlink"   # the plan's ground station: pymavlink or mavsdk (hil/vehicle.py)

@@ -132,6 +132,7 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     assert len(records) == 12 and not any(str(r.get("error") or "").startswith("died") for r in records)
     reports = _reports(out)
     assert len(reports) == 2 * 3 * 2 == summary["runs"]
+    assert summary["passed"] == 12, [r.get("error") for r in reports.values() if not r["passed"]][:2]
     for g in summary["groups"]:
         mine = {k: r for k, r in reports.items() if k.startswith(f"{g['variant']}/{g['plan']}/")}
         assert g["runs"] == len(mine) == 3 and g["passed"] == sum(r["passed"] for r in mine.values())

@@ -46,13 +46,19 @@ class Output:
     range: tuple[float, float]
     sign: int = 1
 
+    def __post_init__(self) -> None:
+        # once, not each period: the unit range, and the output's value per unit and at 0
+        lo, hi = UNIT_RANGE[self.actuator.split("_")[0]]
+        per_unit = (self.range[1] - self.range[0]) / (hi - lo)
+        object.__setattr__(self, "_lo_hi", (lo, hi))
+        object.__setattr__(self, "_per_unit", per_unit)
+        object.__setattr__(self, "_zero", self.range[0] - lo * per_unit)
+
     def unit(self, value: float) -> float:
         """The output's value -> the actuator's control, saturated at its unit range. Taken as
         (value - zero) / per_unit, so an identity map gives the value back exactly."""
-        lo, hi = UNIT_RANGE[self.actuator.split("_")[0]]
-        per_unit = (self.range[1] - self.range[0]) / (hi - lo)
-        zero = self.range[0] - lo * per_unit
-        return self.sign * min(hi, max(lo, (value - zero) / per_unit))
+        lo, hi = self._lo_hi
+        return self.sign * min(hi, max(lo, (value - self._zero) / self._per_unit))
 
 
 @dataclass(frozen=True)

@@ -218,7 +218,7 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
     fc_spec = fc if not variant.params else fc + (":" if ":" not in fc else ",") + ",".join(
         f"{k}={v!r}" for k, v in variant.params.items())
     cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec, "--seed", str(spec.seed),
-           "--vehicle", str(vehicle), "--out", str(out)]
+           "--vehicle", str(vehicle), "--out", str(out), "--no-traces"]  # the worst runs get theirs at the end
     for stale in ("report.json", "record.json"):  # an earlier attempt's (a retry, --resume) is not this one's
         (out / stale).unlink(missing_ok=True)
     # the bench exits with its worker (a Ray worker is killed with SIGKILL on Ctrl-C): hil.cli sets

@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 
 from .campaign import Campaign, summarise, write_csv
+from .html_report import write_html_report
 
 W, H, PAD = 260, 46, 8  # one variant's strip: px
 
@@ -31,6 +32,10 @@ def write_results(c: Campaign, records: list[dict], out: Path) -> dict:
     if not groups:  # every run skipped: nothing shows the plans pass
         summary["below_min_pass_rate"] = ["(no run ran: all skipped)"]
     out.mkdir(parents=True, exist_ok=True)
+    for g in groups:  # the runs ran without their plots (--no-traces): the worst of each gets its own
+        w = g["worst"]
+        if w is not None and (Path(w["dir"]) / "report.json").exists():
+            write_html_report(Path(w["dir"]) / "report.json", draw=True)
     (out / "campaign.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False))
     write_csv(records, out / "campaign.csv")
     (out / "campaign.html").write_text(_page(c, groups, summary))

@@ -73,7 +73,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     plans = [p for a in args.plans for p in resolve_plans(a)] or [str(PLAN_DIR if PLAN_DIR.is_dir() else PROJECT_PLANS)]
     out = Path(args.out)
     pytest_args = [*plans, "--fc", args.fc, "--out", str(out), "--seed", str(args.seed),
-                   "--junitxml", str(out / "junit.xml"), "-q", "-p", "no:cacheprovider"]
+                   "--junitxml", str(out / "junit.xml"), "-q", "-p", "no:cacheprovider",
+                   "-p", "no:hypothesispytest"]  # plans need no hypothesis: its plugin costs 1 s a run
     if args.vehicle:
         pytest_args += ["--vehicle", args.vehicle]
     if args.k:
@@ -82,6 +83,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         pytest_args += ["--gcs-client", args.gcs_client]
     if args.signing_key:
         pytest_args += ["--signing-key", args.signing_key]
+    if args.no_traces:
+        pytest_args += ["--no-traces"]
     if args.workers != "1":
         pytest_args += ["-n", args.workers]  # pytest-xdist: each plan's bench, FC and hub are its own
     return int(pytest.main(pytest_args))
@@ -224,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--gcs-client", choices=("pymavlink", "mavsdk"),
                    help="ground station of every plan (default: each plan's own choice)")
     r.add_argument("--signing-key", help="MAVLink 2 signing on the HIL and GCS links, with this key file")
+    r.add_argument("--no-traces", action="store_true",
+                   help="report.html without each plan's traces plot (about a second a plan; a campaign's runs)")
     r.add_argument("-n", "--workers", default="1", metavar="N",
                    help="plans run at once (pytest-xdist), a number or 'auto' (one per core); only for targets "
                         "that can run several benches at once, such as loopback (default 1)")

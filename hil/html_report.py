@@ -22,19 +22,19 @@ from .runfile import RunData, mode_names, read_run, roll_yaw_deg
 
 MODE_COLORS = {0: "#eeeeee", 1: "#d8ecd8", 2: "#d8e4f4", 3: "#f6e6c8", 4: "#f4d8d8"}
 MODE_NAMES = {0: "IDLE", 1: "GROUND", 2: "DECOUPLED", 3: "TRANSITION", 4: "AERIAL"}
+TRACES = "traces.png"   # a run's plot, beside its run.mcap
 # which axis a measurement's unit is drawn on
 _UNIT_AXIS = {"deg": 0, "m": 3}
 
 
 def plot_run(run: RunData, title: str) -> bytes:
     """The key traces of one run as a PNG."""
-    import matplotlib
-    matplotlib.use("Agg")  # no display: files only
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: no backend or figure manager, files only
 
     gt = run.columns.get("ground_truth", {})
     t = gt.get("time_s", np.empty(0))
-    fig, axes = plt.subplots(4, 1, figsize=(10, 9), sharex=True, constrained_layout=True)
+    fig = Figure(figsize=(10, 9), layout="constrained")
+    axes = fig.subplots(4, 1, sharex=True)
     fig.suptitle(title)
     ax_att, ax_act, ax_whl, ax_alt = axes
     if len(t):
@@ -101,7 +101,6 @@ def plot_run(run: RunData, title: str) -> bytes:
             ax.legend(loc="upper left", fontsize=7)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
     return buf.getvalue()
 
 
@@ -138,12 +137,22 @@ def _table(measurements: list[dict]) -> str:
             + "".join(rows) + "</table>")
 
 
-def write_html_report(report_json: Path, out: Path | None = None, per_plan: bool = True) -> Path:
+def write_traces(mcap: Path | str, title: str) -> Path:
+    """traces.png beside a run's run.mcap: its plot, drawn where the plan ran (a pytest-xdist
+    worker), so a suite's report is not drawn plan after plan at its end."""
+    out = Path(mcap).with_name(TRACES)
+    out.write_bytes(plot_run(read_run(mcap), title))
+    return out
+
+
+def write_html_report(report_json: Path, out: Path | None = None, per_plan: bool = True, draw: bool = False) -> Path:
     """report.html beside report.json, from it and each plan's run.mcap; with per_plan, also a
-    report.html of its own in each plan's folder, beside its run.mcap."""
+    report.html of its own in each plan's folder, beside its run.mcap. A plan's plot is its
+    traces.png where the run drew one, else it is drawn here; none for a run of `--no-traces`
+    unless `draw` (a campaign's worst runs)."""
     report = json.loads(Path(report_json).read_text())
     out = out or Path(report_json).with_name("report.html")
-    sections = [_section(plan) for plan in report["plans"]]
+    sections = [_section(plan, draw) for plan in report["plans"]]
     out.write_text(_page(report, sections))
     if per_plan:
         for plan, section in zip(report["plans"], sections):
@@ -153,7 +162,7 @@ def write_html_report(report_json: Path, out: Path | None = None, per_plan: bool
     return out
 
 
-def _section(plan: dict) -> str:
+def _section(plan: dict, draw: bool = False) -> str:
     """One plan: verdict, its measurement table, its traces."""
     verdict = "PASS" if plan["passed"] else "FAIL"
     parts = [f"<h2 class='{verdict.lower()}'>{html.escape(plan['name'])}: {verdict}</h2>",
@@ -162,17 +171,32 @@ def _section(plan: dict) -> str:
     if plan.get("error"):
         parts.append(f"<pre class='fail'>{html.escape(plan['error'])}</pre>")
     parts.append(_table(plan["measurements"]))
-    mcap = plan.get("artifacts", {}).get("mcap")
+    artifacts = plan.get("artifacts", {})
+    mcap = artifacts.get("mcap")
     if mcap and Path(mcap).exists():
         try:
-            png = plot_run(read_run(mcap), plan["name"])
-            parts.append(f"<img alt='{html.escape(plan['name'])} traces' "
+            png = _traces(artifacts, Path(mcap), plan["name"], draw)
+            parts.append("<p>traces not drawn for this run (hil run --no-traces); <code>hil view</code> shows "
+                         "them</p>" if png is None else
+                         f"<img alt='{html.escape(plan['name'])} traces' "
                          f"src='data:image/png;base64,{base64.b64encode(png).decode()}'/>")
         except Exception as exc:  # a plot is a convenience; the table above is the record
             parts.append(f"<p class='fail'>no plot: {html.escape(str(exc))}</p>")
         parts.append(f"<p>recording: <code>{html.escape(mcap)}</code> "
                      f"(<code>hil view {html.escape(mcap)}</code>)</p>")
     return "<section>" + "".join(parts) + "</section>"
+
+
+def _traces(artifacts: dict, mcap: Path, title: str, draw: bool) -> bytes | None:
+    """The run's traces.png if it drew one for this recording, else drawn now; None: not wanted."""
+    if artifacts.get("no_traces") and not draw:
+        return None
+    if artifacts.get("traces_error"):
+        raise RuntimeError(artifacts["traces_error"])
+    traces = mcap.with_name(TRACES)
+    if traces.exists() and traces.stat().st_mtime >= mcap.stat().st_mtime:
+        return traces.read_bytes()
+    return plot_run(read_run(mcap), title)
 
 
 def _page(report: dict, sections: list[str]) -> str:

@@ -19,7 +19,7 @@ from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from .bench import Bench, BenchConfig
 from .flight_controllers import FcTargetError, check_target_spec, make_target
-from .html_report import write_html_report
+from .html_report import write_html_report, write_traces
 from .record import Measurement, PlanRecord, write_junit, write_report
 
 RECORDS = pytest.StashKey[list]()
@@ -41,6 +41,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                      "else pymavlink)")
     g.addoption("--signing-key", default=None, help="MAVLink 2 signing key file for the HIL and GCS links "
                                                     "(64 hex digits or a passphrase)")
+    g.addoption("--no-traces", action="store_true",
+                help="no traces plot in report.html (each costs about a second; a campaign plots its worst runs)")
 
 
 PROGRESS = pytest.StashKey[object]()
@@ -152,6 +154,13 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
         plan_record.sim_time_s = b.physics.time_s
         plan_record.wall_time_s = time.perf_counter() - wall0
         plan_record.artifacts["mcap"] = str(b.mcap_path)
+        if opt("--no-traces"):
+            plan_record.artifacts["no_traces"] = "1"
+        elif b.mcap_path.exists():
+            try:
+                plan_record.artifacts["traces"] = str(write_traces(b.mcap_path, plan_record.name))
+            except Exception as exc:  # a plot is a convenience: the report says why it has none
+                plan_record.artifacts["traces_error"] = f"{type(exc).__name__}: {exc}"
 
 
 @pytest.fixture

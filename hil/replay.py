@@ -88,11 +88,10 @@ def _orig(original: list[dict] | None, name: str, key: str) -> str:
 
 def plot_power(trace: list, results: list[PhaseResult], title: str) -> bytes:
     """Stacked electrical power, altitude and pitch over the phases, as the paper's Fig. 4."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: no backend or figure manager, files only
     t = [x[0] for x in trace]
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True, constrained_layout=True)
+    fig = Figure(figsize=(10, 7), layout="constrained")
+    axes = fig.subplots(3, 1, sharex=True)
     fig.suptitle(title)
     axes[0].plot(t, [x[1] for x in trace], lw=0.6)
     axes[0].set_ylabel("electrical power (W)")
@@ -111,7 +110,6 @@ def plot_power(trace: list, results: list[PhaseResult], title: str) -> bytes:
         ax.grid(alpha=0.3)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
     return buf.getvalue()
 
 
@@ -258,14 +256,10 @@ def _world_event(bench: Bench, e: dict) -> None:
 
 
 def _gcs_schedule(path: Path) -> dict[int, list[bytes]]:
-    """The ground station's frames of a recording, by the sim time (us) of the period they went in."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
+    """The ground station's frames of a recording, by the sim time (us) of the period they went in
+    (a cut-off recording: what it has)."""
+    from .runfile import iter_messages
     out: dict[int, list[bytes]] = {}
-    with open(path, "rb") as f:
-        try:
-            for _, ch, m in NonSeekingReader(f).iter_messages(topics=["/gcs/mavlink/tx"], log_time_order=False):
-                out.setdefault(round(m.log_time / 1000), []).append(bytes(m.data))
-        except (McapError, EOFError, ValueError):
-            pass  # a cut-off recording: replay what it has
+    for _, log_time_ns, data in iter_messages(path, ["/gcs/mavlink/tx"]):
+        out.setdefault(round(log_time_ns / 1000), []).append(data)
     return out

@@ -3,17 +3,28 @@
 It reads a file that was closed properly, and one whose writer was killed (no summary): then
 every complete chunk is recovered and the rest is reported, not raised. Our protobuf channels
 decode with the classes built from the file's own schema (hil.recorder.proto_classes).
+
+The records come from the mcap library's StreamReader; the message records inside a chunk are
+split here (`iter_messages`), not by the library: its per-field Python parsing of every record
+was 70 % of reading a run (2.6 s for a 28 s run), most of it wire frames nobody decodes. The
+layout split here is MCAP's fixed Message record, checked against the library in tests.
 """
 from __future__ import annotations
 
 import json
+import struct
 from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from .recorder import PROTO_MESSAGES, TOPICS, proto_classes
 
@@ -50,28 +61,22 @@ def read_run(path: Path | str) -> RunData:
     run = RunData(path)
     classes = proto_classes()
     rows: dict[str, list] = {}
-    with open(path, "rb") as f:
-        reader = NonSeekingReader(f)
-        try:
-            for schema, channel, msg in reader.iter_messages(log_time_order=False):
-                topic = channel.topic
-                run.counts[topic] = run.counts.get(topic, 0) + 1
-                key, schema_name = _BY_TOPIC.get(topic, (None, None))
-                if key is None:
-                    continue
-                if schema_name and schema_name.startswith("doublebee.") and key in _PROTO_KEYS:
-                    rows.setdefault(key, []).append(classes[schema_name.split(".", 1)[1]].FromString(msg.data))
-                elif key == "log":
-                    m = Log.FromString(msg.data)
-                    run.log.append((msg.log_time * 1e-9, Log.Level.Name(m.level), m.name, m.message))
-                elif key == "events":
-                    run.events.append(json.loads(msg.data))
-        except (McapError, EOFError, ValueError) as exc:
-            run.truncated = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-    for rec in _records(path, "iter_metadata"):
-        run.metadata[rec.name] = dict(rec.metadata)
-    for att in _records(path, "iter_attachments"):
-        run.attachments[att.name] = bytes(att.data)
+
+    def on_message(topic: str, log_time_ns: int, data: bytes) -> None:
+        key, schema_name = _BY_TOPIC.get(topic, (None, None))
+        if key in _PROTO_KEYS:
+            rows.setdefault(key, []).append(classes[schema_name.split(".", 1)[1]].FromString(data))
+        elif key == "log":
+            m = Log.FromString(data)
+            run.log.append((log_time_ns * 1e-9, Log.Level.Name(m.level), m.name, m.message))
+        elif key == "events":
+            run.events.append(json.loads(data))
+
+    def wanted(topic: str) -> bool:
+        run.counts[topic] = run.counts.get(topic, 0) + 1
+        return _BY_TOPIC.get(topic, (None,))[0] in _DECODED_KEYS
+
+    run.truncated = _read(path, wanted, on_message, run.metadata, run.attachments)
     for key, msgs in rows.items():
         msgs.sort(key=lambda m: m.time_s)
         layout = PROTO_MESSAGES[TOPICS[key][2].split(".", 1)[1]]
@@ -80,15 +85,61 @@ def read_run(path: Path | str) -> RunData:
     return run
 
 
-def _records(path: Path, which: str) -> list:
-    """Metadata or attachment records, as many as a (perhaps cut-off) file has."""
-    out: list = []
+def iter_messages(path: Path | str, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log time in ns, data) of the given topics, in file order; a cut-off file yields what
+    it has."""
+    topics = set(topics)
+    out: list[tuple[str, int, bytes]] = []
+    _read(Path(path), topics.__contains__, lambda t, ns, d: out.append((t, ns, d)), {}, {})
+    return iter(out)
+
+
+_RECORD = struct.Struct("<BQ")            # opcode, length
+_MESSAGE = struct.Struct("<HIQQ")         # channel id, sequence, log time, publish time; then the data
+
+
+def _read(path: Path, wanted: Callable[[str], bool], on_message: Callable[[str, int, bytes], None],
+          metadata: dict[str, dict[str, str]], attachments: dict[str, bytes]) -> str | None:
+    """One pass over the file: messages of wanted topics to on_message, metadata and attachments
+    into the dicts. None, or why the file ended early (a writer killed mid-chunk)."""
+    topics: dict[int, str] = {}
     with open(path, "rb") as f:
         try:
-            out.extend(getattr(NonSeekingReader(f), which)())
-        except (McapError, EOFError, ValueError):
-            pass
-    return out
+            for record in StreamReader(f, emit_chunks=True).records:
+                if isinstance(record, Chunk):
+                    _split_chunk(record, topics, wanted, on_message)
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message):
+                    topic = topics.get(record.channel_id, "")
+                    if wanted(topic):
+                        on_message(topic, record.log_time, bytes(record.data))
+                elif isinstance(record, Metadata):
+                    metadata[record.name] = dict(record.metadata)
+                elif isinstance(record, Attachment):
+                    attachments[record.name] = bytes(record.data)
+        except (McapError, EOFError, ValueError, struct.error) as exc:
+            return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return None
+
+
+def _split_chunk(chunk: Chunk, topics: dict[int, str], wanted: Callable[[str], bool],
+                 on_message: Callable[[str, int, bytes], None]) -> None:
+    stream, size = get_chunk_data_stream(chunk)
+    data = stream.read(size)
+    pos = 0
+    while pos < size:
+        opcode, length = _RECORD.unpack_from(data, pos)
+        body = pos + _RECORD.size
+        pos = body + length
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_time, _ = _MESSAGE.unpack_from(data, body)
+            topic = topics.get(channel_id, "")
+            if wanted(topic):
+                on_message(topic, log_time, data[body + _MESSAGE.size:pos])
+        elif opcode == Opcode.CHANNEL:
+            channel = Channel.read(ReadDataStream(BytesIO(data[body:pos])))
+            topics[channel.id] = channel.topic
 
 
 def roll_yaw_deg(quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,3 +151,4 @@ def roll_yaw_deg(quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 _PROTO_KEYS = {key for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf" and schema
                and schema.startswith("doublebee.")}
+_DECODED_KEYS = _PROTO_KEYS | {"log", "events"}

@@ -43,6 +43,35 @@ def recorded(tmp_path_factory):
     return b
 
 
+def test_the_run_reader_splits_chunks_as_the_mcap_library_does_whole_and_cut_off(recorded, tmp_path):
+    """hil.runfile splits a chunk's message records itself (the library's per-record parsing was
+    most of a report's time): every topic's messages, in order, as the library reads them; and a
+    file cut mid-chunk yields what the library yields before it gives up."""
+    from mcap.reader import NonSeekingReader
+    from hil.runfile import iter_messages
+
+    def library(path):
+        got = []
+        with open(path, "rb") as f:
+            try:
+                for _, ch, m in NonSeekingReader(f).iter_messages(log_time_order=False):
+                    got.append((ch.topic, m.log_time, bytes(m.data)))
+            except Exception:
+                pass
+        return got
+
+    whole = library(recorded.mcap_path)
+    topics = {t for t, _, _ in whole}
+    assert len(topics) >= 10 and list(iter_messages(recorded.mcap_path, topics)) == whole
+    assert [m for m in whole if m[0] == "/tf"] == list(iter_messages(recorded.mcap_path, ["/tf"]))
+    data = recorded.mcap_path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:len(data) * 2 // 3])
+    prefix = library(cut)
+    assert 0 < len(prefix) < len(whole) and list(iter_messages(cut, topics)) == prefix
+    assert read_run(cut).truncated
+
+
 def test_decoded_channels_and_foxglove_schemas(recorded):
     b = recorded
     with open(b.mcap_path, "rb") as f:

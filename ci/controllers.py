@@ -46,6 +46,11 @@ def clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+def lowpass_alpha(cutoff_hz: float, dt_s: float) -> float:
+    """The step of a first-order low-pass at cutoff_hz sampled every dt_s; 1 (no filter) at 0 Hz."""
+    return 1.0 if cutoff_hz <= 0 else 1.0 - math.exp(-2 * math.pi * cutoff_hz * dt_s)
+
+
 class Pid:
     """P + clamped I + D on the error, with the derivative given by the caller when it has a
     better one (a gyro) than a difference. Hand-written: three lines, no library does less."""
@@ -117,6 +122,7 @@ class GroundController:
     def reset(self) -> None:
         self.integral = 0.0
         self.pitch_target_rad = 0.0  # the speed loop's pitch set-point, reported as ATTITUDE_TARGET
+        self.theta_e_rate = 0.0      # the D term's input, low-passed (GND_D_LPF_HZ)
 
     def update(self, s: VehicleState, pilot: PilotInput, dt_s: float, speed_accel_m_s2: float) -> Outputs:
         p = self.p
@@ -124,10 +130,13 @@ class GroundController:
         self.pitch_target_rad = kv * (pilot.speed_m_s - s.speed_m_s)  # the speed loop's pitch set-point
         theta_e = self.pitch_target_rad - s.pitch_rad
         # d(theta_e)/dt from the gyro and the filtered speed derivative, not a noisy difference
-        theta_e_rate = -kv * speed_accel_m_s2 - s.pitch_rate_rad_s
+        # the D term low-passed, as a firmware's D-term filter: its raw input carries the wheel-contact
+        # and gyro noise that made the wheel torque buzz at 20-200 Hz
+        raw_rate = -kv * speed_accel_m_s2 - s.pitch_rate_rad_s
+        self.theta_e_rate += lowpass_alpha(p.GND_D_LPF_HZ, dt_s) * (raw_rate - self.theta_e_rate)
         i_max = p.GND_I_MAX
         self.integral = max(-i_max, min(i_max, self.integral + theta_e * dt_s))
-        base = p.GND_KP * theta_e + p.GND_KI * self.integral + p.GND_KD * theta_e_rate
+        base = p.GND_KP * theta_e + p.GND_KI * self.integral + p.GND_KD * self.theta_e_rate
         steer = p.GND_KS * (pilot.steer_rate_rad_s - s.steer_rate_rad_s)
         return Outputs(wheel_torque_nm=(base - steer, base + steer))
 
@@ -235,7 +244,10 @@ class DecoupledController:
         rate_e = rate_d - s.pitch_rate_rad_s
         rule = THRUST_ERROR_RULES[int(p.DEC_TE_RULE)]
         t_e = rule(s.pitch_rad, s.pitch_rate_rad_s, rate_d, rate_e)
-        thrust = clamp(p.DEC_T_HOLD + self.thrust_pid.update(t_e, dt_s), 0.0, 1.0)
-        tilt = -s.pitch_rad + self.tilt_pid.update(rate_e, dt_s)
         fwd, steer = p.DEC_KV * pilot.speed_m_s, p.DEC_KS * pilot.steer_rate_rad_s
+        # the wheels' torque reacts on the chassis; the thrust that cancels it, fed forward, so the
+        # integrator need not carry it (and unwind through an overshoot when the wheels stop)
+        ff = -p.DEC_T_WFF * 2.0 * fwd / max(abs(math.sin(s.pitch_rad)), 0.2)
+        thrust = clamp(p.DEC_T_HOLD + ff + self.thrust_pid.update(t_e, dt_s), 0.0, 1.0)
+        tilt = -s.pitch_rad + self.tilt_pid.update(rate_e, dt_s)
         return Outputs(thrust=(thrust, thrust), tilt_rad=(tilt, tilt), wheel_torque_nm=(fwd - steer, fwd + steer))

@@ -15,10 +15,11 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
-from .controllers import Outputs, PilotInput, VehicleState, clamp, transition_scale
+from .controllers import Outputs, PilotInput, VehicleState, clamp, lowpass_alpha, transition_scale
 from .mavlink_api import HEARTBEAT_PERIOD_US
 
 _IMU_FIELDS = hil.FIELDS_ACCEL | hil.FIELDS_GYRO
+BATT_VOLT_FILT_HZ = 0.5  # the thrust compensation's voltage filter (ArduPilot: AP_MOTORS_BATT_VOLT_FILT_HZ)
 
 
 class ControlCycle:
@@ -80,9 +81,12 @@ class ControlCycle:
         pitch_rate = -g[1]
         steer_rate = -(g[0] * dx + g[1] * dy + g[2] * dz)
         speed = self._rel_speed + self.params.WHEEL_RADIUS * pitch_rate
-        alpha = 1.0 - math.exp(-2 * math.pi * self.params.GND_V_LPF_HZ * dt)
-        self._speed_accel += alpha * ((speed - self._speed) / dt - self._speed_accel)
-        self._speed = speed
+        # d(speed)/dt: the wheels' part differenced at the encoders' rate (_on_wheel_distance), the
+        # gyro's here; differencing the encoders' 100 Hz steps at 400 Hz made a spike every 4th cycle
+        alpha = lowpass_alpha(self.params.GND_V_LPF_HZ, dt)
+        self._pitch_accel += alpha * ((pitch_rate - self._pitch_rate) / dt - self._pitch_accel)
+        self._pitch_rate = pitch_rate
+        self._speed_accel = self._rel_accel + self.params.WHEEL_RADIUS * self._pitch_accel
         state = VehicleState(t_us * 1e-6, math.atan2(dx, dz), pitch_rate, steer_rate, speed)
         if self.mode in (Mode.TRANSITION, Mode.AERIAL):  # the full attitude only where it is used
             state.rot, state.rates_rad_s = self.ahrs.rotation_flu_nwu(), (g[0], -g[1], -g[2])
@@ -135,11 +139,21 @@ class ControlCycle:
         stall = self.params.WHEEL_STALL_TQ
         rng = self.params.SERVO_RANGE
         c = [0.0] * 16
+        gain = self._thrust_voltage_gain()
         for i in range(2):
-            c[hil.CH_THRUST[i]] = clamp(out.thrust[i], 0.0, 1.0)
+            c[hil.CH_THRUST[i]] = clamp(out.thrust[i] * gain, 0.0, 1.0)
             c[hil.CH_TILT[i]] = clamp(out.tilt_rad[i] / rng, -1.0, 1.0)
             c[hil.CH_WHEEL[i]] = clamp(out.wheel_torque_nm[i] / stall, -1.0, 1.0)
         return c
+
+    def _thrust_voltage_gain(self) -> float:
+        """MOT_BAT_VOLT_MAX over the filtered pack voltage (clamped to MOT_BAT_VOLT_MIN..MAX), as
+        ArduPilot's MOT_BAT_VOLT_MAX: a propeller's thrust goes with (throttle x voltage)^2, so this
+        throttle gives a sagging pack the thrust the gains were tuned with. 1 until a reading."""
+        v_max, v_min = self.params.MOT_BAT_VOLT_MAX, self.params.MOT_BAT_VOLT_MIN
+        if v_max <= 0 or self._batt_volt_filt is None:
+            return 1.0
+        return v_max / clamp(self._batt_volt_filt, min(v_min, v_max), v_max)
 
     # --- helpers ---------------------------------------------------------------------------
     def _yaw(self) -> float:
@@ -152,8 +166,10 @@ class ControlCycle:
         if self._wheel_dist is not None and msg.time_usec > self._wheel_time_us:
             dt = (msg.time_usec - self._wheel_time_us) * 1e-6
             raw = 0.5 * ((dist[0] - self._wheel_dist[0]) + (dist[1] - self._wheel_dist[1])) / dt
-            alpha = 1.0 - math.exp(-2 * math.pi * self.params.GND_V_LPF_HZ * dt)
+            alpha = lowpass_alpha(self.params.GND_V_LPF_HZ, dt)
+            before = self._rel_speed
             self._rel_speed += alpha * (raw - self._rel_speed)
+            self._rel_accel += alpha * ((self._rel_speed - before) / dt - self._rel_accel)
         self._wheel_dist, self._wheel_time_us = dist, msg.time_usec
         return []
 
@@ -162,6 +178,15 @@ class ControlCycle:
         self.battery = (hil.battery_voltage_v(msg), msg.current_battery / 100.0, msg.battery_remaining,
                         msg.current_consumed)
         self.battery_cells = max(1, sum(1 for mv in msg.voltages if mv != 65535))
+        # for the thrust's voltage compensation, low-passed (0.5 Hz, as ArduPilot's) against the
+        # sag of each thrust change, which it would otherwise chase
+        t_us = self.last_time_us or 0
+        if self._batt_volt_filt is None:
+            self._batt_volt_filt = self.battery[0]
+        else:
+            dt = max(0.0, (t_us - self._batt_time_us) * 1e-6)
+            self._batt_volt_filt += lowpass_alpha(BATT_VOLT_FILT_HZ, dt) * (self.battery[0] - self._batt_volt_filt)
+        self._batt_time_us = t_us
         return []
 
     def _on_distance_sensor(self, msg: mavlink.MAVLink_message) -> list:

@@ -47,6 +47,8 @@ class FlightController(ControlCycle, Failsafes, MavlinkApi):
         self.setpoint = (0.0, 0.0, 0.0, 0.0)   # roll, theta (paper pitch), yaw NWU, thrust: rad, 0..1
         self.battery: tuple[float, float, int, int] | None = None  # V, A, remaining %, consumed mAh
         self.battery_cells = 0
+        self._batt_volt_filt: float | None = None   # V, for the thrust's voltage compensation
+        self._batt_time_us = 0
         # failsafes (docs/firmware-contract.md): None, "gcs", "battery" or "servo"; when it began (HIL us)
         self.failsafe: str | None = None
         self._failsafe_since_us = 0
@@ -69,7 +71,9 @@ class FlightController(ControlCycle, Failsafes, MavlinkApi):
         self._wheel_dist: tuple[float, float] | None = None
         self._wheel_time_us = 0
         self._rel_speed = 0.0
-        self._speed = 0.0
+        self._rel_accel = 0.0     # d/dt of the wheels' speed relative to the body, m/s^2
+        self._pitch_rate = 0.0
+        self._pitch_accel = 0.0   # d/dt of the gyro's pitch rate, rad/s^2
         self._speed_accel = 0.0
         self._gyro = (0.0, 0.0, 0.0)
         self._handlers = {

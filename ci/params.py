@@ -33,7 +33,8 @@ class ParamStore:
     GND_KD: float = _param(-1.0, 'N m s/rad', 'ground mode: pitch-error rate gain K_d')
     GND_KS: float = _param(0.1, 'N m/(rad/s)', 'ground mode: steer-rate gain K_gamma')
     GND_I_MAX: float = _param(0.5, 'rad s', 'ground mode: integrator clamp on the pitch error')
-    GND_V_LPF_HZ: float = _param(10.0, 'Hz', 'ground mode: low-pass on the wheel speed estimate')
+    GND_V_LPF_HZ: float = _param(5.0, 'Hz', 'ground mode: low-pass on the wheel speed estimate and its derivative')
+    GND_D_LPF_HZ: float = _param(20.0, 'Hz', 'ground mode: low-pass on the D term, as a D-term filter (0: none)')
     AIR_ANG_RLL: float = _param(6.0, '1/s', 'aerial: attitude P gain K_R, roll')
     AIR_ANG_PIT: float = _param(6.0, '1/s', 'aerial: attitude P gain K_R, pitch')
     AIR_ANG_YAW: float = _param(3.0, '1/s', 'aerial: attitude P gain K_R, yaw')
@@ -59,6 +60,8 @@ class ParamStore:
     DEC_S_P: float = _param(0.3, 'rad/(rad/s)', 'decoupled: tilt bias PID on the rate error, P')
     DEC_S_I: float = _param(0.0, 'rad/rad', 'decoupled: tilt bias PID, I')
     DEC_S_D: float = _param(0.0, 'rad s/rad', 'decoupled: tilt bias PID, D')
+    DEC_T_WFF: float = _param(0.08, '1/(N m)',
+                           "decoupled: throttle fed forward per N m of the wheels' commanded torque, over |sin theta|")
     DEC_I_MAX: float = _param(0.5, 'rad', 'decoupled: integrator clamp')
     DEC_KV: float = _param(0.6, 'N m/(m/s)', 'decoupled: open-loop wheel torque per commanded speed K_v')
     DEC_KS: float = _param(0.1, 'N m/(rad/s)',
@@ -100,6 +103,10 @@ class ParamStore:
     BATT_CRT_VOLT: float = _param(19.8, 'V',
                            'battery critical below this pack voltage (3.3 V a cell on 6S) for BATT_CRT_TIME')
     BATT_CRT_TIME: float = _param(2.0, 's', 'how long the pack must stay below BATT_CRT_VOLT')
+    MOT_BAT_VOLT_MAX: float = _param(24.6, 'V',
+                           'thrust voltage compensation: the pack voltage the gains were tuned at (full 6S under '
+                           'hover load); the throttle is scaled by it over the filtered pack voltage (0: off)')
+    MOT_BAT_VOLT_MIN: float = _param(19.8, 'V', 'thrust voltage compensation: the lowest voltage it compensates for')
 
     @classmethod
     def defaults(cls) -> "ParamStore":

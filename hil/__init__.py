@@ -12,7 +12,7 @@ __all__ = [
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
-    "settle_time_s", "rms", "overshoot", "window", "step_response",
+    "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
 
 
@@ -32,6 +32,6 @@ def __dir__() -> list:
 if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
     from .plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode, FcRestart,
                        LinkFault, Px4Mode, LinkFaults, SensorFault, MavCmd, MavResult, Mode, StandConfig, arm_when_ready,
-                       overshoot, period_s,
+                       hf_rms, overshoot, period_s,
                        pitch_deg, rms, roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s,
                        truth, window)

@@ -32,6 +32,24 @@ def rms(x: Sequence[float]) -> float:
     return math.sqrt(sum(v * v for v in x) / len(x))
 
 
+def hf_rms(t: Sequence[float], x: Sequence[float], above_hz: float) -> float:
+    """RMS of x's part above about above_hz: x minus its centred moving average over 1/above_hz
+    seconds (a boxcar: -3 dB near 0.44 above_hz, so most of what passes is above it). The ends,
+    half a window each, are left out."""
+    if len(t) < 3:
+        return math.nan
+    dt = (t[-1] - t[0]) / (len(t) - 1)
+    half = max(1, round(0.5 / above_hz / dt))
+    if len(x) <= 2 * half:
+        return math.nan
+    sums = [0.0]
+    for v in x:
+        sums.append(sums[-1] + v)
+    n = 2 * half + 1
+    resid = [x[i] - (sums[i + half + 1] - sums[i - half]) / n for i in range(half, len(x) - half)]
+    return rms(resid)
+
+
 def overshoot(x: Sequence[float], initial: float) -> float:
     """Peak excursion past zero on the side opposite to the initial value (0 if it never crosses)."""
     sign = -1.0 if initial > 0 else 1.0

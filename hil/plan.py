@@ -17,7 +17,7 @@ the same whatever is behind the bench, and this module is the one place to chang
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
 - the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`,
   `arm_when_ready` (another firmware's pre-arm checks);
-- signal measures on sim-time traces: `settle_time_s`, `rms`, `overshoot`, `window`,
+- signal measures on sim-time traces: `settle_time_s`, `rms`, `hf_rms`, `overshoot`, `window`,
   `step_response` (hil/analysis.py).
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from bridges.mavlink_hil import Mode
 
 from sim_server.stand import StandConfig
 
-from .analysis import overshoot, rms, settle_time_s, step_response, window
+from .analysis import hf_rms, overshoot, rms, settle_time_s, step_response, window
 from .fault_injector import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
 from .pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
 
@@ -45,7 +45,7 @@ __all__ = [
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
-    "settle_time_s", "rms", "overshoot", "window", "step_response",
+    "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
 
 

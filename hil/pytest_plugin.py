@@ -186,6 +186,9 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Itera
     elif rep.failed:  # setup or teardown
         rec.outcome = "error"
         rec.error = rec.error or (call.excinfo.exconly() if call.excinfo else str(rep.longrepr))
+    elif rep.skipped:  # in setup: the target cannot run this plan (another firmware, not installed)
+        rec.outcome = "skipped"
+        rec.error = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)  # "Skipped: why"
     if rep.when == "teardown":
         # the finished record rides on the last report, which pytest-xdist carries from its
         # worker to the controller: one path to the report whether plans run in parallel or not
@@ -231,7 +234,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
         return
     terminalreporter.section("HIL measurements")
     for rec in records:
-        terminalreporter.write_line(f"{rec.name}: {'PASS' if rec.passed else 'FAIL'}")
+        verdict = "SKIPPED" if rec.outcome == "skipped" else "PASS" if rec.passed else "FAIL"
+        terminalreporter.write_line(f"{rec.name}: {verdict}")
         for m in rec.measurements:
             terminalreporter.write_line("  " + m.describe())
     terminalreporter.write_line(f"report: {Path(config.getoption('--out')) / 'report.json'}")

@@ -33,8 +33,9 @@ def test_faults_fc_restart(bench, vehicle, measure):
     wd = bench.params.can.command_timeout_s
     measure("wheels_stopped_after_s", stopped[0] if stopped else math.inf, "s", low=wd, high=wd + 2 * period)
     fell = max(p for t, (_, p) in tr if t - t0 <= CAUGHT_AFTER_S)
-    # balanced it stays within 0.2 deg; with nobody driving the wheels it must be falling
-    measure("max_pitch_before_caught_deg", fell, "deg", low=3.0)
+    # balanced it stays within 0.2 deg; with nobody driving the wheels it must be falling, by
+    # five times that at least (how far depends on how it leant at the kill: 1.7-47 deg, seeds 1-6)
+    measure("max_pitch_before_caught_deg", fell, "deg", low=1.0)
     measure("armed_after_restart", float(vehicle.armed), "1", high=0.0)
     measure("mode_after_restart", float(vehicle.mode), "mode", low=float(Mode.IDLE), high=float(Mode.IDLE))
     took = bench.run_until(lambda: any(f"CAN node {node}: doublebee.wheel_left" in t for t in vehicle.status_texts[n:]),

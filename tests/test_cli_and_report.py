@@ -20,7 +20,7 @@ def test_hil_run_ground_recovery_writes_report_and_mcap(tmp_path):
     (plan,) = report["plans"]
     assert plan["name"] == "ground_recovery" and plan["passed"] is True
     names = {m["name"]: m for m in plan["measurements"]}
-    assert set(names) == {"settle_time_s", "overshoot_deg", "steady_pitch_rms_deg"}
+    assert set(names) == {"settle_time_s", "overshoot_deg", "steady_pitch_rms_deg", "wheel_torque_buzz_rms_nm"}
     for m in names.values():
         assert set(m) == {"name", "value", "unit", "low", "high", "passed"}
     assert names["settle_time_s"]["high"] == 3.0 and names["steady_pitch_rms_deg"]["high"] == 3.0

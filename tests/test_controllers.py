@@ -64,26 +64,37 @@ def test_paper_rule_as_printed_in_all_quadrants(theta, rate, rate_d, expected_si
 
 
 def test_ground_controller_hand_computed():
-    p = _params(GND_KV=0.1, GND_KP=-10.0, GND_KI=-2.0, GND_KD=-0.5, GND_KS=0.2)
+    p = _params(GND_KV=0.1, GND_KP=-10.0, GND_KI=-2.0, GND_KD=-0.5, GND_KS=0.2, GND_D_LPF_HZ=20.0)
     g = GroundController(p)
     s = VehicleState(0.0, pitch_rad=0.05, pitch_rate_rad_s=0.1, steer_rate_rad_s=0.3, speed_m_s=0.2)
-    out = g.update(s, PilotInput(speed_m_s=0.5, steer_rate_rad_s=0.5), dt_s=0.01, speed_accel_m_s2=1.0)
+    pilot = PilotInput(speed_m_s=0.5, steer_rate_rad_s=0.5)
     theta_e = 0.1 * (0.5 - 0.2) - 0.05                      # -0.02
     theta_e_rate = -0.1 * 1.0 - 0.1                         # -0.2
-    base = -10.0 * theta_e + -2.0 * (theta_e * 0.01) + -0.5 * theta_e_rate
+    alpha = 1 - math.exp(-2 * math.pi * 20.0 * 0.01)        # the D-term filter's step: 0.715
     steer = 0.2 * (0.5 - 0.3)
-    assert out.wheel_torque_nm == pytest.approx((base - steer, base + steer))
+    rate_f = 0.0
+    for k in (1, 2):  # the D term's filtered input closes on its raw value
+        out = g.update(s, pilot, dt_s=0.01, speed_accel_m_s2=1.0)
+        rate_f += alpha * (theta_e_rate - rate_f)
+        base = -10.0 * theta_e + -2.0 * (theta_e * 0.01 * k) + -0.5 * rate_f
+        assert out.wheel_torque_nm == pytest.approx((base - steer, base + steer))
     assert out.thrust == (0.0, 0.0) and out.tilt_rad == (0.0, 0.0)
+    p.GND_D_LPF_HZ = 0.0  # no filter: the raw rate
+    g.reset()
+    out = g.update(s, pilot, dt_s=0.01, speed_accel_m_s2=1.0)
+    base = -10.0 * theta_e + -2.0 * (theta_e * 0.01) + -0.5 * theta_e_rate
+    assert out.wheel_torque_nm == pytest.approx((base - steer, base + steer))
 
 
 def test_decoupled_controller_hand_computed():
     p = _params(DEC_KP=2.0, DEC_T_HOLD=0.4, DEC_T_P=0.5, DEC_T_I=0.0, DEC_T_D=0.0, DEC_S_P=0.3, DEC_S_I=0.0,
-                DEC_S_D=0.0, DEC_KV=0.6, DEC_KS=0.1, DEC_TE_RULE=0)
+                DEC_S_D=0.0, DEC_KV=0.6, DEC_KS=0.1, DEC_TE_RULE=0, DEC_T_WFF=0.08)
     d = DecoupledController(p)
     s = VehicleState(0.0, pitch_rad=-1.0, pitch_rate_rad_s=0.2, steer_rate_rad_s=0.0, speed_m_s=0.0)
     out = d.update(s, PilotInput(pitch_setpoint_rad=-0.5, speed_m_s=0.5, steer_rate_rad_s=1.0), 0.0025)
     rate_e = 2.0 * (-0.5 - -1.0) - 0.2                     # 0.8, towards upright
-    assert out.thrust == pytest.approx((0.4 + 0.5 * rate_e,) * 2)   # theta < 0: +e
+    ff = -0.08 * (2 * 0.6 * 0.5) / math.sin(1.0)           # the wheels' reaction, fed forward: -0.057
+    assert out.thrust == pytest.approx((0.4 + ff + 0.5 * rate_e,) * 2)   # theta < 0: +e
     assert out.tilt_rad == pytest.approx((1.0 + 0.3 * rate_e,) * 2)  # -theta + bias
     assert out.wheel_torque_nm == pytest.approx((0.6 * 0.5 - 0.1, 0.6 * 0.5 + 0.1))
 

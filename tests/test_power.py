@@ -133,3 +133,33 @@ def test_a_bad_battery_or_plant_wiring_is_refused_naming_it():
     with pytest.raises(ValueError, match="cannot load libmujoco"):
         hil_core.Plant("/nonexistent/libmujoco.so", 1, 1, addr, size, {}, 3, {}, {}, power_model(P),
                        Battery(6, 5.0, 0.02, [0.0, 1.0], [3.3, 4.2]), lambda: b"")
+
+
+def test_the_emulated_fc_compensates_its_thrust_for_a_sagging_pack():
+    """MOT_BAT_VOLT_MAX over the filtered pack voltage: thrust goes with (throttle x volts)^2 in
+    the plant, so that throttle gives a low pack a full pack's thrust (ArduPilot's MOT_BAT_VOLT_MAX)."""
+    from pymavlink.dialects.v20 import common as mavlink
+    from bridges import mavlink_hil as hil
+    from ci.controllers import Outputs
+    from ci.fc import FlightController
+    from ci.params import ParamStore
+
+    def frame(msg):
+        return mavlink.MAVLink(None).decode(bytearray(msg.pack(mavlink.MAVLink(None, hil.SIM_SYSTEM_ID, 1))))
+
+    def after(volts: float, seconds: float, fc: FlightController, t0: int = 0) -> float:
+        for t in range(t0, t0 + int(seconds * 1e6), 100_000):  # the power module at 10 Hz
+            fc.last_time_us = t
+            fc.handle(frame(hil.battery_status(6, volts, 20.0, 1000, 50.0, 0.5)))
+        return fc._controls(Outputs(thrust=(0.5, 0.5)))[hil.CH_THRUST[0]]
+
+    fc = FlightController(ParamStore.defaults())
+    v_max, v_min = fc.params.MOT_BAT_VOLT_MAX, fc.params.MOT_BAT_VOLT_MIN
+    assert fc._controls(Outputs(thrust=(0.5, 0.5)))[hil.CH_THRUST[0]] == 0.5  # no reading yet: as commanded
+    assert after(21.0, 10.0, fc) == pytest.approx(0.5 * v_max / 21.0, rel=1e-3)
+    step = after(25.0, 0.5, fc, t0=10_000_000)  # a step up: the 0.5 Hz filter follows it slowly
+    assert 0.5 < step < 0.5 * v_max / 23.0
+    assert after(25.0, 10.0, fc, t0=10_500_000) == pytest.approx(0.5)  # above MOT_BAT_VOLT_MAX: never less
+    assert after(15.0, 20.0, fc, t0=20_500_000) == pytest.approx(0.5 * v_max / v_min, rel=1e-3)  # clamped
+    fc.params.MOT_BAT_VOLT_MAX = 0.0
+    assert fc._controls(Outputs(thrust=(0.5, 0.5)))[hil.CH_THRUST[0]] == 0.5  # off

@@ -48,7 +48,6 @@ class ControlCycle:
     def _estimate(self, msg: mavlink.MAVLink_message, t_us: int, dt: float) -> None:
         """The attitude estimator and the sensors' health records, from the fresh fields."""
         gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
-        self._gyro = gyro
         # in the air the accelerometer measures thrust, not gravity: trust the gyro more, and do
         # not learn a gyro bias from it. In TRANSITION (C < 1) the wheels are on the ground.
         in_air = self.mode == Mode.AERIAL
@@ -60,6 +59,7 @@ class ControlCycle:
         if fields & _IMU_FIELDS == _IMU_FIELDS:
             self._sensor_update("imu", t_us, gyro + (msg.xacc, msg.yacc, msg.zacc))
             self.ahrs.update(gyro, (msg.xacc, msg.yacc, msg.zacc), dt)  # no fresh IMU: the attitude coasts
+        self._gyro = self.ahrs.corrected(gyro)
         if fields & hil.FIELDS_MAG == hil.FIELDS_MAG:
             self._sensor_update("mag", t_us, (msg.xmag, msg.ymag, msg.zmag))
         if fields & hil.FIELD_ABS_PRESSURE:

@@ -45,6 +45,12 @@ class MahonyFilter:
         w, x, y, z = self.q
         return (2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)
 
+    def corrected(self, gyro: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The gyro less its calibrated offset: the body rates the rate loops use, as an
+        autopilot's calibrated gyro (the raw one carries the turn-on bias into every loop)."""
+        o = self.gyro_offset
+        return (gyro[0] - o[0], gyro[1] - o[1], gyro[2] - o[2])
+
     def _calibrate(self, gyro: tuple[float, float, float], dt_s: float) -> None:
         if max(abs(g) for g in gyro) > 0.1:  # moving: start again
             self._cal_sum, self._cal_time = [0.0, 0.0, 0.0], 0.0
@@ -63,8 +69,7 @@ class MahonyFilter:
         if not self.initialised:
             self._init_from_accel(ax, ay, az)
             return
-        o = self.gyro_offset
-        gx, gy, gz = gyro[0] - o[0], gyro[1] - o[1], gyro[2] - o[2]
+        gx, gy, gz = self.corrected(gyro)
         n = math.sqrt(ax * ax + ay * ay + az * az)
         if n > 1e-6:
             mx, my, mz = -ax / n, -ay / n, -az / n      # measured down

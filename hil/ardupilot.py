@@ -22,6 +22,7 @@ from pathlib import Path
 from bridges.link import Link, LinkError, open_link
 
 from .flight_controllers import (FcLinks, FcTarget, FcTargetError, TargetOptions, claim_instance, find_firmware,
+                                 firmware_params,
                                  process_health, register_target, stop_process)
 from .sitl_json import DEFAULT_SERVO_MAP
 
@@ -61,10 +62,11 @@ class ArduPilotSitlFc(FcTarget):
         items = [a for a in args.split(",") if a]
         opts = dict(a.split("=", 1) for a in items if "=" in a)
         given = next((a for a in items if "=" not in a), "")
-        unknown = set(opts) - {"instance", "speedup"}
+        unknown = {k for k in set(opts) - {"instance", "speedup"} if not k.isupper()}
         if unknown:
             raise FcTargetError(f"--fc ardupilot-sitl:{args}: unknown option {sorted(unknown)[0]!r} "
-                                f"(known: instance=N, speedup=S)")
+                                f"(known: instance=N, speedup=S, and ArduPilot parameters NAME=VALUE)")
+        self.params = firmware_params("ardupilot-sitl", {k: v for k, v in opts.items() if k.isupper()})
         try:
             self.instance = int(opts["instance"]) if "instance" in opts else None
             # as fast as the bench answers, or wall-clock paced when asked for real time (hil serve)
@@ -92,6 +94,14 @@ class ArduPilotSitlFc(FcTarget):
             return "ArduPilot SITL binary not found; looked at: " + "; ".join(self.looked)
         return None
 
+    def _overrides(self) -> list[Path]:
+        """The `NAME=VALUE` parameters as a parameter file of this run's, loaded after ours."""
+        if not self.params:
+            return []
+        path = self.workdir / "overrides.parm"
+        path.write_text("".join(f"{k} {v!r}\n" for k, v in self.params.items()))
+        return [path]
+
     def _pick_instance(self) -> int:
         """SITL stops listening once connected, so a port in use by another run can look free:
         the instance lock says which are taken, the port check adds SITLs of others."""
@@ -117,7 +127,7 @@ class ArduPilotSitlFc(FcTarget):
         instance = self._pick_instance()
         port = SERIAL0_BASE_PORT + 10 * instance
         cmd = [str(self.binary), "--model", "JSON:127.0.0.1", "--speedup", f"{self.speedup:g}",
-               "--defaults", f"{defaults},{PARAMS}", "-I", str(instance), "-w",
+               "--defaults", ",".join(map(str, [defaults, PARAMS, *self._overrides()])), "-I", str(instance), "-w",
                "--sim-port-out", str(self.json_socket.getsockname()[1])]
         self._log = open(self.log_path, "wb")
         self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdin=subprocess.DEVNULL, stdout=self._log,

@@ -1,12 +1,15 @@
 """`hil campaign`: many plans, seeds and variants at once, on Ray, with statistics.
 
 A campaign file (YAML, docs/campaigns.md) names plans (patterns, as `hil run` takes), seeds
-(a list, or `{from: A, to: B}`) and variants: each a set of vehicle-file overrides (dotted
-field names: `vehicle.mass_total_kg`) and FC parameters (the emulated FC's PARAM names). The
-campaign runs their product. Each run is a Ray task that runs the ordinary bench (`hil run
-PLAN --seed S --vehicle V --fc loopback:PARAM=V,...`) in a process of its own and returns its
-report record; Ray retries a run whose bench died (killed, crashed) once, and a run that dies
-again is still counted, failed. Without an address Ray starts locally, one worker a core.
+(a list, or `{from: A, to: B}`), the FC target (`fc:`, loopback by default; any lockstep
+target, such as px4-sitl) and variants: each a set of vehicle-file overrides (dotted field
+names: `vehicle.mass_total_kg`), FC parameters (the emulated FC's PARAM names, or the
+firmware's own) and faults (hil.fault_injector.fault_from_spec, injected in every plan). The
+campaign runs their product. Each run is a Ray task that runs the ordinary bench (`hil run PLAN
+--seed S --vehicle V --fc TARGET:PARAM=V,... --fault JSON`) in a process of its own and
+returns its report record; Ray retries a run whose bench died (killed, crashed) once, and a
+run that dies again is still counted, failed. Without an address Ray starts locally, one
+worker a core.
 
 Results in DIR: runs/<variant>/<plan>/seed-N/ (each run's report.json, run.mcap, report.html),
 record.json per run (what `--resume` skips), campaign.json (per plan and variant: the pass
@@ -24,17 +27,18 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, ClassVar, Iterable
 
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 RUN_TIMEOUT_S = 1800.0   # wall time for one plan run: a bench that hangs fails its run, not the campaign
 KNOWN_FIELDS = {"name", "plans", "seeds", "variants", "min_pass_rate", "fc"}
-VARIANT_FIELDS = {"vehicle", "params"}
+VARIANT_FIELDS = {"vehicle", "params", "faults"}
 
 
 class CampaignError(ValueError):
@@ -49,6 +53,7 @@ class Variant:
     name: str
     vehicle: dict[str, Any] = field(default_factory=dict)   # dotted vehicle-file field -> value
     params: dict[str, float] = field(default_factory=dict)  # FC parameter -> value
+    faults: tuple[dict, ...] = ()                            # fault specs (hil.fault_injector.fault_from_spec)
 
 
 @dataclass(frozen=True)
@@ -128,6 +133,8 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
     from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, read_vehicle_table, vehicle_from_table
     from ci.params import PARAM_DEFS
     from .cli import resolve_plans
+    from .fault_injector import fault_from_spec
+    from .flight_controllers import FIRMWARE_PARAM, FcTargetError, LoopbackFc, make_target
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())
@@ -163,6 +170,17 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
     seed_list = _seeds(path, raw["seeds"]) if seeds is None else parse_seed_range(seeds)
     if not isinstance(raw["variants"], dict) or not raw["variants"]:
         raise CampaignError(path, "variants", "expected a mapping of variant names to overrides")
+    fc = raw.get("fc", "loopback")
+    if not isinstance(fc, str):
+        raise CampaignError(path, "fc", f"expected a flight controller target such as px4-sitl, got {fc!r}")
+    try:
+        target = make_target(fc, Path(tempfile.gettempdir()))  # its own options checked; nothing started
+    except FcTargetError as exc:
+        raise CampaignError(path, "fc", str(exc)) from None
+    if not target.lockstep:
+        raise CampaignError(path, "fc", f"{fc!r} runs on the wall clock: a campaign's runs must be repeatable "
+                                        f"(lockstep targets: loopback, ardupilot-sitl, px4-sitl)")
+    emulated = isinstance(target, LoopbackFc)  # its parameters are known here (ci/params.py)
     base = read_vehicle_table(DEFAULT_VEHICLE)
     variants = []
     for name, body in raw["variants"].items():
@@ -187,17 +205,25 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
         except ConfigError as exc:
             raise CampaignError(path, f"{where}.vehicle: {exc.field_name}", exc.reason) from None
         for pname, value in params.items():
-            if pname not in PARAM_DEFS:
+            if emulated and pname not in PARAM_DEFS:
                 raise CampaignError(path, f"{where}.params.{pname}", "unknown FC parameter (docs/firmware-contract.md)")
+            if not emulated and not FIRMWARE_PARAM.fullmatch(str(pname)):
+                raise CampaignError(path, f"{where}.params.{pname}", "not a firmware parameter name (upper case, "
+                                                                      "at most 16)")
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise CampaignError(path, f"{where}.params.{pname}", f"expected a finite number, got {value!r}")
-        variants.append(Variant(str(name), dict(vehicle), {k: float(v) for k, v in params.items()}))
+        faults = body.get("faults") or []
+        if not isinstance(faults, list):
+            raise CampaignError(path, f"{where}.faults", f"expected a list of faults, got {faults!r}")
+        for i, spec in enumerate(faults):
+            try:
+                fault_from_spec(spec)
+            except ValueError as exc:
+                raise CampaignError(path, f"{where}.faults[{i}]", str(exc)) from None
+        variants.append(Variant(str(name), dict(vehicle), {k: float(v) for k, v in params.items()}, tuple(faults)))
     rate = raw.get("min_pass_rate")
     if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 <= rate <= 1.0):
         raise CampaignError(path, "min_pass_rate", f"expected a number in 0..1, got {rate!r}")
-    fc = raw.get("fc", "loopback")
-    if not isinstance(fc, str) or fc.partition(":")[0] != "loopback":
-        raise CampaignError(path, "fc", f"{fc!r}: campaigns run the emulated FC (loopback) for now")
     return Campaign(path, str(raw.get("name", path.stem)), tuple(files), seed_list, tuple(variants),
                     None if rate is None else float(rate), fc)
 
@@ -219,6 +245,8 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
         f"{k}={v!r}" for k, v in variant.params.items())
     cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec, "--seed", str(spec.seed),
            "--vehicle", str(vehicle), "--out", str(out), "--no-traces"]  # the worst runs get theirs at the end
+    for fault in variant.faults:
+        cmd += ["--fault", json.dumps(fault)]
     for stale in ("report.json", "record.json"):  # an earlier attempt's (a retry, --resume) is not this one's
         (out / stale).unlink(missing_ok=True)
     # the bench exits with its worker (a Ray worker is killed with SIGKILL on Ctrl-C): hil.cli sets
@@ -256,16 +284,22 @@ def _as_ctrl_c(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 @dataclass
 class Progress:
+    """The progress line on a terminal: a bar, runs done and running, the pass rate so far, ETA."""
     total: int
     done: int = 0
     passed: int = 0
     t0: float = field(default_factory=time.monotonic)
+    done_before: int = 0   # kept from an earlier start (--resume): not in this start's rate
+    WIDTH: ClassVar[int] = 24
 
     def line(self, running: int) -> str:
         el = time.monotonic() - self.t0
-        eta = el / self.done * (self.total - self.done) if self.done else math.nan
+        now = self.done - self.done_before
+        eta = f"{el / now * (self.total - self.done):.0f} s" if now else "-"
         rate = f"{self.passed / self.done:.0%}" if self.done else "-"
-        return f"campaign: {self.done}/{self.total} done, {running} running, pass rate {rate}, ETA {eta:.0f} s"
+        full = round(self.WIDTH * self.done / self.total) if self.total else self.WIDTH
+        bar = "#" * full + "-" * (self.WIDTH - full)
+        return f"campaign [{bar}] {self.done}/{self.total} done, {running} running, pass rate {rate}, ETA {eta}"
 
 
 def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: int | None = None,
@@ -283,12 +317,15 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
     todo = [s for s in specs if s.key not in records]
     say(f"campaign {c.name}: {len(specs)} runs ({len(c.plans)} plans x {len(c.seeds)} seeds x "
         f"{len(c.variants)} variants), {len(records)} done before, {len(todo)} to run")
-    prog = Progress(len(specs), done=len(records), passed=sum(r["passed"] for r in records.values()))
+    prog = Progress(len(specs), done=len(records), passed=sum(r["passed"] for r in records.values()),
+                    done_before=len(records))
     if todo:
         if address:
             ray.init(address=address, log_to_driver=False)  # each worker has the bench installed (docs/campaigns.md)
         else:
-            ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+            # "local": a Ray of its own, even where `ray start` left a cluster (ray.init would join it)
+            ray.init(address="local", num_cpus=workers or os.cpu_count(), include_dashboard=False,
+                     log_to_driver=False)
         # SIGTERM (a batch scheduler, kill) stops it as Ctrl-C does; after ray.init, which sets its own
         signal.signal(signal.SIGTERM, _as_ctrl_c)
         task = ray.remote(num_cpus=1, max_retries=1, retry_exceptions=[RunDied])(run_one)

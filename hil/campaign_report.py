@@ -24,8 +24,8 @@ def write_results(c: Campaign, records: list[dict], out: Path) -> dict:
     summary = {"campaign": c.name, "source": str(c.source), "runs": len(records),
                "passed": sum(r["passed"] for r in records), "min_pass_rate": c.min_pass_rate,
                "below_min_pass_rate": [f"{g['plan']}/{g['variant']}" for g in low],
-               "seeds": list(c.seeds), "variants": {v.name: {"vehicle": v.vehicle, "params": v.params}
-                                                    for v in c.variants},
+               "seeds": list(c.seeds), "variants": {v.name: {"vehicle": v.vehicle, "params": v.params,
+                                                              "faults": list(v.faults)} for v in c.variants},
                "groups": [{k: v for k, v in g.items()} for g in groups]}
     for g in summary["groups"]:
         g["measurements"] = [{k: v for k, v in m.items() if k != "values"} for m in g["measurements"]]
@@ -91,6 +91,13 @@ def _strip(m: dict) -> str:
     return "".join(parts)
 
 
+def _describe(v) -> str:
+    """A variant's overrides, in a line."""
+    parts = [f"{k} = {x}" for k, x in v.vehicle.items()] + [f"FC {k} = {x:g}" for k, x in v.params.items()]
+    parts += ["fault " + json.dumps(f) for f in v.faults]
+    return "; ".join(parts) or "nominal: the vehicle file and the FC's defaults"
+
+
 def _page(c: Campaign, groups: list[dict], summary: dict) -> str:
     variants = [v.name for v in c.variants]
     plans = sorted({g["plan"] for g in groups})
@@ -147,6 +154,7 @@ td,th{{border:1px solid #ccc;padding:4px 8px;vertical-align:top;text-align:left}
 {summary['passed']} passed. min_pass_rate {c.min_pass_rate if c.min_pass_rate is not None else 'not set'}: {e(verdict)}.
 From {e(str(c.source))}.</p>
 <table><tr><th>plan</th>{head}</tr>{''.join(rows)}</table>
+<ul>{''.join(f"<li><b>{e(v.name)}</b>: {e(_describe(v))}</li>" for v in c.variants)}</ul>
 <p><small>Dots: one seed each (green within limits, red outside); red lines: the limits; blue bar: p5-p95.</small></p>
 {''.join(sections)}</body></html>
 """

@@ -85,6 +85,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         pytest_args += ["--signing-key", args.signing_key]
     if args.no_traces:
         pytest_args += ["--no-traces"]
+    for fault in args.fault:
+        pytest_args += ["--fault", fault]
     if args.workers != "1":
         pytest_args += ["-n", args.workers]  # pytest-xdist: each plan's bench, FC and hub are its own
     return int(pytest.main(pytest_args))
@@ -227,6 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--gcs-client", choices=("pymavlink", "mavsdk"),
                    help="ground station of every plan (default: each plan's own choice)")
     r.add_argument("--signing-key", help="MAVLink 2 signing on the HIL and GCS links, with this key file")
+    r.add_argument("--fault", action="append", default=[], metavar="JSON",
+                   help='a fault injected in every plan: {"fault": "sensor", "sensor": "gps", "kind": "noise", '
+                        '"value": 2.0, "at_s": 5, "for_s": 10}; fault is sensor, actuator, can, can_bus, fc or link '
+                        '(docs/faults.md); repeatable')
     r.add_argument("--no-traces", action="store_true",
                    help="report.html without each plan's traces plot (about a second a plan; a campaign's runs)")
     r.add_argument("-n", "--workers", default="1", metavar="N",

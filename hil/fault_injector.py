@@ -31,8 +31,13 @@ if TYPE_CHECKING:
 class Fault(ABC):
     target: ClassVar[str]
 
+    def validate(self) -> None:
+        """Refuse a fault whose own fields are wrong: ValueError naming the fault and why (no
+        bench needed: a campaign file's faults are checked on loading)."""
+
     def check(self, bench: "Bench") -> None:
         """Refuse a fault this bench cannot take: ValueError naming the fault and why."""
+        self.validate()
 
     @abstractmethod
     def start(self, bench: "Bench") -> None: ...
@@ -70,12 +75,15 @@ class SensorFault(Fault):
     kind: str
     value: float = 0.0
 
-    def check(self, bench: "Bench") -> None:
+    def validate(self) -> None:
         from sim_server.faults import KINDS, SENSORS  # here: `from hil import SensorFault` loads no MuJoCo
         _one_of("sensor fault: sensor", self.sensor, SENSORS)
         _one_of("sensor fault: kind", self.kind, KINDS)
         if not math.isfinite(self.value):
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: value must be finite, got {self.value!r}")
+
+    def check(self, bench: "Bench") -> None:
+        self.validate()
         if bench.endpoint is None:
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: the sensor models' faults act on the HIL "
                              f"link's sensors, and {bench.target.describe()} has no HIL link")
@@ -94,7 +102,7 @@ class ActuatorFault(Fault):
     thrust_scale: tuple[float, float] = (1.0, 1.0)
     servo_stuck: tuple[bool, bool] = (False, False)
 
-    def check(self, bench: "Bench") -> None:
+    def validate(self) -> None:
         if len(self.thrust_scale) != 2 or not all(0.0 <= k <= 2.0 for k in self.thrust_scale):
             raise ValueError(f"actuator fault: thrust_scale must be two factors in 0..2, got {self.thrust_scale!r}")
         if len(self.servo_stuck) != 2:
@@ -119,13 +127,16 @@ class CanNodeFault(Fault):
     kind: str
     down_s: float = 0.2
 
+    def validate(self) -> None:
+        _one_of("CAN fault: kind", self.kind, self.KINDS)
+        if not self.down_s > 0:
+            raise ValueError(f"CAN fault {self.node} {self.kind}: down_s must be > 0, got {self.down_s!r}")
+
     def check(self, bench: "Bench") -> None:
         if bench.can_nodes is None:
             raise ValueError(f"CAN fault {self.node} {self.kind}: no CAN bus on {bench.target.describe()}")
-        _one_of("CAN fault: kind", self.kind, self.KINDS)
+        self.validate()
         _one_of("CAN fault: node", self.node, [n.spec.name for n in bench.can_nodes.nodes])
-        if not self.down_s > 0:
-            raise ValueError(f"CAN fault {self.node} {self.kind}: down_s must be > 0, got {self.down_s!r}")
 
     def start(self, bench: "Bench") -> None:
         nodes = bench.can_nodes
@@ -150,15 +161,18 @@ class CanBusFault(Fault):
     count: int = 1
     down_s: float = 0.1
 
+    def validate(self) -> None:
+        _one_of("CAN bus fault: kind", self.kind, self.KINDS)
+        if not 0 < self.count <= 1000 or not self.down_s > 0:
+            raise ValueError(f"CAN bus fault {self.kind}: count must be 1..1000 and down_s > 0")
+
     def check(self, bench: "Bench") -> None:
         if bench.can_nodes is None:
             raise ValueError(f"CAN bus fault {self.kind}: no CAN bus on {bench.target.describe()}")
-        _one_of("CAN bus fault: kind", self.kind, self.KINDS)
+        self.validate()
         if bench._can_hub is None:
             raise ValueError(f"CAN bus faults need the bench's own CAN hub (loopback); {bench.target.describe()} "
                              f"has a real bus (error frames on a real bus need a hardware disruptor)")
-        if not 0 < self.count <= 1000 or not self.down_s > 0:
-            raise ValueError(f"CAN bus fault {self.kind}: count must be 1..1000 and down_s > 0")
 
     def fields(self) -> dict[str, Any]:  # as recorded: the error frames actually put on the bus
         return {"kind": self.kind, "error_frames": self.errors,
@@ -188,7 +202,7 @@ class FcRestart(Fault):
     down_s: float = 1.0
     kind: str = field(default="restart", init=False)
 
-    def check(self, bench: "Bench") -> None:
+    def validate(self) -> None:
         if not self.down_s > 0:
             raise ValueError(f"FC restart: down_s must be > 0, got {self.down_s!r}")
 
@@ -205,8 +219,15 @@ class LinkFault(Fault):
     link: str
     faults: LinkFaults = field(default_factory=LinkFaults)
 
-    def check(self, bench: "Bench") -> None:
+    def validate(self) -> None:
         _one_of("link fault: link", self.link, ("hil", "gcs"))
+        for name in ("drop", "corrupt", "duplicate", "reorder"):
+            if not 0.0 <= getattr(self.faults, name) <= 1.0:
+                raise ValueError(f"link fault {self.link}: {name} is a probability in 0..1, got "
+                                 f"{getattr(self.faults, name)!r}")
+
+    def check(self, bench: "Bench") -> None:
+        self.validate()
         if {"hil": bench.endpoint, "gcs": bench.gcs}[self.link] is None:
             raise ValueError(f"no {self.link!r} link to inject a fault into ({bench.target.describe()})")
 
@@ -230,6 +251,51 @@ class LinkFault(Fault):
         else:
             bench._faulty_gcs = faulty
         return faulty
+
+
+FAULTS: dict[str, type[Fault]] = {cls.target: cls for cls in (SensorFault, ActuatorFault, CanNodeFault,
+                                                               CanBusFault, FcRestart, LinkFault)}
+
+
+@dataclass(frozen=True)
+class PlannedFault:
+    """A fault with when it starts and for how long (sim time), as a campaign's variant or
+    `hil run --fault` gives it to every plan it runs."""
+    fault: Fault
+    at_s: float | None = None
+    for_s: float | None = None
+
+
+def fault_from_spec(spec: dict[str, Any]) -> PlannedFault:
+    """{fault: sensor|actuator|can|can_bus|fc|link, at_s, for_s, and the fault's own fields}
+    (a link fault's are LinkFaults'), checked as far as it can be without a bench; ValueError
+    naming the field."""
+    if not isinstance(spec, dict) or "fault" not in spec:
+        raise ValueError(f"fault: expected a mapping with `fault: {'|'.join(FAULTS)}`, got {spec!r}")
+    body = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()}
+    kind, at_s, for_s = body.pop("fault"), body.pop("at_s", None), body.pop("for_s", None)
+    if kind not in FAULTS:
+        raise ValueError(f"fault: unknown {kind!r} (one of {', '.join(FAULTS)})")
+    for name, t in (("at_s", at_s), ("for_s", for_s)):
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not t >= 0):
+            raise ValueError(f"{kind} fault: {name} must be a time >= 0 s, got {t!r}")
+    cls = FAULTS[kind]
+    names = {f.name for f in dataclasses.fields(LinkFaults if cls is LinkFault else cls) if f.init} - {"faults"}
+    if cls is LinkFault:
+        names.add("link")
+    for key in body:
+        if key not in names:
+            raise ValueError(f"{kind} fault: unknown field {key!r} (fields: at_s, for_s, {', '.join(sorted(names))})")
+    try:
+        if cls is LinkFault:
+            link = body.pop("link", None)
+            fault: Fault = LinkFault(link, LinkFaults(**body))  # type: ignore[arg-type]
+        else:
+            fault = cls(**body)
+    except TypeError as exc:  # a required field missing
+        raise ValueError(f"{kind} fault: {exc}") from None
+    fault.validate()
+    return PlannedFault(fault, None if at_s is None else float(at_s), None if for_s is None else float(for_s))
 
 
 class FaultInjector:

@@ -10,6 +10,7 @@ import fcntl
 import importlib
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -27,6 +28,24 @@ from bridges.link import Link, PtyLink, TcpInLink, UdpInLink, open_link
 
 class FcTargetError(RuntimeError):
     """The flight controller could not be brought up or reached."""
+
+
+FIRMWARE_PARAM = re.compile(r"[A-Z][A-Z0-9_]{0,15}")  # a MAVLink parameter id: 16 characters at most
+
+
+def firmware_params(target: str, items: dict[str, str]) -> dict[str, float]:
+    """The NAME=VALUE options of a firmware target (`ardupilot-sitl:...,ATC_RAT_PIT_P=0.1`): its
+    parameters, set before it boots. The names are the firmware's own, which the bench cannot
+    list offline: only their form is checked here."""
+    out: dict[str, float] = {}
+    for name, value in items.items():
+        if not FIRMWARE_PARAM.fullmatch(name):
+            raise FcTargetError(f"--fc {target}: {name}={value}: not a parameter name (upper case, at most 16)")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise FcTargetError(f"--fc {target}: {name}={value}: not a number") from None
+    return out
 
 
 @dataclass

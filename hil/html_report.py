@@ -2,7 +2,7 @@
 
 Each section has the plan's measurement table (value, unit, limits, verdict) and a PNG of
 its key traces, read back from the plan's run.mcap: pitch (truth, the FC's estimate, its
-set-point), roll, thrust and tilt, wheel torque, altitude. Modes shade the background.
+set-point), the axle's tilt (roll), thrust and tilt, wheel torque, altitude. Modes shade the background.
 Every measurement taken in sim time is drawn where it was taken, on the axis of its unit,
 with its allowed range as a bar, so a failure shows where and by how much. Images are
 embedded (base64), so the file can be mailed or attached to a CI run as it is.
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .runfile import RunData, mode_names, read_run, roll_yaw_deg
+from .runfile import RunData, axle_tilt_deg, mode_names, read_run
 
 MODE_COLORS = {0: "#eeeeee", 1: "#d8ecd8", 2: "#d8e4f4", 3: "#f6e6c8", 4: "#f4d8d8"}
 MODE_NAMES = {0: "IDLE", 1: "GROUND", 2: "DECOUPLED", 3: "TRANSITION", 4: "AERIAL"}
@@ -39,7 +39,9 @@ def plot_run(run: RunData, title: str) -> bytes:
     ax_att, ax_act, ax_whl, ax_alt = axes
     if len(t):
         ax_att.plot(t, np.degrees(gt["pitch_rad"]), label="pitch θ, truth", color="C0")
-        ax_att.plot(t, roll_yaw_deg(gt["quat_wxyz"])[0], label="roll, truth", color="C1", lw=0.8)
+        # not Euler roll, which jumps by 180 deg near pitch +-90 deg (lying down, decoupled mode)
+        ax_att.plot(t, axle_tilt_deg(gt["quat_wxyz"]), label="axle tilt (roll), left wheel up, truth", color="C1",
+                    lw=0.8)
         for i, side in enumerate(("left", "right")):
             ax_act.plot(t, gt["thrust_n"][:, i], label=f"thrust {side} (N)", color=f"C{i}")
         ax_tilt = ax_act.twinx()

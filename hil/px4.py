@@ -27,6 +27,7 @@ from pathlib import Path
 from bridges.link import Link, open_link
 
 from .flight_controllers import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, claim_instance, find_firmware,
+                                 firmware_params,
                                  process_health, register_target, stop_process)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,22 +43,26 @@ MODULES = ("battery_simulator commander control_allocator dataman ekf2 flight_mo
            "simulator_mavlink system_power_simulator uorb ver work_queue").split()
 
 
-def _parse(args: str) -> tuple[str, str]:
-    """`[DIR][,airframe=NAME]` -> (DIR or "", NAME: DoubleBee's bicopter by default)."""
-    folder, airframe = "", DEFAULT_AIRFRAME
+def _parse(args: str) -> tuple[str, str, dict[str, float]]:
+    """`[DIR][,airframe=NAME][,PARAM=VALUE...]` -> (DIR or "", NAME: DoubleBee's bicopter by
+    default, PX4 parameters over the airframe's)."""
+    folder, airframe, params = "", DEFAULT_AIRFRAME, {}
     for i, item in enumerate(a for a in args.split(",") if a):
         key, eq, value = item.partition("=")
         if not eq and i == 0:
             folder = item
         elif key == "airframe" and value:
             airframe = value
+        elif eq and key.isupper():
+            params[key] = value
         else:
-            raise FcTargetError(f"--fc px4-sitl:{args}: unknown option {item!r} (px4-sitl[:DIR][,airframe=NAME])")
+            raise FcTargetError(f"--fc px4-sitl:{args}: unknown option {item!r} "
+                                f"(px4-sitl[:DIR][,airframe=NAME][,PX4_PARAM=VALUE...])")
     if not (FIXTURES / f"{airframe}_outputs.toml").is_file():
         known = sorted(p.name[:-len("_outputs.toml")] for p in FIXTURES.glob("*_outputs.toml"))
         raise FcTargetError(f"--fc px4-sitl: airframe {airframe!r}: no {FIXTURES / (airframe + '_outputs.toml')} "
                             f"(known: {', '.join(known)})")
-    return folder, airframe
+    return folder, airframe, firmware_params("px4-sitl", params)
 
 
 def load_params(path: Path) -> dict[str, str]:
@@ -99,10 +104,11 @@ class Px4SitlFc(TcpHilFc):
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         self.options = options
         self.lockstep = not options.realtime
-        folder, self.airframe = _parse(args)
+        folder, self.airframe, overrides = _parse(args)
         self.dir, self.looked = find_px4(folder)
         self.output_map = FIXTURES / f"{self.airframe}_outputs.toml"
         self.params = load_params(FIXTURES / f"{self.airframe}.params")
+        self.params.update({k: f"{v:g}" if not v.is_integer() else str(int(v)) for k, v in overrides.items()})
         self.workdir = (workdir / "px4").resolve()  # PX4 runs there: a relative --out must not move its paths
         self.log_path = self.workdir / "px4.log"
         self.proc: subprocess.Popen | None = None

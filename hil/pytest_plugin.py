@@ -19,6 +19,7 @@ from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from .bench import Bench, BenchConfig
 from .flight_controllers import FcTargetError, check_target_spec, make_target
+from .fault_injector import PlannedFault, fault_from_spec
 from .html_report import write_html_report, write_traces
 from .record import Measurement, PlanRecord, write_junit, write_report
 
@@ -41,11 +42,15 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                      "else pymavlink)")
     g.addoption("--signing-key", default=None, help="MAVLink 2 signing key file for the HIL and GCS links "
                                                     "(64 hex digits or a passphrase)")
+    g.addoption("--fault", action="append", default=[], metavar="JSON",
+                help='a fault in every plan, as a campaign variant gives it: {"fault": "sensor", "sensor": "gps", '
+                     '"kind": "noise", "value": 2.0, "at_s": 5, "for_s": 10} (docs/faults.md); repeatable')
     g.addoption("--no-traces", action="store_true",
                 help="no traces plot in report.html (each costs about a second; a campaign plots its worst runs)")
 
 
 PROGRESS = pytest.StashKey[object]()
+FAULTS = pytest.StashKey[list]()
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -88,8 +93,17 @@ def pytest_configure(config: pytest.Config) -> None:
         check_target_spec(config.getoption("--fc"))
         if config.getoption("--signing-key"):
             SigningConfig.from_key_file(config.getoption("--signing-key"))
-    except (ConfigError, FcTargetError, SigningError) as exc:
+        config.stash[FAULTS] = [planned_fault(text) for text in config.getoption("--fault")]
+    except (ConfigError, FcTargetError, SigningError, ValueError) as exc:
         raise pytest.UsageError(str(exc)) from None
+
+
+def planned_fault(text: str) -> PlannedFault:
+    """One `--fault JSON`; ValueError naming it."""
+    try:
+        return fault_from_spec(json.loads(text))
+    except (ValueError, TypeError) as exc:  # json.JSONDecodeError is a ValueError
+        raise ValueError(f"--fault {text}: {exc}") from None
 
 
 def plan_name(item: pytest.Item) -> str:
@@ -148,6 +162,9 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
     wall0 = time.perf_counter()
     b.start()
     try:
+        for planned in request.config.stash[FAULTS]:  # a campaign's fault variant: in every plan alike
+            at_s = planned.at_s if planned.at_s is not None and planned.at_s > b.physics.time_s else None
+            b.inject(planned.fault, at_s=at_s, for_s=planned.for_s)
         yield b
     finally:
         b.close()
@@ -220,7 +237,10 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     if records:
         opt = session.config.getoption
         out = Path(opt("--out"))
-        write_report(out / "report.json", records, {"fc": opt("--fc"), "seed": opt("--seed"), "vehicle": opt("--vehicle")})
+        meta = {"fc": opt("--fc"), "seed": opt("--seed"), "vehicle": opt("--vehicle")}
+        if opt("--fault"):
+            meta["faults"] = [json.loads(f) for f in opt("--fault")]
+        write_report(out / "report.json", records, meta)
         write_html_report(out / "report.json")  # and one per plan folder, beside its run.mcap
         for rec in records:
             mcap = rec.artifacts.get("mcap")

@@ -94,6 +94,15 @@ def iter_messages(path: Path | str, topics: Iterable[str]) -> Iterator[tuple[str
     return iter(out)
 
 
+def axle_tilt_deg(quat_wxyz: np.ndarray) -> np.ndarray:
+    """The wheel axle's (body y's) angle above the horizontal, left wheel up positive, of body
+    FLU -> world NWU quaternions (rows w x y z). Roll where the pitch is small, and well defined
+    at any pitch, where Euler roll is not: lying on its back (pitch -90 deg) roll and yaw are
+    one rotation, and the plotted roll jumped by 180 deg."""
+    w, x, y, z = (quat_wxyz[:, k] for k in range(4))
+    return np.degrees(np.arcsin(np.clip(2 * (y * z + w * x), -1.0, 1.0)))
+
+
 _RECORD = struct.Struct("<BQ")            # opcode, length
 _MESSAGE = struct.Struct("<HIQQ")         # channel id, sequence, log time, publish time; then the data
 

@@ -6,7 +6,8 @@ vehicle file stored in the recording (its geoms, per body) and posed per period 
 ground truth: the chassis in the world, the pods and wheels on their hinges. Timeline
 `sim_time` is the recording's sim time. Entities (docs/recording.md):
 - /world/robot/...         3-D robot (the view's grid is the floor, z = 0)
-- /attitude/{theta,roll,yaw}_deg/{truth,fc,setpoint}
+- /attitude/{theta,roll,yaw}_deg/{truth,fc,setpoint}, /attitude/axle_tilt_deg/truth (roll that stays
+  defined near pitch +-90 deg, where Euler roll and yaw jump)
 - /actuators/{thrust_n,tilt_deg}/{left,right}, /wheels/{torque_nm,speed_rad_s}/{left,right}
 - /position/altitude_m, /pilot/sticks/{roll,pitch,throttle,yaw}
 - /power/{total_w,propellers_w,wheels_w}, /battery/{voltage_v,soc_pct}
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .runfile import RunData, mode_names, read_run, roll_yaw_deg
+from .runfile import RunData, axle_tilt_deg, mode_names, read_run, roll_yaw_deg
 
 APP_ID = "doublebee_hil"
 TIMELINE = "sim_time"
@@ -159,8 +160,10 @@ def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = 
                                  columns=rr.Transform3D.columns(translation=origin, quaternion=_about_y_xyzw(angle)))
                 rows[f"/world/robot/{body}"] = len(t)
         roll, yaw = roll_yaw_deg(gt["quat_wxyz"])
+        # Euler roll and yaw jump near pitch +-90 deg (lying down): the axle's tilt stays defined there
         series = {"attitude/theta_deg/truth": np.degrees(gt["pitch_rad"]), "attitude/roll_deg/truth": roll,
-                  "attitude/yaw_deg/truth": yaw, "position/altitude_m": gt["position_m"][:, 2]}
+                  "attitude/yaw_deg/truth": yaw, "attitude/axle_tilt_deg/truth": axle_tilt_deg(gt["quat_wxyz"]),
+                  "position/altitude_m": gt["position_m"][:, 2]}
         for i, side in enumerate(("left", "right")):
             series[f"actuators/thrust_n/{side}"] = gt["thrust_n"][:, i]
             series[f"actuators/tilt_deg/{side}"] = np.degrees(gt["tilt_rad"][:, i])

@@ -41,7 +41,9 @@ def test_decoupled_drive_at_minus60(bench, vehicle, measure):
     measure("pitch_drop_at_start_deg", max(first_s), "deg", high=2.5)
     ret = settle_time_s(t, err, RETURN_BAND_DEG, t0=t_start)
     measure("return_time_s", ret, "s", high=2.5)
-    measure("pitch_error_while_moving_deg", max(abs(e) for ti, e in zip(t, err) if ti - t_start >= ret), "deg", high=3.0)
+    # after it returned (a run that never returned: over the whole drive, which fails above anyway)
+    moving = [abs(e) for ti, e in zip(t, err) if ti - t_start >= ret] or [abs(e) for e in err]
+    measure("pitch_error_while_moving_deg", max(moving), "deg", high=3.0)
     measure("distance_driven_m", truth(bench).position_m[0] - x0, "m", low=0.5)
     measure("speed_while_moving_m_s", sum(v for _, (_, v) in drive[len(drive) // 2:]) / (len(drive) - len(drive) // 2),
             "m/s", low=0.1)

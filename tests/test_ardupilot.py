@@ -35,6 +35,19 @@ def test_bad_target_options_are_refused_in_one_line(tmp_path):
         ArduPilotSitlFc("rate=5", tmp_path)
     with pytest.raises(FcTargetError, match="ardupilot-sitl:speedup=fast"):
         ArduPilotSitlFc("speedup=fast", tmp_path)
+    with pytest.raises(FcTargetError, match="ATC_RAT_PIT_P=fast: not a number"):
+        ArduPilotSitlFc("ATC_RAT_PIT_P=fast", tmp_path)
+
+
+def test_ardupilot_parameters_on_the_target_spec_are_a_parameter_file_loaded_after_ours(tmp_path):
+    """`ardupilot-sitl:NAME=VALUE` (a campaign's variant): a parm file SITL loads after its defaults
+    and ours (`--defaults a,b,c`: the later file wins)."""
+    t = ArduPilotSitlFc("ATC_RAT_PIT_P=0.12,MOT_SPIN_MIN=0.1", tmp_path)
+    assert t.params == {"ATC_RAT_PIT_P": 0.12, "MOT_SPIN_MIN": 0.1}
+    t.workdir.mkdir(parents=True)
+    [path] = t._overrides()
+    assert path.read_text() == "ATC_RAT_PIT_P 0.12\nMOT_SPIN_MIN 0.1\n"
+    assert ArduPilotSitlFc("", tmp_path)._overrides() == []
 
 
 def test_sitl_frames_must_divide_the_bench_period():

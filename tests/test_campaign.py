@@ -4,8 +4,12 @@ run whose bench is killed (kill -9) retried by Ray while the campaign finishes."
 import csv
 import json
 import os
+import pty
+import re
+import select
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -13,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.campaign import CampaignError, load_campaign, quantile, run_campaign, wilson
+from hil.campaign import ROOT, CampaignError, load_campaign, quantile, run_campaign, wilson
 from hil.campaign_report import write_results
 
 SMALL = """
@@ -27,6 +31,32 @@ variants:
     params: {GND_KV: 0.1}
 min_pass_rate: 0.5
 """
+
+
+HIL = Path(sys.executable).with_name("hil")
+
+
+def _on_a_terminal(cmd: list[str], timeout_s: float = 600.0) -> str:
+    """Run cmd with its stdout and stderr on a pseudo-terminal; all it wrote."""
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=slave, stderr=slave, cwd=ROOT)
+    os.close(slave)
+    chunks, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([master], [], [], 1.0)
+        if ready:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: the other side closed
+                break
+            if not data:
+                break
+            chunks.append(data)
+        elif proc.poll() is not None:
+            break
+    os.close(master)
+    assert proc.wait(timeout=60) == 0, b"".join(chunks).decode(errors="replace")[-2000:]
+    return b"".join(chunks).decode(errors="replace")
 
 
 def _file(tmp_path: Path, text: str, name: str = "c.yaml") -> Path:
@@ -50,6 +80,16 @@ def _file(tmp_path: Path, text: str, name: str = "c.yaml") -> Path:
      "unknown FC parameter"),
     ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {}}\nmin_pass_rate: 2\n", "min_pass_rate", "in 0..1"),
     ("plans: [ground_recovery\n", "<syntax>", ""),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {faults: [{fault: sensor, sensor: imu, kind: nois}]}}\n",
+     "variants.a.faults[0]", "kind: unknown 'nois'"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {faults: [{fault: link, link: gcs, drop: 2}]}}\n",
+     "variants.a.faults[0]", "drop is a probability in 0..1"),
+    ("plans: [ground_recovery]\nseeds: [1]\nvariants: {a: {faults: [{fault: fc, at_s: 2, down: 1}]}}\n",
+     "variants.a.faults[0]", "unknown field 'down'"),
+    ("plans: [ground_recovery]\nseeds: [1]\nfc: nosuch\nvariants: {a: {}}\n", "fc", "unknown flight controller"),
+    ("plans: [ground_recovery]\nseeds: [1]\nfc: loopback:realtime\nvariants: {a: {}}\n", "fc", "wall clock"),
+    ("plans: [px4_gps_lost]\nseeds: [1]\nfc: px4-sitl\nvariants: {a: {params: {mpc_xy_p: 1}}}\n",
+     "variants.a.params.mpc_xy_p", "not a firmware parameter name"),
 ])
 def test_a_bad_campaign_file_fails_at_once_naming_the_file_and_the_field(tmp_path, body, field, why):
     p = _file(tmp_path, body)
@@ -159,6 +199,81 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     run_campaign(c, out, workers=2, resume=True, say=said.append)
     assert "0 to run" in said[0] and (out / "campaign.json").read_text() == first  # from the records kept
     (run / "record.json").unlink()
-    said.clear()
-    run_campaign(c, out, workers=2, resume=True, say=said.append)
-    assert "11 done before, 1 to run" in said[0] and (run / "record.json").exists()
+    # and from the command line on a terminal (a pty): the progress bar, then the table
+    text = _on_a_terminal([str(HIL), "campaign", str(c.source), "--resume", str(out), "--workers", "2"])
+    assert "11 done before, 1 to run" in text and (run / "record.json").exists()
+    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/12 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
+    assert bars and bars[-1][:4] == ("#" * 24, "12", "0", "100"), text[-2000:]
+    assert re.search(r"mode_switch_rules\s+heavy_soft\s+3/3", text)
+
+
+@pytest.fixture
+def ray_head(tmp_path):
+    """A Ray cluster of one machine, as `ray start --head` makes one (docs/campaigns.md): its
+    address. --block: ending that process ends the cluster, and no other test's Ray."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = open(tmp_path / "ray_head.log", "wb")
+    head = subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--port",
+                             str(port), "--node-ip-address", "127.0.0.1", "--num-cpus", "2", "--include-dashboard",
+                             "false", "--disable-usage-stats"], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        head.terminate()
+        head.wait(timeout=60)
+        log.close()
+
+
+def test_a_fault_variant_on_a_ray_cluster_reaches_every_run_and_its_report(tmp_path, ray_head):
+    """Joined to a running cluster (`--address`), a variant's faults go to each of its runs (`hil run
+    --fault`), are recorded, and move the measurement they should: extra gyro noise makes the
+    balancing wheels buzz past their limit."""
+    c = load_campaign(_file(tmp_path, """
+plans: [ground_recovery]
+seeds: [1]
+variants:
+  nominal: {}
+  noisy_gyro:
+    faults: [{fault: sensor, sensor: imu, kind: noise, value: 0.05, at_s: 3}]
+"""))
+    out = tmp_path / "out"
+    done = subprocess.run([str(HIL), "campaign", str(c.source), "--out", str(out), "--address", ray_head], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    port = ray_head.rpartition(":")[2]  # not a Ray of its own (Ray names the node by its own address)
+    assert re.search(rf"Connecting to existing Ray cluster at address: [\d.]+:{port}\b", done.stderr), done.stderr
+    summary = json.loads((out / "campaign.json").read_text())
+    by = {g["variant"]: {m["name"]: m for m in g["measurements"]} for g in summary["groups"]}
+    buzz = "wheel_torque_buzz_rms_nm"
+    assert by["nominal"][buzz]["within"] == 1.0 and by["noisy_gyro"][buzz]["within"] == 0.0
+    assert by["noisy_gyro"][buzz]["p50"] > 3 * by["nominal"][buzz]["p50"]
+    report = json.loads((out / "runs" / "noisy_gyro" / "ground_recovery" / "seed-1" / "report.json").read_text())
+    assert report["meta"]["faults"] == [{"fault": "sensor", "sensor": "imu", "kind": "noise", "value": 0.05, "at_s": 3}]
+    from hil.runfile import read_run
+    run = read_run(report["plans"][0]["artifacts"]["mcap"])
+    started = [e for e in run.events if e.get("event") == "fault" and e.get("phase") == "start"]
+    assert [(e["sensor"], e["kind"], round(e["time_s"], 3)) for e in started] == [("imu", "noise", 3.0)]
+    assert "fault {" in (out / "campaign.html").read_text()
+
+
+def test_a_campaign_on_real_px4_sets_each_variants_parameters(tmp_path):
+    """fc: px4-sitl, and a variant's PX4 parameter reaches the firmware: with EKF2_NOAID_TOUT at
+    2 s instead of 5 s, PX4 leaves Position mode that much sooner after the GPS is lost."""
+    from hil.px4 import find_px4
+    if find_px4("")[0] is None:
+        pytest.skip("PX4 SITL not found; looked at: " + "; ".join(find_px4("")[1]))
+    c = load_campaign(_file(tmp_path, """
+plans: [px4_gps_lost]
+seeds: [1]
+fc: px4-sitl
+variants:
+  nominal: {}
+  short_noaid: {params: {EKF2_NOAID_TOUT: 2000000}}
+"""))
+    summary = run_campaign(c, tmp_path / "out", workers=2, say=lambda s: None)
+    left = {g["variant"]: next(m for m in g["measurements"] if m["name"] == "position_mode_left_after_s")["p50"]
+            for g in summary["groups"]}
+    assert 4.9 <= left["nominal"] <= 7.0 and left["short_noaid"] < left["nominal"] - 2.0, left

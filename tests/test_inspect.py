@@ -172,3 +172,22 @@ def test_report_html_and_junit_per_plan(tmp_path):
     props = {p.get("name"): json.loads(p.get("value")) for p in suite.iter("property")}
     assert props["settle_time_s"]["passed"] and props["settle_time_s"]["unit"] == "s"
     assert (plan / "run.mcap").exists() and (tmp_path / "junit.xml").exists()
+
+
+def test_the_axle_tilt_is_roll_when_upright_and_stays_defined_lying_down():
+    """report.html plots the axle's tilt, not Euler roll: lying on its back (pitch -90 deg, the
+    decoupled mode's start) Euler roll jumps by 180 deg from one period to the next."""
+    import numpy as np
+    from hil.runfile import axle_tilt_deg, roll_yaw_deg
+
+    def quat(roll, pitch, yaw):  # Rz(yaw) Ry(pitch) Rx(roll), w x y z
+        cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (np.cos, np.sin))
+        return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy]
+
+    upright = np.array([quat(np.radians(r), np.radians(3.0), 0.4) for r in (-10.0, 0.0, 5.0)])
+    assert np.allclose(axle_tilt_deg(upright), roll_yaw_deg(upright)[0], atol=0.05)
+    # a small sideways wobble through pitch -90 deg: roll flips sign through 180, the axle does not
+    lying = np.array([quat(0.002 * (-1) ** k, np.radians(-90.0 + 0.01 * (k - 3)), 0.3) for k in range(7)])
+    assert np.ptp(np.abs(roll_yaw_deg(lying)[0])) > 90
+    assert np.all(np.abs(axle_tilt_deg(lying)) < 0.2)

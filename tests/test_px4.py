@@ -106,8 +106,13 @@ def test_px4_airframe_options_and_parameter_files_are_checked_in_one_line(tmp_pa
     assert Px4SitlFc(",airframe=none_iris", tmp_path).params == {}
     with pytest.raises(FcTargetError, match="airframe 'hexa': no .*hexa_outputs.toml .known: doublebee_bicopter, none_iris"):
         Px4SitlFc(",airframe=hexa", tmp_path)
-    with pytest.raises(FcTargetError, match=r"unknown option 'speed=2' \(px4-sitl\[:DIR\]\[,airframe=NAME\]\)"):
+    with pytest.raises(FcTargetError, match=r"unknown option 'speed=2' \(px4-sitl\[:DIR\]\[,airframe=NAME\]"):
         Px4SitlFc(",speed=2", tmp_path)
+    # PX4 parameters over the airframe's (a campaign's variant), as PX4_PARAM_NAME at boot
+    t = Px4SitlFc(",MPC_XY_P=0.8,COM_DISARM_PRFLT=5", tmp_path)
+    assert t.params["MPC_XY_P"] == "0.8" and t.params["COM_DISARM_PRFLT"] == "5" and t.params["CA_AIRFRAME"] == "8"
+    with pytest.raises(FcTargetError, match=r"MPC_XY_P=fast: not a number"):
+        Px4SitlFc(",MPC_XY_P=fast", tmp_path)
     bad = tmp_path / "bad.params"
     bad.write_text("# ok\nCA_AIRFRAME 8\nMC_ROLL_P fast\n")
     with pytest.raises(FcTargetError, match=r"bad.params:3: MC_ROLL_P: value 'fast' is not a number"):

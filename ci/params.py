@@ -62,7 +62,7 @@ class ParamStore:
     DEC_S_D: float = _param(0.0, 'rad s/rad', 'decoupled: tilt bias PID, D')
     DEC_T_WFF: float = _param(0.08, '1/(N m)',
                            "decoupled: throttle fed forward per N m of the wheels' commanded torque, over |sin theta|")
-    DEC_I_MAX: float = _param(0.5, 'rad', 'decoupled: integrator clamp')
+    DEC_I_MAX: float = _param(1.0, 'rad', 'decoupled: integrator clamp')
     DEC_KV: float = _param(0.6, 'N m/(m/s)', 'decoupled: open-loop wheel torque per commanded speed K_v')
     DEC_KS: float = _param(0.1, 'N m/(rad/s)',
                            'decoupled: open-loop wheel torque per commanded steer rate K_s')

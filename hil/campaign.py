@@ -241,9 +241,7 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
     import tomli_w
     from sim_server.vehicle import DEFAULT_VEHICLE, read_vehicle_table
     vehicle.write_text(tomli_w.dumps(vehicle_overrides(read_vehicle_table(DEFAULT_VEHICLE), variant.vehicle, "vehicle")))
-    fc_spec = fc if not variant.params else fc + (":" if ":" not in fc else ",") + ",".join(
-        f"{k}={v!r}" for k, v in variant.params.items())
-    cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec, "--seed", str(spec.seed),
+    cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec(fc, variant.params), "--seed", str(spec.seed),
            "--vehicle", str(vehicle), "--out", str(out), "--no-traces"]  # the worst runs get theirs at the end
     for fault in variant.faults:
         cmd += ["--fault", json.dumps(fault)]
@@ -270,6 +268,13 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
               "recording": entry.get("artifacts", {}).get("mcap"), "wall_s": round(time.monotonic() - t0, 2)}
     (out / "record.json").write_text(json.dumps(record, indent=1))
     return record
+
+
+def fc_spec(fc: str, params: dict[str, float]) -> str:
+    """The target spec with a variant's parameters: `TARGET:NAME=VALUE,...`, as every target takes them."""
+    if not params:
+        return fc
+    return fc + (":" if ":" not in fc else ",") + ",".join(f"{k}={v!r}" for k, v in params.items())
 
 
 def died_record(spec: RunSpec, out_dir: Path, why: str) -> dict:

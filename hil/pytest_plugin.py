@@ -50,7 +50,6 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 PROGRESS = pytest.StashKey[object]()
-FAULTS = pytest.StashKey[list]()
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -93,7 +92,8 @@ def pytest_configure(config: pytest.Config) -> None:
         check_target_spec(config.getoption("--fc"))
         if config.getoption("--signing-key"):
             SigningConfig.from_key_file(config.getoption("--signing-key"))
-        config.stash[FAULTS] = [planned_fault(text) for text in config.getoption("--fault")]
+        for text in config.getoption("--fault"):  # each plan gets its own (the fixture), checked once here
+            planned_fault(text)
     except (ConfigError, FcTargetError, SigningError, ValueError) as exc:
         raise pytest.UsageError(str(exc)) from None
 
@@ -162,7 +162,7 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
     wall0 = time.perf_counter()
     b.start()
     try:
-        for planned in request.config.stash[FAULTS]:  # a campaign's fault variant: in every plan alike
+        for planned in map(planned_fault, opt("--fault")):  # a campaign's fault variant: in every plan alike
             at_s = planned.at_s if planned.at_s is not None and planned.at_s > b.physics.time_s else None
             b.inject(planned.fault, at_s=at_s, for_s=planned.for_s)
         yield b

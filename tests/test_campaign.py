@@ -259,21 +259,15 @@ variants:
     assert "fault {" in (out / "campaign.html").read_text()
 
 
-def test_a_campaign_on_real_px4_sets_each_variants_parameters(tmp_path):
-    """fc: px4-sitl, and a variant's PX4 parameter reaches the firmware: with EKF2_NOAID_TOUT at
-    2 s instead of 5 s, PX4 leaves Position mode that much sooner after the GPS is lost."""
-    from hil.px4 import find_px4
-    if find_px4("")[0] is None:
-        pytest.skip("PX4 SITL not found; looked at: " + "; ".join(find_px4("")[1]))
-    c = load_campaign(_file(tmp_path, """
-plans: [px4_gps_lost]
-seeds: [1]
-fc: px4-sitl
-variants:
-  nominal: {}
-  short_noaid: {params: {EKF2_NOAID_TOUT: 2000000}}
-"""))
-    summary = run_campaign(c, tmp_path / "out", workers=2, say=lambda s: None)
-    left = {g["variant"]: next(m for m in g["measurements"] if m["name"] == "position_mode_left_after_s")["p50"]
-            for g in summary["groups"]}
-    assert 4.9 <= left["nominal"] <= 7.0 and left["short_noaid"] < left["nominal"] - 2.0, left
+def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
+    """loopback:NAME=VALUE for the emulated FC; the firmware targets take the same form
+    (tests/test_px4.py reads such parameters back from a booted PX4)."""
+    from hil.campaign import fc_spec
+    assert fc_spec("loopback", {}) == "loopback"
+    assert fc_spec("loopback", {"GND_KV": 0.1}) == "loopback:GND_KV=0.1"
+    assert fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}) == "px4-sitl:EKF2_NOAID_TOUT=2000000.0"
+    assert fc_spec("ardupilot-sitl:/opt/arducopter", {"ATC_RAT_PIT_P": 0.12, "MOT_SPIN_MIN": 0.1}) == \
+        "ardupilot-sitl:/opt/arducopter,ATC_RAT_PIT_P=0.12,MOT_SPIN_MIN=0.1"
+    from hil.flight_controllers import make_target
+    t = make_target(fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}), Path("/tmp"))
+    assert t.params["EKF2_NOAID_TOUT"] == "2000000"  # PX4's integer, as PX4_PARAM_EKF2_NOAID_TOUT

@@ -125,12 +125,14 @@ def test_px4_airframe_options_and_parameter_files_are_checked_in_one_line(tmp_pa
 @needs_px4
 def test_the_ground_station_sets_and_reads_px4s_integer_parameters_bytewise(make_bench):
     """PX4 packs integer parameters' bytes into PARAM_VALUE's float (MAVLink's bytewise
-    encoding): read as 5000000 us, not 7e-39; written back in its own type."""
-    bench = make_bench(fc="px4-sitl")
+    encoding): read as 3000000 us, not 4e-39; written back in its own type. Both were set on the
+    target spec (`px4-sitl:NAME=VALUE`, as a campaign's variant sets them), over the airframe's."""
+    bench = make_bench(fc="px4-sitl:EKF2_NOAID_TOUT=3000000,COM_DISARM_PRFLT=6.5")
     bench.hold_at_pitch(0.0)
     v = bench.vehicle
     bench.run_until(lambda: v.heartbeats > 0, 60.0, "PX4's HEARTBEAT")
-    assert v.get_param("EKF2_NOAID_TOUT") == 5_000_000 and v.param_types["EKF2_NOAID_TOUT"] == mavlink.MAV_PARAM_TYPE_INT32
+    assert v.get_param("EKF2_NOAID_TOUT") == 3_000_000 and v.param_types["EKF2_NOAID_TOUT"] == mavlink.MAV_PARAM_TYPE_INT32
+    assert v.get_param("COM_DISARM_PRFLT") == 6.5 and v.get_param("CA_AIRFRAME") == 8  # and the airframe's
     v.set_param("EKF2_NOAID_TOUT", 4_000_000)
     assert v.get_param("EKF2_NOAID_TOUT") == 4_000_000
     v.set_param("COM_DISARM_PRFLT", 7.5)  # a float parameter stays a float

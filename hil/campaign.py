@@ -241,8 +241,9 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
     import tomli_w
     from sim_server.vehicle import DEFAULT_VEHICLE, read_vehicle_table
     vehicle.write_text(tomli_w.dumps(vehicle_overrides(read_vehicle_table(DEFAULT_VEHICLE), variant.vehicle, "vehicle")))
-    cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec(fc, variant.params), "--seed", str(spec.seed),
-           "--vehicle", str(vehicle), "--out", str(out), "--no-traces"]  # the worst runs get theirs at the end
+    cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec(fc, variant.params),
+           "--seed", str(spec.seed), "--vehicle", str(vehicle), "--out", str(out),
+           "--no-traces"]  # the worst runs get theirs at the end
     for fault in variant.faults:
         cmd += ["--fault", json.dumps(fault)]
     for stale in ("report.json", "record.json"):  # an earlier attempt's (a retry, --resume) is not this one's

@@ -73,7 +73,10 @@ def main(argv: list[str]) -> int:
                 sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4", "--workers", "auto")
         elif cmd == "test":
             # the plans are the main job (`run`): here the tests, unless told what to run
-            sh(BIN / "python", "-m", "pytest", *(rest or ["-n", "auto", "tests"]))  # pytest-xdist: a worker a core
+            # pytest-xdist: a worker a core and one more, since the real-time tests wait on the wall
+            # clock, not on a core (on 2 cores: 141 s, against 154-163 s with a worker a core)
+            workers = str((os.cpu_count() or 1) + 1)
+            sh(BIN / "python", "-m", "pytest", *(rest or ["-n", workers, "tests"]))
         elif cmd == "bench":
             sh(BIN / "hil", "bench", *rest)
     except subprocess.CalledProcessError as exc:

@@ -51,9 +51,11 @@ class VehicleCommandError(RuntimeError):
 
 _RESULTS = {v: k for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_") and isinstance(v, int)}
 STICK_PERIOD_US = 50_000  # MANUAL_CONTROL keep-alive, 20 Hz like a ground station's joystick
-# sim time to wait for a PARAM_VALUE: the emulated FC answers in a period; PX4 SITL reads its MAVLink
-# in a thread of its own on the wall clock, so in lockstep at 7x real time 1 s of sim is 0.14 s of wall
-PARAM_TIMEOUT_S = 5.0
+# sim time to wait for a PARAM_VALUE, asking again every PARAM_RETRY_S: the emulated FC answers in a
+# period; PX4 SITL reads its MAVLink in a thread of its own on the wall clock, so in lockstep at 7x
+# real time 1 s of sim is 0.14 s of wall, and less on a loaded machine (5 s was too short there)
+PARAM_TIMEOUT_S = 10.0
+PARAM_RETRY_S = 1.0
 
 
 @dataclass
@@ -293,10 +295,24 @@ class Vehicle(GroundStation):
     # --- parameters ------------------------------------------------------------------------
     def get_param(self, name: str, timeout_s: float = PARAM_TIMEOUT_S) -> float:
         self.params.pop(name, None)
-        self._bench.queue(mavlink.MAVLink_param_request_read_message(self.target_system, hil.FC_COMPONENT_ID,
-                                                                     name.encode(), -1))
-        self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE {name}")
+        self._ask(mavlink.MAVLink_param_request_read_message(self.target_system, hil.FC_COMPONENT_ID, name.encode(),
+                                                             -1), name, timeout_s, f"PARAM_VALUE {name}")
         return self.params[name]
+
+    def _ask(self, msg: mavlink.MAVLink_message, name: str, timeout_s: float, what: str) -> None:
+        """Send msg, and again every PARAM_RETRY_S of sim time, until PARAM_VALUE `name` comes back,
+        as the parameter protocol has a ground station do: a busy autopilot can miss a request
+        (PX4 beside two busy loops did). TimeoutError after timeout_s of sim time."""
+        t0 = self._bench.physics.time_s
+        while True:
+            self._bench.queue(msg)
+            left = timeout_s - (self._bench.physics.time_s - t0)
+            try:
+                self._bench.run_until(lambda: name in self.params, min(PARAM_RETRY_S, left), what)
+                return
+            except TimeoutError:
+                if left <= PARAM_RETRY_S:
+                    raise TimeoutError(f"{what}: not reached within {timeout_s:g} s of sim time") from None
 
     def set_param(self, name: str, value: float, timeout_s: float = PARAM_TIMEOUT_S) -> None:
         """PARAM_SET, echoed. To PX4 an integer parameter goes bytewise in its own type (read first)."""
@@ -310,9 +326,8 @@ class Vehicle(GroundStation):
             raw = struct.pack(_BYTEWISE[ptype], int(value)).ljust(4, b"\0")
             wire = struct.unpack("<f", raw)[0]
         self.params.pop(name, None)
-        self._bench.queue(mavlink.MAVLink_param_set_message(self.target_system, hil.FC_COMPONENT_ID, name.encode(),
-                                                            wire, ptype))
-        self._bench.run_until(lambda: name in self.params, timeout_s, f"PARAM_VALUE echo of {name}")
+        self._ask(mavlink.MAVLink_param_set_message(self.target_system, hil.FC_COMPONENT_ID, name.encode(), wire,
+                                                    ptype), name, timeout_s, f"PARAM_VALUE echo of {name}")
         if not math.isclose(self.params[name], value, rel_tol=1e-6, abs_tol=1e-9):
             raise VehicleCommandError(f"PARAM_SET {name}={value}: FC reports {self.params[name]}")
 

@@ -112,18 +112,18 @@ def parse_seed_range(text: str) -> tuple[int, ...]:
 
 
 def vehicle_overrides(base: dict, overrides: dict[str, Any], where: str) -> dict:
-    """The vehicle file's tables with dotted fields replaced; a field the file lacks is an error
-    naming it, so a typo never runs as the nominal vehicle."""
+    """The vehicle file's tables with dotted fields replaced; a field the file lacks is a
+    KeyError(field, reason), so a typo never runs as the nominal vehicle."""
     out = json.loads(json.dumps(base))  # a deep copy of plain TOML data
     for dotted, value in overrides.items():
         node = out
         parts = dotted.split(".")
         for i, part in enumerate(parts[:-1]):
             if not isinstance(node.get(part), dict):
-                raise KeyError(f"{where}.{dotted}: the vehicle file has no table {'.'.join(parts[:i + 1])!r}")
+                raise KeyError(f"{where}.{dotted}", f"the vehicle file has no table {'.'.join(parts[:i + 1])!r}")
             node = node[part]
         if parts[-1] not in node:
-            raise KeyError(f"{where}.{dotted}: the vehicle file has no field {dotted!r}")
+            raise KeyError(f"{where}.{dotted}", f"the vehicle file has no field {dotted!r}")
         node[parts[-1]] = value
     return out
 
@@ -199,7 +199,7 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
         try:
             table = vehicle_overrides(base, vehicle, f"{where}.vehicle")
         except KeyError as exc:
-            raise CampaignError(path, exc.args[0].split(":")[0], exc.args[0].split(": ", 1)[1]) from None
+            raise CampaignError(path, *exc.args) from None  # (field, reason)
         try:
             vehicle_from_table(table, Path(f"{path}: {where}"))  # every check the vehicle loader makes
         except ConfigError as exc:

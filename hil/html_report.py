@@ -190,14 +190,13 @@ def _section(plan: dict, draw: bool = False) -> str:
 
 
 def _traces(artifacts: dict, mcap: Path, title: str, draw: bool) -> bytes | None:
-    """The run's traces.png if it drew one for this recording, else drawn now; None: not wanted."""
+    """The traces.png the run drew (its record names it), else drawn now; None: not wanted."""
     if artifacts.get("no_traces") and not draw:
         return None
     if artifacts.get("traces_error"):
         raise RuntimeError(artifacts["traces_error"])
-    traces = mcap.with_name(TRACES)
-    if traces.exists() and traces.stat().st_mtime >= mcap.stat().st_mtime:
-        return traces.read_bytes()
+    if artifacts.get("traces") and Path(artifacts["traces"]).exists():
+        return Path(artifacts["traces"]).read_bytes()
     return plot_run(read_run(mcap), title)
 
 

@@ -108,7 +108,7 @@ class Px4SitlFc(TcpHilFc):
         self.dir, self.looked = find_px4(folder)
         self.output_map = FIXTURES / f"{self.airframe}_outputs.toml"
         self.params = load_params(FIXTURES / f"{self.airframe}.params")
-        self.params.update({k: f"{v:g}" if not v.is_integer() else str(int(v)) for k, v in overrides.items()})
+        self.params.update({k: str(int(v)) if v.is_integer() else repr(v) for k, v in overrides.items()})
         self.workdir = (workdir / "px4").resolve()  # PX4 runs there: a relative --out must not move its paths
         self.log_path = self.workdir / "px4.log"
         self.proc: subprocess.Popen | None = None

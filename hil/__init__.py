@@ -18,7 +18,7 @@ __all__ = [
 
 def __getattr__(name: str) -> object:
     if name in __all__:
-        from . import plan
+        from hil.plans import plan
         value = getattr(plan, name)
         globals()[name] = value  # once: later look-ups are plain attributes
         return value
@@ -30,7 +30,7 @@ def __dir__() -> list:
 
 
 if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
-    from .plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode, FcRestart,
+    from hil.plans.plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode, FcRestart,
                        LinkFault, Px4Mode, LinkFaults, SensorFault, MavCmd, MavResult, Mode, StandConfig, arm_when_ready,
                        hf_rms, overshoot, period_s,
                        pitch_deg, rms, roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s,

@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 
 from hil import stand_up_and_arm
-from hil.bench import Bench, BenchConfig
+from hil.bench.bench import Bench, BenchConfig
 
 # Tests Ctrl-C the processes they start (hil serve, the hub). A shell's background job (`cmd &`,
 # nohup) starts with SIGINT ignored, and children inherit that, so the Ctrl-C would do nothing:

@@ -1,7 +1,7 @@
 import math
 import pytest
 
-from hil.analysis import overshoot, rms, settle_time_s, window
+from hil.plans.analysis import overshoot, rms, settle_time_s, window
 
 
 def test_settle_time_is_when_it_enters_the_band_for_good():

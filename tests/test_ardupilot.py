@@ -6,10 +6,10 @@ import struct
 
 import pytest
 
-from hil import ardupilot
-from hil.ardupilot import ArduPilotSitlFc, find_binary
-from hil.flight_controllers import FcTargetError
-from hil.sitl_json import DEFAULT_SERVO_MAP, MAGIC_16, SitlJsonServer, SitlRateError
+from hil.targets import ardupilot
+from hil.targets.ardupilot import ArduPilotSitlFc, find_binary
+from hil.targets.base import FcTargetError
+from hil.targets.sitl_json import DEFAULT_SERVO_MAP, MAGIC_16, SitlJsonServer, SitlRateError
 from sim_server.plant import Plant
 from sim_server.vehicle import load_outputs, load_vehicle
 
@@ -61,7 +61,7 @@ def test_sitl_frames_must_divide_the_bench_period():
 
 @needs_sitl
 def test_real_arducopter_boots_on_the_bench_and_is_recorded(make_bench):
-    from hil.runfile import read_run
+    from hil.record.runfile import read_run
     bench = make_bench(fc="ardupilot-sitl")
     bench.stand(0.0)
     v = bench.vehicle
@@ -82,7 +82,7 @@ def test_real_arducopter_boots_on_the_bench_and_is_recorded(make_bench):
 
 @needs_sitl
 def test_hil_bench_measures_sitl_speed_and_the_benchs_share_of_a_frame():
-    from hil.benchmark import format_sitl_report, run_sitl_benchmark
+    from hil.cli.benchmark import format_sitl_report, run_sitl_benchmark
     r = run_sitl_benchmark(sim_s=1.0, speedups=(100,))
     row = r["rows"][0]
     assert row["frames"] == 1200                     # 1 s of sim at SIM_RATE_HZ 1200, none lost
@@ -93,8 +93,8 @@ def test_hil_bench_measures_sitl_speed_and_the_benchs_share_of_a_frame():
 
 @needs_sitl
 def test_hil_serve_runs_ardupilot_in_real_time_with_no_ground_station_listening(tmp_path):
-    from hil.runfile import read_run
-    from hil.serve import ServeConfig, serve
+    from hil.record.runfile import read_run
+    from hil.cli.serve import ServeConfig, serve
     from sim_server.stand import StandConfig
     lines: list[str] = []
     # nobody listens on the GCS ports: the router's writes meet ICMP port-unreachable, and go on

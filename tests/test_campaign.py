@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.campaign import ROOT, CampaignError, load_campaign, quantile, run_campaign, wilson
-from hil.campaign_report import write_results
+from hil.campaign.runner import ROOT, CampaignError, load_campaign, quantile, run_campaign, wilson
+from hil.campaign.report import write_results
 
 SMALL = """
 name: small
@@ -252,7 +252,7 @@ variants:
     assert by["noisy_gyro"][buzz]["p50"] > 3 * by["nominal"][buzz]["p50"]
     report = json.loads((out / "runs" / "noisy_gyro" / "ground_recovery" / "seed-1" / "report.json").read_text())
     assert report["meta"]["faults"] == [{"fault": "sensor", "sensor": "imu", "kind": "noise", "value": 0.05, "at_s": 3}]
-    from hil.runfile import read_run
+    from hil.record.runfile import read_run
     run = read_run(report["plans"][0]["artifacts"]["mcap"])
     started = [e for e in run.events if e.get("event") == "fault" and e.get("phase") == "start"]
     assert [(e["sensor"], e["kind"], round(e["time_s"], 3)) for e in started] == [("imu", "noise", 3.0)]
@@ -262,12 +262,12 @@ variants:
 def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
     """loopback:NAME=VALUE for the emulated FC; the firmware targets take the same form
     (tests/test_px4.py reads such parameters back from a booted PX4)."""
-    from hil.campaign import fc_spec
+    from hil.campaign.runner import fc_spec
     assert fc_spec("loopback", {}) == "loopback"
     assert fc_spec("loopback", {"GND_KV": 0.1}) == "loopback:GND_KV=0.1"
     assert fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}) == "px4-sitl:EKF2_NOAID_TOUT=2000000.0"
     assert fc_spec("ardupilot-sitl:/opt/arducopter", {"ATC_RAT_PIT_P": 0.12, "MOT_SPIN_MIN": 0.1}) == \
         "ardupilot-sitl:/opt/arducopter,ATC_RAT_PIT_P=0.12,MOT_SPIN_MIN=0.1"
-    from hil.flight_controllers import make_target
+    from hil.targets.base import make_target
     t = make_target(fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}), Path("/tmp"))
     assert t.params["EKF2_NOAID_TOUT"] == "2000000"  # PX4's integer, as PX4_PARAM_EKF2_NOAID_TOUT

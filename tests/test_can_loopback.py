@@ -6,7 +6,7 @@ from mcap.reader import make_reader
 
 from bridges.can import dronecan_codec as dc
 from bridges.mavlink_hil import Mode
-from hil.recorder import proto_classes
+from hil.record.recorder import proto_classes
 
 from conftest import ground_scenario
 
@@ -89,7 +89,7 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
     import subprocess
     import sys
     import time
-    from hil.bench import Bench, BenchConfig
+    from hil.bench.bench import Bench, BenchConfig
     b = Bench(BenchConfig(out_dir=tmp_path / "real", real_can_nodes=("tilt_left",))).start()
     player = None
     try:

@@ -86,7 +86,7 @@ def test_hil_bench_prints_the_lockstep_figures_beside_both_floors():
 
 
 def test_paper_table_comes_from_the_report():
-    from hil.paper_table import PAPER_CLAIMS, paper_table
+    from hil.plans.paper_table import PAPER_CLAIMS, paper_table
     report = {"meta": {"fc": "loopback", "seed": 1}, "plans": [{"name": "ground_recovery", "measurements": [
         {"name": "settle_time_s", "value": 4.5, "unit": "s", "low": None, "high": 3.0, "passed": False},
         {"name": "overshoot_deg", "value": 1.5, "unit": "deg", "low": None, "high": 20.0, "passed": True}]}]}

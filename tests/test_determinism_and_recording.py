@@ -6,7 +6,7 @@ from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil import FcRestart
-from hil.recorder import REALTIME_ONLY, TOPICS, proto_classes
+from hil.record.recorder import REALTIME_ONLY, TOPICS, proto_classes
 
 from conftest import ground_scenario
 
@@ -49,7 +49,7 @@ def test_same_seed_same_recording_other_seed_other_recording(make_bench):
     assert len(runs["a"]) > 1000
     assert _digest(runs["a"]) == _digest(runs["b"]), _first_difference(runs["a"], runs["b"])
     # and the same metadata and attachments: nothing in them is wall-clock time
-    from hil.runfile import read_run
+    from hil.record.runfile import read_run
     a, b = read_run(paths["a"]), read_run(paths["b"])
     assert a.metadata == b.metadata and a.attachments == b.attachments and a.metadata["run"]["seed"] == "5"
     assert _digest(runs["a"]) != _digest(runs["c"])
@@ -123,7 +123,7 @@ def test_an_fc_restart_loses_no_period_and_replays_the_same(make_bench):
     assert not down  # no HIL frame written while the FC was gone
     after = [t for topic, t, *_ in msgs if topic == "/hil/mavlink/rx" and t >= start + 0.8e9]
     assert after and min(after) == start + 800_000_000  # the new FC answers from the period it is back
-    from hil.runfile import read_run
+    from hil.record.runfile import read_run
     run = read_run(b.mcap_path)
     kinds = [(e["event"], e.get("target")) for e in run.events]
     assert ("fault", "fc") in kinds and ("fc_restarted", None) in kinds

@@ -16,7 +16,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
-from hil.bench import FcLinkError
+from hil.bench.bench import FcLinkError
 
 from conftest import ground_scenario
 
@@ -92,7 +92,7 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
         import os, signal, sys
         sys.path.insert(0, {str(os.path.dirname(__file__))!r})
         from pathlib import Path
-        from hil.bench import Bench, BenchConfig
+        from hil.bench.bench import Bench, BenchConfig
         from conftest import ground_scenario
         b = Bench(BenchConfig(out_dir=Path({str(tmp_path)!r}))).start()
         ground_scenario(b, 3.0)
@@ -110,8 +110,8 @@ def test_a_bench_killed_mid_run_leaves_a_readable_prefix(tmp_path):
     assert n > 1000  # ~3 s at 400 Hz, minus at most the open chunk
     # at most one second of sim data is lost (the recorder closes a chunk every sim second),
     # and hil view still opens the file
-    from hil.runfile import read_run
-    from hil.view import convert
+    from hil.record.runfile import read_run
+    from hil.inspect.view import convert
     run = read_run(tmp_path / "run.mcap")
     assert run.truncated is not None
     t_last = run.series("ground_truth", "time_s")[-1]
@@ -192,9 +192,9 @@ def _file_size_limit(limit_bytes: int):
 
 
 def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed(tmp_path):
-    from hil.bench import Bench, BenchConfig
-    from hil.recorder import RecordingError
-    from hil.runfile import read_run
+    from hil.bench.bench import Bench, BenchConfig
+    from hil.record.recorder import RecordingError
+    from hil.record.runfile import read_run
     out = tmp_path / "full"
     b = Bench(BenchConfig(out_dir=out))
     with _file_size_limit(600_000):
@@ -219,7 +219,7 @@ def test_a_full_disk_stops_the_run_with_a_clear_error_and_keeps_what_was_flushed
 def test_a_start_that_fails_leaves_no_process_and_a_finished_recording(tmp_path):
     """The FC refuses its parameters and exits: start() raises naming it, and what start()
     had opened is closed: no FC process is left, the CAN hub no longer listens, and run.mcap is readable."""
-    from hil.bench import Bench, BenchConfig
+    from hil.bench.bench import Bench, BenchConfig
     out = tmp_path / "bad_start"
     b = Bench(BenchConfig(out_dir=out, fc="loopback:NO_SUCH_PARAM=1"))
     with pytest.raises(FcLinkError, match="before its first HEARTBEAT"):

@@ -27,7 +27,7 @@ def contract():
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """A 3 s loopback run; its recording, decoded."""
-    from hil.bench import Bench, BenchConfig
+    from hil.bench.bench import Bench, BenchConfig
     b = Bench(BenchConfig(out_dir=tmp_path_factory.mktemp("contract"))).start()
     try:
         ground_scenario(b, 3.0)
@@ -55,7 +55,7 @@ def test_static_parts_match_the_code(contract):
     outputs = load_vehicle().outputs  # the bench reads the emulated FC's outputs by the vehicle file's map
     for name, chans in contract["channels"].items():
         assert [outputs.index_of(f"{name}_{side}") for side in ("left", "right")] == chans
-    from hil.bench import SIM_STREAMS
+    from hil.bench.bench import SIM_STREAMS
     assert set(contract["hil_link"]["sim_streams_on_request"]) == set(SIM_STREAMS.values())
     assert contract["modes"] == {m.name: int(m) for m in hil.Mode}
     assert contract["mavlink"]["fc_compid"] == hil.FC_COMPONENT_ID and contract["mavlink"]["sim_compid"] == hil.SIM_COMPONENT_ID

@@ -70,7 +70,7 @@ def test_rc_override_drives_the_decoupled_pitch_set_point(make_bench):
 
 def test_the_paper_printed_thrust_rule_does_not_stand_the_robot_up(tmp_path):
     """Why DEC_TE_RULE defaults to the physical rule (docs/paper-notes.md)."""
-    from hil.bench import Bench, BenchConfig
+    from hil.bench.bench import Bench, BenchConfig
     for rule, stands in ((1, False), (0, True)):
         b = Bench(BenchConfig(out_dir=tmp_path / f"rule{rule}", fc=f"loopback:DEC_TE_RULE={rule}", record=False))
         with b:

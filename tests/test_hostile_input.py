@@ -19,7 +19,7 @@ from bridges.faults import FaultStats, corrupt_bytes
 from bridges.link import PtyLink
 from ci.fc import FlightController
 from ci.params import ParamStore
-from hil.scenario import load_scenario
+from hil.scenario.scenario import load_scenario
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from conftest import LENIENT_STALL_S
@@ -125,7 +125,7 @@ def test_dronecan_reassembly_survives_any_frames(frames):
 @pytest.fixture(scope="module")
 def sitl_server():
     from sim_server.plant import Plant
-    from hil.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
+    from hil.targets.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
     from sim_server.vehicle import load_outputs
     srv = SitlJsonServer(Plant(load_vehicle(DEFAULT_VEHICLE), 1), load_outputs(DEFAULT_SERVO_MAP), port=0)
     yield srv
@@ -180,7 +180,7 @@ def test_a_corrupted_hil_link_in_real_time_is_survived_and_counted(make_bench):
     """The emulated FC in real time behind a link that corrupts 1 % of the bytes it delivers:
     the bench keeps running on the intact replies and counts the bad data."""
     from bridges.faults import LinkFaults
-    from hil.pilot import stand_up_and_arm
+    from hil.plans.pilot import stand_up_and_arm
     b = make_bench("faulty", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S, hil_link_faults=LinkFaults(corrupt=0.01, directions=("rx",)))
     stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(1.0)
@@ -224,7 +224,7 @@ def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
     reader's stamp, so the wire's round trip is unchanged): every reply reaches the bench after
     its 0.5 ms window, so each period goes on with an older command, and the balance loop copes."""
     from bridges.faults import LinkFaults
-    from hil.pilot import stand_up_and_arm
+    from hil.plans.pilot import stand_up_and_arm
     b = make_bench("latency", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S,
                    hil_link_faults=LinkFaults(latency_s=0.002, jitter_s=0.001, directions=("rx",)))
     stand_up_and_arm(b, pitch_deg=-20.0)

@@ -15,8 +15,8 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from mcap.reader import make_reader
 
 from bridges.mavlink_hil import Mode
-from hil.pilot import stand_up_and_arm
-from hil.runfile import read_run
+from hil.plans.pilot import stand_up_and_arm
+from hil.record.runfile import read_run
 
 RERUN = str(Path(sys.executable).with_name("rerun"))
 
@@ -30,7 +30,7 @@ def _rerun(tmp_path, *args):
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     """A short ground run with sticks and a mode change, recorded."""
-    from hil.bench import Bench, BenchConfig
+    from hil.bench.bench import Bench, BenchConfig
     out = tmp_path_factory.mktemp("inspect")
     b = Bench(BenchConfig(out_dir=out, plan="inspect_probe")).start()
     try:
@@ -48,7 +48,7 @@ def test_the_run_reader_splits_chunks_as_the_mcap_library_does_whole_and_cut_off
     most of a report's time): every topic's messages, in order, as the library reads them; and a
     file cut mid-chunk yields what the library yields before it gives up."""
     from mcap.reader import NonSeekingReader
-    from hil.runfile import iter_messages
+    from hil.record.runfile import iter_messages
 
     def library(path):
         got = []
@@ -178,7 +178,7 @@ def test_the_axle_tilt_is_roll_when_upright_and_stays_defined_lying_down():
     """report.html plots the axle's tilt, not Euler roll: lying on its back (pitch -90 deg, the
     decoupled mode's start) Euler roll jumps by 180 deg from one period to the next."""
     import numpy as np
-    from hil.runfile import axle_tilt_deg, roll_yaw_deg
+    from hil.record.runfile import axle_tilt_deg, roll_yaw_deg
 
     def quat(roll, pitch, yaw):  # Rz(yaw) Ry(pitch) Rx(roll), w x y z
         cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (np.cos, np.sin))

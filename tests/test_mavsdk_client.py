@@ -6,7 +6,7 @@ from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.mavlink_hil import Mode
-from hil.pilot import stand_up_and_arm
+from hil.plans.pilot import stand_up_and_arm
 
 MAVSDK_SYSID = 245  # MAVSDK's default system id as a ground station
 

@@ -13,7 +13,7 @@ import mujoco
 import pytest
 
 import hil_core
-from hil.floor import lockstep_floor, realtime_floor
+from hil.cli.floor import lockstep_floor, realtime_floor
 from sim_server.physics import libmujoco_path
 from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle

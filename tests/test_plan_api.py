@@ -2,7 +2,7 @@
 
 Every test_plans/*.py is parsed, not imported, so a plan that breaks the rule fails here by
 file, line and import, without a bench. `hil` means the package's own names (hil/plan.py,
-re-exported by hil/__init__.py), not its inner modules: `from hil.pilot import ...` is refused
+re-exported by hil/__init__.py), not its inner modules: `from hil.plans.pilot import ...` is refused
 too, so what plans use stays in one place.
 """
 import ast
@@ -16,7 +16,7 @@ import hil
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANS = sorted((ROOT / "test_plans").glob("*.py"))
-ALLOWED = {"hil", "hil.plan", "pytest"}   # besides the standard library
+ALLOWED = {"hil", "hil.plans.plan", "pytest"}   # besides the standard library
 
 
 def allowed(module: str) -> bool:
@@ -53,15 +53,15 @@ def test_plan_imports_only_hil_stdlib_and_pytest(plan):
 
 
 def test_the_check_names_the_file_and_the_import():
-    src = ("import math\nimport pytest\nfrom hil import Mode, truth\nfrom hil.plan import time_s\n"
+    src = ("import math\nimport pytest\nfrom hil import Mode, truth\nfrom hil.plans.plan import time_s\n"
            "from bridges.mavlink_hil import Mode\nimport pymavlink.dialects.v20.common as mavlink\n"
-           "from hil.pilot import stand_up_and_arm\nfrom . import helpers\n"
+           "from hil.plans.pilot import stand_up_and_arm\nfrom . import helpers\n"
            "def test_x():\n    from sim_server.physics import GroundTruth\n"
            "    importlib.import_module('ci.fc')\n")
     assert plan_import_violations(src, "test_plans/test_x.py") == [
         "test_plans/test_x.py:5: from bridges.mavlink_hil import Mode",
         "test_plans/test_x.py:6: import pymavlink.dialects.v20.common as mavlink",
-        "test_plans/test_x.py:7: from hil.pilot import stand_up_and_arm",
+        "test_plans/test_x.py:7: from hil.plans.pilot import stand_up_and_arm",
         "test_plans/test_x.py:8: from . import helpers",
         "test_plans/test_x.py:10: from sim_server.physics import GroundTruth",
         "test_plans/test_x.py:11: importlib.import_module('ci.fc')",
@@ -69,10 +69,10 @@ def test_the_check_names_the_file_and_the_import():
 
 
 def test_hil_exports_the_plan_api():
-    import hil.plan
-    assert hil.__all__ == hil.plan.__all__
+    import hil.plans.plan
+    assert hil.__all__ == hil.plans.plan.__all__
     for name in hil.__all__:
-        assert getattr(hil, name) is getattr(hil.plan, name), name
+        assert getattr(hil, name) is getattr(hil.plans.plan, name), name
     with pytest.raises(AttributeError, match="no attribute 'bridges'"):
         hil.bridges  # noqa: B018
 

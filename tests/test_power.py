@@ -72,8 +72,8 @@ def test_a_low_pack_gives_less_thrust_headroom():
 
 
 def test_the_fc_reports_the_pack_it_is_fed(make_bench):
-    from hil.pilot import stand_up_and_arm
-    from hil.runfile import read_run
+    from hil.plans.pilot import stand_up_and_arm
+    from hil.record.runfile import read_run
     from pymavlink.dialects.v20 import common as mavlink
     from mcap.reader import make_reader
     b = make_bench()

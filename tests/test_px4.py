@@ -10,8 +10,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil import roll_pitch_deg, truth
-from hil.flight_controllers import FcTargetError
-from hil.px4 import Px4SitlFc, find_px4
+from hil.targets.base import FcTargetError
+from hil.targets.px4 import Px4SitlFc, find_px4
 
 HSQ = mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 PX4_DIR, LOOKED = find_px4()
@@ -19,7 +19,7 @@ needs_px4 = pytest.mark.skipif(PX4_DIR is None, reason="PX4 SITL not found; look
 
 
 def test_missing_px4_names_the_three_places_looked(tmp_path, monkeypatch):
-    import hil.px4
+    import hil.targets.px4
     monkeypatch.setenv("PX4_SITL_DIR", str(tmp_path / "env"))
     monkeypatch.setattr(hil.px4, "SHARED_DIR", tmp_path / "shared")
     target = Px4SitlFc(str(tmp_path / "given"), tmp_path)
@@ -62,7 +62,7 @@ def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_b
 
 def test_a_relative_out_folder_does_not_move_the_firmwares_paths():
     from pathlib import Path
-    from hil.ardupilot import ArduPilotSitlFc
+    from hil.targets.ardupilot import ArduPilotSitlFc
     # the firmware starts with its scratch folder as cwd: paths relative to ours would miss
     assert Px4SitlFc("", Path("runs/px4/plan")).workdir.is_absolute()
     assert ArduPilotSitlFc("", Path("runs/ardupilot/plan")).workdir.is_absolute()
@@ -73,7 +73,7 @@ def test_real_px4_in_real_time_boots_free_then_answers_within_its_window(make_be
     """Real time over TCP: PX4's unanswered boot is neither a stall nor stale commands
     (FreeStartRealtimePacing); once it answers, its replies are matched within the PX4 target's
     reply window. How many land inside the window is a figure: `hil bench --realtime --fc px4-sitl`."""
-    from hil.pacing import FreeStartRealtimePacing
+    from hil.bench.pacing import FreeStartRealtimePacing
     bench = make_bench(fc="px4-sitl", realtime=True, stall_timeout_s=1.0)
     pacing = bench.pacing
     assert isinstance(pacing, FreeStartRealtimePacing) and pacing.reply_window_s == bench.target.reply_window_s
@@ -99,7 +99,7 @@ def test_hil_bench_with_px4_prints_its_lockstep_figures_with_every_reply_matched
 
 
 def test_px4_airframe_options_and_parameter_files_are_checked_in_one_line(tmp_path):
-    from hil.px4 import DEFAULT_AIRFRAME, FIXTURES, load_params
+    from hil.targets.px4 import DEFAULT_AIRFRAME, FIXTURES, load_params
     t = Px4SitlFc("", tmp_path)
     assert t.airframe == DEFAULT_AIRFRAME == "doublebee_bicopter"
     assert t.params["CA_AIRFRAME"] == "8" and t.output_map == FIXTURES / "doublebee_bicopter_outputs.toml"

@@ -63,7 +63,7 @@ def test_hil_bench_realtime_no_fc_measures_the_bench_alone_and_leaves_no_peer():
     assert keys == ["bench_cpu_us", "period_err_p99_ms", "floor_p99_ms"]
     assert float(lines[-1].split()[0].split("=")[1]) > 0  # the bench did work in its periods
     assert "400 periods" in r.stdout  # 1 s at 400 Hz, each one answered by the peer
-    left = subprocess.run(["pgrep", "-f", "hil.echo_peer"], capture_output=True, text=True).stdout.split()
+    left = subprocess.run(["pgrep", "-f", "hil.cli.echo_peer"], capture_output=True, text=True).stdout.split()
     assert not left, f"echo peers left behind: {left}"
     bad = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "--no-fc"], capture_output=True, text=True,
                          timeout=60, cwd=Path(__file__).resolve().parent.parent)
@@ -85,6 +85,6 @@ def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
     assert len(b.pacing.rtt_s) - replies > 0.8 * 200  # the new FC answers (no stall, no lost link)
     assert b.vehicle.mode == 0 and not b.vehicle.armed  # booted in IDLE, disarmed
     b.close()
-    from hil.runfile import read_run
+    from hil.record.runfile import read_run
     ev = [e for e in read_run(b.mcap_path).events if e["event"] == "fc_restarted"]
     assert len(ev) == 1 and ev[0]["boot_wall_s"] >= 0.0

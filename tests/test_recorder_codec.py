@@ -3,7 +3,7 @@ import math
 
 import pytest
 
-from hil.recorder import PROTO_MESSAGES, FixedDoubles, proto_classes
+from hil.record.recorder import PROTO_MESSAGES, FixedDoubles, proto_classes
 
 
 @pytest.mark.parametrize("name", sorted(PROTO_MESSAGES))

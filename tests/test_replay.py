@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hil.scenario import load_scenario
-from hil.tlog import read_tlog, scenario_from_tlog
+from hil.scenario.scenario import load_scenario
+from hil.record.tlog import read_tlog, scenario_from_tlog
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -10,7 +10,7 @@ import threading
 
 from bridges.link import LinkClosedError, PtyLink
 from bridges.mavlink_hil import Mode
-from hil.bench import Bench, BenchConfig
+from hil.bench.bench import Bench, BenchConfig
 
 from conftest import LENIENT_STALL_S
 

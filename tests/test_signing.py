@@ -8,9 +8,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges.mavlink_hil import Mode
 from bridges.signing import SigningConfig, SigningError
 from hil import FcRestart
-from hil.bench import FcLinkError
-from hil.pilot import stand_up_and_arm
-from hil.flight_controllers import TargetOptions
+from hil.bench.bench import FcLinkError
+from hil.plans.pilot import stand_up_and_arm
+from hil.targets.base import TargetOptions
 
 from conftest import LENIENT_STALL_S
 
@@ -73,7 +73,7 @@ def test_bench_rejects_an_fc_with_another_key(make_bench, tmp_path):
     mine, theirs = tmp_path / "mine.key", tmp_path / "theirs.key"
     mine.write_text("mine")
     theirs.write_text("theirs")
-    from hil.bench import Bench, BenchConfig
+    from hil.bench.bench import Bench, BenchConfig
     b = Bench(BenchConfig(out_dir=tmp_path / "r", signing_key=mine, connect_timeout_s=2.0))
     b.target.options = TargetOptions(signing_key=theirs)  # the FC was provisioned with another key
     try:

@@ -11,7 +11,7 @@ import threading
 import pytest
 
 from sim_server.plant import Plant
-from hil.sitl_json import DEFAULT_SERVO_MAP, MAGIC_16, MAGIC_32, SitlJsonServer, quaternion_is_unit
+from hil.targets.sitl_json import DEFAULT_SERVO_MAP, MAGIC_16, MAGIC_32, SitlJsonServer, quaternion_is_unit
 from sim_server.vehicle import load_outputs, load_vehicle
 
 
@@ -185,7 +185,7 @@ def test_a_stand_holds_the_robot_upright_until_thrust_lifts_it():
 
 def test_hil_serve_sitl_json_records_every_frame_into_out(tmp_path):
     from mcap.reader import make_reader
-    from hil.serve import ServeConfig, serve
+    from hil.cli.serve import ServeConfig, serve
     from sim_server.stand import StandConfig
     probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     probe.bind(("127.0.0.1", 0))

@@ -4,7 +4,7 @@ events, is shown in report.html and Rerun, and replays."""
 import pytest
 
 from hil import Mode
-from hil.runfile import read_run
+from hil.record.runfile import read_run
 from sim_server.stand import StandConfig
 
 
@@ -37,8 +37,8 @@ def test_stand_holds_until_the_thrust_lifts_it_and_is_recorded(make_bench):
 
 def test_the_stand_is_in_the_report_and_the_rerun_view(make_bench, tmp_path, monkeypatch):
     import matplotlib.axes
-    from hil.html_report import plot_run
-    from hil.view import convert
+    from hil.inspect.html_report import plot_run
+    from hil.inspect.view import convert
     bench = make_bench()
     bench.stand(0.0)
     bench.run_for(0.2)
@@ -61,7 +61,7 @@ def test_a_bad_stand_config_names_the_field(kw, field):
 
 
 def test_serve_refuses_stand_options_without_stand():
-    from hil.cli import main
+    from hil.cli.main import main
     with pytest.raises(SystemExit, match="need --stand"):
         main(["serve", "--stand-release", "0.5", "--seconds", "0"])
     with pytest.raises(SystemExit, match="release_thrust_fraction 3.0"):

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from hil.flight_controllers import FcTargetError, make_target
+from hil.targets.base import FcTargetError, make_target
 
 
 def _free_port() -> int:

@@ -36,14 +36,14 @@ from sim_server.sensors import Row
 from sim_server.stand import Stand, StandConfig
 from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
 
-from .fault_injector import Fault, FaultInjector, LinkFault
-from .flight_controllers import FcTarget, FcTargetError, TargetOptions, make_target
-from .pacing import Pacing, make_pacing
-from .provenance import open_run_recording
-from .recorder import McapRecorder, RecordingError
-from .telemetry import TelemetryDecoder
-from .tlog import TlogWriter
-from .vehicle import GcsPeer, make_client
+from hil.bench.faults import Fault, FaultInjector, LinkFault
+from hil.targets.base import FcTarget, FcTargetError, TargetOptions, make_target
+from hil.bench.pacing import Pacing, make_pacing
+from hil.record.provenance import open_run_recording
+from hil.record.recorder import McapRecorder, RecordingError
+from hil.gcs.telemetry import TelemetryDecoder
+from hil.record.tlog import TlogWriter
+from hil.gcs.vehicle import GcsPeer, make_client
 
 
 BATTERY_STATUS_HZ = 10.0   # the power module's report to the FC, as a battery monitor samples

@@ -29,9 +29,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges.link import Link, PeerUnreachable, open_link
 from sim_server.stand import StandConfig
 
-from .bench import Bench, BenchConfig
-from .flight_controllers import check_target_spec
-from .vehicle import BenchPort, GcsPeer, register_client
+from hil.bench.bench import Bench, BenchConfig
+from hil.targets.base import check_target_spec
+from hil.gcs.vehicle import BenchPort, GcsPeer, register_client
 
 # frames that belong to the bench on a shared port, never routed to a ground station
 _HIL_ONLY = {mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, mavlink.MAVLINK_MSG_ID_HIL_SENSOR,
@@ -153,9 +153,9 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     `--fc sitl-json[:HOST[:PORT]]`, default 127.0.0.1:9002. SITL paces the physics: one step per
     servo frame, so there is no clock here. Recorded into cfg.out_dir/run.mcap."""
     from sim_server.plant import Plant
-    from hil.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
+    from hil.targets.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
     from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
-    from .provenance import open_run_recording
+    from hil.record.provenance import open_run_recording
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")
     host = host or "127.0.0.1"

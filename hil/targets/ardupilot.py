@@ -21,12 +21,12 @@ from pathlib import Path
 
 from bridges.link import Link, LinkError, open_link
 
-from .flight_controllers import (FcLinks, FcTarget, FcTargetError, TargetOptions, claim_instance, find_firmware,
+from hil.targets.base import (FcLinks, FcTarget, FcTargetError, TargetOptions, claim_instance, find_firmware,
                                  firmware_params,
                                  process_health, register_target, stop_process)
-from .sitl_json import DEFAULT_SERVO_MAP
+from hil.targets.sitl_json import DEFAULT_SERVO_MAP
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHARED_BINARY = ROOT.parent / "shared" / "ardupilot" / "arducopter"
 PARAMS = ROOT / "fixtures" / "ardupilot" / "doublebee_bicopter.parm"
 SITL_DEFAULTS = "copter-sitl-defaults.parm"   # ArduPilot's own, shipped beside the binary

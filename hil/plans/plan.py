@@ -31,14 +31,14 @@ from bridges.mavlink_hil import Mode
 
 from sim_server.stand import StandConfig
 
-from .analysis import hf_rms, overshoot, rms, settle_time_s, step_response, window
-from .fault_injector import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
-from .pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
+from hil.plans.analysis import hf_rms, overshoot, rms, settle_time_s, step_response, window
+from hil.bench.faults import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
+from hil.plans.pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
 
 if TYPE_CHECKING:
     from sim_server.physics import GroundTruth
 
-    from .bench import Bench
+    from hil.bench.bench import Bench
 
 __all__ = [
     "Mode", "CopterMode", "Px4Mode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",

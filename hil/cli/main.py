@@ -11,7 +11,7 @@ import tempfile
 from pathlib import Path
 
 PLAN_DIR = Path("test_plans")
-PROJECT_PLANS = Path(__file__).resolve().parent.parent / "test_plans"  # when run from elsewhere
+PROJECT_PLANS = Path(__file__).resolve().parents[2] / "test_plans"  # when run from elsewhere
 
 
 def resolve_plan(arg: str) -> str:
@@ -93,25 +93,25 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .benchmark import format_realtime_report, format_report, run_benchmark, run_realtime_benchmark
+    from hil.cli.benchmark import format_realtime_report, format_report, run_benchmark, run_realtime_benchmark
     kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
     if args.campaign:
-        from .benchmark import format_campaign_report, run_campaign_benchmark
+        from hil.cli.benchmark import format_campaign_report, run_campaign_benchmark
         print(format_campaign_report(run_campaign_benchmark(Path(args.campaign))))
         return 0
     if args.no_fc and not args.realtime:
         print("hil bench: --no-fc measures the bench alone in real time; add --realtime", file=sys.stderr)
         return 2
     if args.no_fc:
-        from .benchmark import format_realtime_alone_report, run_realtime_alone
+        from hil.cli.benchmark import format_realtime_alone_report, run_realtime_alone
         print(format_realtime_alone_report(run_realtime_alone(sim_s=args.seconds or 60.0, **kw)))
         return 0
     if args.realtime:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
         print(format_realtime_report(run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
         return 0
-    from . import benchmark as bm
-    from .flight_controllers import make_target
+    from hil.cli import benchmark as bm
+    from hil.targets.base import make_target
     # what a lockstep run measures depends on how the target is paced (hil/pacing.py)
     run, fmt, seconds = {"sitl-json": (bm.run_sitl_benchmark, bm.format_sitl_report, 20.0),  # SITL paces itself
                          "lockstep-free-start": (bm.run_free_start_benchmark, bm.format_free_start_report, 30.0),
@@ -122,7 +122,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from .campaign import load_campaign, run_campaign
+    from hil.campaign.runner import load_campaign, run_campaign
     c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
     out = Path(args.resume or args.out)
     summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=bool(args.resume),
@@ -140,7 +140,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .view import convert
+    from hil.inspect.view import convert
     if not Path(args.mcap).is_file():
         print(f"hil view: {args.mcap}: no such file", file=sys.stderr)
         return 2
@@ -153,13 +153,13 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .replay import replay_recording, replay_scenario
+    from hil.scenario.replay import replay_recording, replay_scenario
     say = lambda line: print(line, flush=True)
     out = Path(args.out)
     src = Path(args.source)
     if src.suffix == ".tlog":  # a scenario of the log's pilot inputs, then that scenario
         import yaml
-        from .tlog import scenario_from_tlog
+        from hil.record.tlog import scenario_from_tlog
         out.mkdir(parents=True, exist_ok=True)
         sc_path = out / f"{src.stem}.scenario.yaml"
         sc_path.write_text(yaml.safe_dump(scenario_from_tlog(src, start_pitch_deg=args.start_pitch_deg,
@@ -176,12 +176,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_paper_table(args: argparse.Namespace) -> int:
-    from .paper_table import main_paper_table
+    from hil.plans.paper_table import main_paper_table
     return main_paper_table(Path(args.report), Path(args.out) if args.out else None)
 
 
 def _serve_config(args: argparse.Namespace, fc: str):
-    from .serve import ServeConfig
+    from hil.cli.serve import ServeConfig
     return ServeConfig(fc=fc, out_dir=Path(args.out), gcs_url=getattr(args, "gcs", ServeConfig.gcs_url),
                        api_url=getattr(args, "api", ServeConfig.api_url), seed=args.seed,
                        vehicle_path=Path(args.vehicle) if args.vehicle else None, pitch_deg=args.pitch_deg,
@@ -206,13 +206,13 @@ def _stand_config(args: argparse.Namespace):
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from .serve import serve
+    from hil.cli.serve import serve
     return serve(_serve_config(args, args.fc), say=lambda line: print(line, flush=True))
 
 
 def cmd_sitl_json(args: argparse.Namespace) -> int:
     """`hil sitl-json` = `hil serve --fc sitl-json:HOST:PORT`."""
-    from .serve import serve
+    from hil.cli.serve import serve
     return serve(_serve_config(args, f"sitl-json:{args.host}:{args.port}"), say=lambda line: print(line, flush=True))
 
 
@@ -317,8 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     from bridges.link import LinkError
     from bridges.signing import SigningError
     from sim_server.vehicle import ConfigError
-    from .bench import FcLinkError
-    from .flight_controllers import FcTargetError
+    from hil.bench.bench import FcLinkError
+    from hil.targets.base import FcTargetError
     try:
         return args.func(args)
     except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError, ValueError) as exc:  # CampaignError too

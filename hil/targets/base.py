@@ -186,7 +186,7 @@ def register_target(name: str) -> Callable:
 
 
 # targets in modules of their own, imported when first asked for
-_LAZY_TARGETS = {"ardupilot-sitl": "hil.ardupilot", "px4-sitl": "hil.px4"}
+_LAZY_TARGETS = {"ardupilot-sitl": "hil.targets.ardupilot", "px4-sitl": "hil.targets.px4"}
 
 
 def check_target_spec(spec: str) -> Callable[[str, Path, TargetOptions], FcTarget]:

@@ -17,11 +17,11 @@ import pytest
 from bridges.signing import SigningConfig, SigningError
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
-from .bench import Bench, BenchConfig
-from .flight_controllers import FcTargetError, check_target_spec, make_target
-from .fault_injector import PlannedFault, fault_from_spec
-from .html_report import write_html_report, write_traces
-from .record import Measurement, PlanRecord, write_junit, write_report
+from hil.bench.bench import Bench, BenchConfig
+from hil.targets.base import FcTargetError, check_target_spec, make_target
+from hil.bench.faults import PlannedFault, fault_from_spec
+from hil.inspect.html_report import write_html_report, write_traces
+from hil.record.results import Measurement, PlanRecord, write_junit, write_report
 
 RECORDS = pytest.StashKey[list]()
 RECORD_ATTR = "hil_plan_record"  # a report attribute: xdist serialises the report's __dict__

@@ -30,7 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
-from .vehicle import (PARAM_TIMEOUT_S, STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError,
+from hil.gcs.vehicle import (PARAM_TIMEOUT_S, STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError,
                       register_client)
 
 WALL_TIMEOUT_S = 2.0   # MAVSDK's threads answer in well under a millisecond; this is for a stuck core

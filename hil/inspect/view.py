@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .runfile import RunData, axle_tilt_deg, mode_names, read_run, roll_yaw_deg
+from hil.record.runfile import RunData, axle_tilt_deg, mode_names, read_run, roll_yaw_deg
 
 APP_ID = "doublebee_hil"
 TIMELINE = "sim_time"

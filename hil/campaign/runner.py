@@ -35,7 +35,7 @@ from typing import Any, Callable, ClassVar, Iterable
 
 import yaml
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 RUN_TIMEOUT_S = 1800.0   # wall time for one plan run: a bench that hangs fails its run, not the campaign
 KNOWN_FIELDS = {"name", "plans", "seeds", "variants", "min_pass_rate", "fc"}
 VARIANT_FIELDS = {"vehicle", "params", "faults"}
@@ -132,9 +132,9 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
     """Load and check a campaign file; `plans` (a pattern) and `seeds` (`A-B`) narrow it."""
     from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, read_vehicle_table, vehicle_from_table
     from ci.params import PARAM_DEFS
-    from .cli import resolve_plans
-    from .fault_injector import fault_from_spec
-    from .flight_controllers import FIRMWARE_PARAM, FcTargetError, LoopbackFc, make_target
+    from hil.cli.main import resolve_plans
+    from hil.bench.faults import fault_from_spec
+    from hil.targets.base import FIRMWARE_PARAM, FcTargetError, LoopbackFc, make_target
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())
@@ -364,7 +364,7 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
             if tty:
                 print(file=sys.stderr)
             ray.shutdown()
-    from .campaign_report import write_results
+    from hil.campaign.report import write_results
     return write_results(c, [records[s.key] for s in specs], out)
 
 

@@ -31,10 +31,10 @@ from bridges.link import LOCKSTEP_SPIN_S
 from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
-from .bench import Bench, BenchConfig
-from .pacing import FreeRunLockstepPacing, RealtimePacing
-from .pilot import stand_up_and_arm
-from .floor import lockstep_floor, realtime_floor
+from hil.bench.bench import Bench, BenchConfig
+from hil.bench.pacing import FreeRunLockstepPacing, RealtimePacing
+from hil.plans.pilot import stand_up_and_arm
+from hil.cli.floor import lockstep_floor, realtime_floor
 
 FLOOR_PERIODS = 4000
 
@@ -70,7 +70,7 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         mcap_bytes = b.mcap_path.stat().st_size
         # the same run with the recorder off: what recording costs per period, measured here
         quiet = full_stack(vehicle_path, sim_s, out / "no_recording", fc, record=False)
-        from .view import convert
+        from hil.inspect.view import convert
         view = convert(b.mcap_path, out / "run.rrd")
         floors.append((lockstep_floor(b.physics, FLOOR_PERIODS // 2),
                        lockstep_floor(b.physics, FLOOR_PERIODS // 2, spin_s=LOCKSTEP_SPIN_S)))
@@ -212,7 +212,7 @@ def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE
     master, slave = os.openpty()
     tty.setraw(slave, termios.TCSANOW)
     slave_path = os.ttyname(slave)
-    peer = subprocess.Popen([sys.executable, "-m", "hil.echo_peer", "--fd", str(master)], pass_fds=(master,),
+    peer = subprocess.Popen([sys.executable, "-m", "hil.cli.echo_peer", "--fd", str(master)], pass_fds=(master,),
                             stdin=subprocess.DEVNULL)
     os.close(master)
     try:
@@ -257,7 +257,7 @@ SITL_SPEEDUPS = (1, 5, 10, 100)
 def run_campaign_benchmark(campaign: Path, plans: str | None = None, seeds: str = "1-4") -> dict:
     """The same slice of a campaign (its first plan unless told, seeds 1-4) with one Ray worker
     and with two, in the same run: runs per minute each, and the ratio (the scaling here)."""
-    from .campaign import load_campaign, run_campaign
+    from hil.campaign.runner import load_campaign, run_campaign
     c = load_campaign(campaign, plans=plans, seeds=seeds)
     if plans is None:
         c = dataclasses.replace(c, plans=c.plans[:1])

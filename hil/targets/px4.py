@@ -26,11 +26,11 @@ from pathlib import Path
 
 from bridges.link import Link, open_link
 
-from .flight_controllers import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, claim_instance, find_firmware,
+from hil.targets.base import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, claim_instance, find_firmware,
                                  firmware_params,
                                  process_health, register_target, stop_process)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHARED_DIR = ROOT.parent / "shared" / "px4"
 SIM_BASE_PORT = 4560        # simulator_mavlink's TCP port, + instance
 GCS_BASE_PORT = 18570       # PX4's ground-station MAVLink, UDP, + instance

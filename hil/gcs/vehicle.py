@@ -140,7 +140,7 @@ def register_client(name: str) -> Callable:
 
 
 # clients in modules of their own, imported when first asked for: MAVSDK loads a native library
-_LAZY_CLIENTS = {"mavsdk": "hil.mavsdk_vehicle", "router": "hil.serve"}
+_LAZY_CLIENTS = {"mavsdk": "hil.gcs.mavsdk_vehicle", "router": "hil.cli.serve"}
 
 
 @register_client("replayer")

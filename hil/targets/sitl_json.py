@@ -38,12 +38,12 @@ from sim_server.physics import GROUND_TRUTH_LAYOUT, GroundTruth, ground_truth_fr
 from sim_server.plant import SENSOR_LAYOUT, Plant
 from sim_server.stand import Stand, StandConfig
 
-from .recorder import McapRecorder
+from hil.record.recorder import McapRecorder
 
 MAGIC_16, MAGIC_32 = 18458, 29569
 _PKT_16 = struct.Struct("<HHI16H")
 _PKT_32 = struct.Struct("<HHI32H")
-DEFAULT_SERVO_MAP = Path(__file__).resolve().parent.parent / "fixtures" / "sitl" / "servo_map.toml"
+DEFAULT_SERVO_MAP = Path(__file__).resolve().parents[2] / "fixtures" / "sitl" / "servo_map.toml"
 PLACEHOLDER_US = 1000  # what SITL sends on every channel until its outputs are ready
 
 

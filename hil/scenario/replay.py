@@ -22,8 +22,8 @@ from typing import Callable
 from sim_server.power import usable_energy_wh
 from sim_server.stand import StandConfig
 
-from .bench import Bench, BenchConfig
-from .scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
+from hil.bench.bench import Bench, BenchConfig
+from hil.scenario.scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
 
 FIELDS = ["name", "label", "mode", "t_start_s", "duration_s", "mean_power_w", "peak_power_w", "energy_wh",
           "charge_mah", "min_voltage_v"]
@@ -182,7 +182,7 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
                      params: list[str] = (), say: Callable[[str], None] = print) -> ReplayResult:
     """Re-drive a recorded run: the ground station's frames, byte for byte, on the sim periods
     they were sent in, and the world events (place, hold, release) at theirs."""
-    from .runfile import read_run
+    from hil.record.runfile import read_run
     from bridges.mavlink_hil import Mode
     rec = read_run(path)
     meta = rec.metadata.get("run", {})
@@ -258,7 +258,7 @@ def _world_event(bench: Bench, e: dict) -> None:
 def _gcs_schedule(path: Path) -> dict[int, list[bytes]]:
     """The ground station's frames of a recording, by the sim time (us) of the period they went in
     (a cut-off recording: what it has)."""
-    from .runfile import iter_messages
+    from hil.record.runfile import iter_messages
     out: dict[int, list[bytes]] = {}
     for _, log_time_ns, data in iter_messages(path, ["/gcs/mavlink/tx"]):
         out.setdefault(round(log_time_ns / 1000), []).append(data)

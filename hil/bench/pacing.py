@@ -40,10 +40,10 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import sched
 from bridges.link import LOCKSTEP_SPIN_S, Link, LinkClosedError, LinkError, Wait
 
-from .sitl_json import SitlJsonServer, SitlRateError
+from hil.targets.sitl_json import SitlJsonServer, SitlRateError
 
 if TYPE_CHECKING:
-    from .bench import Bench
+    from hil.bench.bench import Bench
 
 _HIL_ACTUATOR_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 NO_CONTROLS = [0.0] * 16  # no FC: no PWM, the propellers' ESCs stop

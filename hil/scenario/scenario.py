@@ -34,7 +34,7 @@ import yaml
 from bridges.mavlink_hil import Mode
 from sim_server.vehicle import ConfigError
 
-from .pilot import GYRO_CAL_S, AltitudePilot
+from hil.plans.pilot import GYRO_CAL_S, AltitudePilot
 
 STICKS = ("roll", "pitch", "throttle", "yaw")
 

@@ -15,8 +15,8 @@ from bridges.mavlink_hil import Mode
 if TYPE_CHECKING:  # for annotations only: importing the pilot (and hil.plan) loads no MuJoCo
     from sim_server.physics import GroundTruth
 
-    from .bench import Bench
-    from .vehicle import GroundStation
+    from hil.bench.bench import Bench
+    from hil.gcs.vehicle import GroundStation
 
 GYRO_CAL_S = 1.2  # held still this long after boot, the FC's gyro calibration is done
 
@@ -50,7 +50,7 @@ def arm_when_ready(bench: "Bench", vehicle: "GroundStation", mode: int, timeout_
     down, select `mode` and try to arm once a second of sim time until its pre-arm checks
     pass (ArduCopter's EKF, gyros and GPS settle in 20-30 s of sim time after boot). Returns
     the sim time at which it armed; TimeoutError with its last STATUSTEXT otherwise."""
-    from .vehicle import VehicleCommandError
+    from hil.gcs.vehicle import VehicleCommandError
     t0 = bench.time_s
     bench.run_until(lambda: getattr(vehicle, "heartbeats", 1) > 0, timeout_s, "the FC's first HEARTBEAT")
     vehicle.set_sticks(throttle=0.0)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .runfile import RunData, axle_tilt_deg, mode_names, read_run
+from hil.record.runfile import RunData, axle_tilt_deg, mode_names, read_run
 
 MODE_COLORS = {0: "#eeeeee", 1: "#d8ecd8", 2: "#d8e4f4", 3: "#f6e6c8", 4: "#f4d8d8"}
 MODE_NAMES = {0: "IDLE", 1: "GROUND", 2: "DECOUPLED", 3: "TRANSITION", 4: "AERIAL"}

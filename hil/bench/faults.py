@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 from bridges.faults import FaultyLink, LinkFaults
 
 if TYPE_CHECKING:
-    from .bench import Bench
+    from hil.bench.bench import Bench
 
 
 class Fault(ABC):
@@ -183,7 +183,7 @@ class CanBusFault(Fault):
         return self.BUS_OFF_ERRORS if self.kind == "bus_off" else self.count
 
     def start(self, bench: "Bench") -> None:
-        from .bench import FcLinkError
+        from hil.bench.bench import FcLinkError
         assert bench._can_hub is not None
         try:
             bench._can_hub.error_frames(self.errors)

@@ -1,0 +1,2 @@
+"""Campaigns (`hil campaign`): plans x seeds x variants as Ray tasks, and their report.
+May import hil.plans, hil.bench and the rooms below them; Ray only inside the runner."""

@@ -1,0 +1,4 @@
+"""`python -m hil.cli`: the command line, as `hil`."""
+from hil.cli.main import main
+
+raise SystemExit(main())

@@ -42,6 +42,42 @@ class Mode(enum.IntEnum):
         """DO_SET_MODE's param2 (custom mode) and param3 (custom sub-mode)."""
         return int(self), 0
 
+
+class CopterMode(enum.IntEnum):
+    """ArduCopter's flight modes, as its HEARTBEAT.custom_mode and DO_SET_MODE's custom mode
+    (ArduCopter/mode.h; `vehicle.custom_mode` is the raw value heard)."""
+    STABILIZE = 0
+    ACRO = 1
+    ALT_HOLD = 2
+    AUTO = 3
+    GUIDED = 4
+    LOITER = 5
+    RTL = 6
+    LAND = 9
+
+    @property
+    def do_set_mode(self) -> tuple[int, int]:
+        """DO_SET_MODE's param2 (custom mode) and param3 (custom sub-mode)."""
+        return int(self), 0
+
+
+class Px4Mode(enum.IntEnum):
+    """PX4's flight modes as its HEARTBEAT.custom_mode carries them: the main mode in bits 16-23,
+    the sub-mode (of AUTO) in bits 24-31 (PX4's px4_custom_mode.h); DO_SET_MODE takes them apart."""
+    MANUAL = 1 << 16
+    ALTCTL = 2 << 16
+    POSCTL = 3 << 16
+    AUTO_LOITER = 4 << 16 | 3 << 24
+    AUTO_RTL = 4 << 16 | 5 << 24
+    AUTO_LAND = 4 << 16 | 6 << 24
+    ACRO = 5 << 16
+    STABILIZED = 7 << 16
+
+    @property
+    def do_set_mode(self) -> tuple[int, int]:
+        return (int(self) >> 16) & 0xFF, (int(self) >> 24) & 0xFF
+
+
 # HIL_SENSOR.fields_updated: accel (0-2), gyro (3-5), mag (6-8), abs_pressure (9),
 # pressure_alt (11), temperature (12). No airspeed sensor, so diff_pressure (10) is never set.
 FIELDS_ACCEL = 0b111

@@ -1,12 +1,12 @@
-"""DoubleBee HIL bench. `from hil import ...` is the plan API (hil/plan.py): what test plans
-import, and all they import besides the standard library and pytest.
+"""DoubleBee HIL bench. `from hil import ...` is the plan API (hil/plans/plan.py): what test
+plans import, and all they import besides the standard library and pytest.
 
-`import hil` stays cheap (the CLI and every `hil.*` module pass through here): the plan API's
-names are loaded from hil.plan on first use (PEP 562), not when the package is imported.
+`import hil` stays cheap (every `hil.*` module passes through here): the plan API's names are
+loaded from hil.plans.plan on first use (PEP 562), not when the package is imported.
 """
 TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (type checkers read it as such)
 
-# the same list as hil.plan.__all__ (tests/test_plan_api.py checks it)
+# the same list as hil.plans.plan.__all__ (tests/test_plan_api.py checks it)
 __all__ = [
     "Mode", "CopterMode", "Px4Mode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
@@ -18,6 +18,7 @@ __all__ = [
 
 def __getattr__(name: str) -> object:
     if name in __all__:
+        # heavy optional: the plan API loads pymavlink and the fault layer; `import hil.record` need not
         from hil.plans import plan
         value = getattr(plan, name)
         globals()[name] = value  # once: later look-ups are plain attributes
@@ -30,8 +31,7 @@ def __dir__() -> list:
 
 
 if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
-    from hil.plans.plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode, FcRestart,
-                       LinkFault, Px4Mode, LinkFaults, SensorFault, MavCmd, MavResult, Mode, StandConfig, arm_when_ready,
-                       hf_rms, overshoot, period_s,
-                       pitch_deg, rms, roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s,
-                       truth, window)
+    from hil.plans.plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode,
+                                FcRestart, LinkFault, LinkFaults, MavCmd, MavResult, Mode, Px4Mode, SensorFault,
+                                StandConfig, arm_when_ready, hf_rms, overshoot, period_s, pitch_deg, rms,
+                                roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s, truth, window)

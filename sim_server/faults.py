@@ -19,10 +19,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .gps import GpsFix
+if TYPE_CHECKING:  # for annotations: the fault layer loads no MuJoCo (`from hil import SensorFault`)
+    from .gps import GpsFix
 from .sensors import Row
 
 SENSORS = ("imu", "mag", "baro", "range", "gps")

@@ -41,15 +41,15 @@ def test_faults_can_bus(bench, vehicle, measure):
     timeout_s = vehicle.get_param("CAN_NODE_TIMEOUT")  # asked first: the answer takes periods
     assert BUS_OFF_S < timeout_s  # the premise: the nodes come back before the FC gives them up
     n = len(vehicle.status_texts)
-    seen_before = bench.can_nodes.rx.stats.error_frames
+    seen_before = bench.can.nodes.rx.stats.error_frames
     bench.inject(CanBusFault("bus_off", down_s=BUS_OFF_S))
-    with bench.trace(lambda b: (abs(pitch_deg(b)), list(b.can_nodes.wheel_duty))) as tr:
+    with bench.trace(lambda b: (abs(pitch_deg(b)), list(b.can.nodes.wheel_duty))) as tr:
         took = bench.run_until(lambda: _reports(vehicle, n), 0.5, "the FC reporting the bus-off's error frames")
         bench.run_for(BUS_OFF_S + 2.5)
     measure("bus_off_errors_reported_after_s", took, "s", high=2 * period)
     measure("bus_off_errors_reported", _reports(vehicle, n)[0][0], "frames", low=CanBusFault.BUS_OFF_ERRORS,
             high=CanBusFault.BUS_OFF_ERRORS)
-    measure("error_frames_seen_by_the_nodes", bench.can_nodes.rx.stats.error_frames - seen_before, "frames",
+    measure("error_frames_seen_by_the_nodes", bench.can.nodes.rx.stats.error_frames - seen_before, "frames",
             low=CanBusFault.BUS_OFF_ERRORS, high=CanBusFault.BUS_OFF_ERRORS)
     # the wheel drivers' watchdog: driving until command_timeout_s, then stopped until the bus is back
     t_fault = tr[0][0] - period

@@ -25,7 +25,7 @@ def test_faults_fc_restart(bench, vehicle, measure):
     t0 = time_s(bench)
     bench.inject(FcRestart(DOWN_S))
     pitch = lambda b: abs(pitch_deg(b))
-    with bench.trace(lambda b: (list(b.can_nodes.wheel_duty), pitch(b))) as tr:
+    with bench.trace(lambda b: (list(b.can.nodes.wheel_duty), pitch(b))) as tr:
         bench.run_for(CAUGHT_AFTER_S)
         bench.hold_at_pitch(0.0)  # a hand catches it and holds it upright while the FC boots
         bench.run_until(lambda: vehicle.last_heartbeat_s > t0, DOWN_S + 1.0, "the restarted FC's HEARTBEAT")

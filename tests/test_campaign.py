@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.campaign.runner import ROOT, CampaignError, load_campaign, quantile, run_campaign, wilson
+from hil.campaign.model import CampaignError, load_campaign, quantile, wilson
+from hil.campaign.runner import ROOT, run_campaign
 from hil.campaign.report import write_results
 
 SMALL = """
@@ -268,6 +269,6 @@ def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
     assert fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}) == "px4-sitl:EKF2_NOAID_TOUT=2000000.0"
     assert fc_spec("ardupilot-sitl:/opt/arducopter", {"ATC_RAT_PIT_P": 0.12, "MOT_SPIN_MIN": 0.1}) == \
         "ardupilot-sitl:/opt/arducopter,ATC_RAT_PIT_P=0.12,MOT_SPIN_MIN=0.1"
-    from hil.targets.base import make_target
+    from hil.targets.registry import make_target
     t = make_target(fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}), Path("/tmp"))
     assert t.params["EKF2_NOAID_TOUT"] == "2000000"  # PX4's integer, as PX4_PARAM_EKF2_NOAID_TOUT

@@ -46,7 +46,7 @@ def test_a_silent_wheel_node_is_reported_and_the_fc_disarms(make_bench):
     b = make_bench()
     ground_scenario(b, 1.0)
     assert b.vehicle.armed
-    b.can_nodes.silence("wheel_left")
+    b.can.nodes.silence("wheel_left")
     t0 = b.physics.time_s
     b.run_until(lambda: any("CAN node 13 lost" in t for t in b.vehicle.status_texts), 5.0, "node-loss report")
     detect_s = b.physics.time_s - t0
@@ -93,7 +93,7 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
     b = Bench(BenchConfig(out_dir=tmp_path / "real", real_can_nodes=("tilt_left",))).start()
     player = None
     try:
-        spec = ",".join(f"{k}={v}" for k, v in b.can_nodes.bus_kwargs.items())
+        spec = ",".join(f"{k}={v}" for k, v in b.can.nodes.bus_kwargs.items())
         player = subprocess.Popen([sys.executable, "-m", "bridges.can.play_node", "--bus", spec, "--node-id", "11",
                                    "--actuator-id", "0", "--offset-rad", "0.3", "--seconds", "60"],
                                   stdout=subprocess.PIPE, text=True)
@@ -105,10 +105,10 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
             b.run_for(0.01)
         assert player.stdout.readline().strip() == "on the bus"
         b.run_for(1.0)  # idle: the FC commands 0 tilt; the real servo reports 0 + 0.3 rad
-        b.run_until(lambda: 0 in b.can_nodes.measured_tilt_rad, 5.0, "a Status from the real node")
+        b.run_until(lambda: 0 in b.can.nodes.measured_tilt_rad, 5.0, "a Status from the real node")
         b.run_for(0.5)
         gt = b.plant.ground_truth()
-        assert b.can_nodes.measured_tilt_rad[0] == pytest.approx(0.3, abs=0.02)
+        assert b.can.nodes.measured_tilt_rad[0] == pytest.approx(0.3, abs=0.02)
         assert gt.tilt_rad[0] == pytest.approx(0.3, abs=0.05)   # the sim follows the measurement
         assert gt.tilt_rad[1] == pytest.approx(0.0, abs=0.02)   # the emulated right servo follows the FC
     finally:

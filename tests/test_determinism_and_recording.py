@@ -110,7 +110,7 @@ def test_an_fc_restart_loses_no_period_and_replays_the_same(make_bench):
         b.inject(FcRestart(0.3))
         b.run_for(0.6)
         assert b.target.proc.pid != pid and b.target.health() is None
-        assert b.dropped_while_fc_down > 0  # the pilot's stick keep-alive went nowhere
+        assert b.gcs.dropped_while_fc_down > 0  # the pilot's stick keep-alive went nowhere
         b.close()
         runs[name] = _messages(b.mcap_path)
     assert _digest(runs["a"]) == _digest(runs["b"]), _first_difference(runs["a"], runs["b"])

@@ -309,7 +309,8 @@ def test_a_stuck_servo_outranks_the_gcs_failsafe():
 
 
 def test_killing_a_real_fc_or_an_unstarted_one_is_a_clear_error(tmp_path):
-    from hil.targets.base import FcTargetError, make_target
+    from hil.targets.base import FcTargetError
+    from hil.targets.registry import make_target
     serial = make_target("serial:/dev/ttyACM9,921600", tmp_path)
     with pytest.raises(NotImplementedError, match="serial /dev/ttyACM9"):
         serial.kill()

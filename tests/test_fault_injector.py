@@ -56,7 +56,7 @@ def test_a_bad_fault_is_refused_at_once_and_changes_nothing(make_bench, fault, w
     with pytest.raises(ValueError, match=why):
         b.inject(fault)
     assert not b.faults.active and not b.sensor_faults.active and b.plant.actuator_faults[0] == (1.0, 1.0)
-    assert b.fc_up
+    assert b.life.up
 
 
 def test_scheduling_in_the_past_or_for_no_time_is_refused(make_bench):
@@ -82,9 +82,9 @@ def test_a_restart_is_not_ended_by_hand(make_bench):
     b = make_bench("restart")
     ground_scenario(b, 0.05)
     r = b.inject(FcRestart(0.1))
-    assert not b.fc_up and r not in b.faults.active
+    assert not b.life.up and r not in b.faults.active
     b.run_for(0.2)
-    assert b.fc_up
+    assert b.life.up
 
 
 def test_gps_faults_act_on_the_fix_the_bench_sends(make_bench):

@@ -35,7 +35,7 @@ def test_fc_runs_in_its_own_process_on_a_pty(make_bench):
     b = make_bench()
     proc = b.target.proc
     assert proc.pid != os.getpid() and proc.poll() is None
-    assert b.endpoint.link.url.startswith("pty:/dev/pts/")
+    assert b.fc.endpoint.link.url.startswith("pty:/dev/pts/")
     ground_scenario(b, 0.5)
     assert b.vehicle.heartbeats >= 1 and b.vehicle.armed
 
@@ -43,7 +43,7 @@ def test_fc_runs_in_its_own_process_on_a_pty(make_bench):
 def test_killing_the_fc_fails_with_the_link_named_and_keeps_the_recording(make_bench):
     b = make_bench()
     ground_scenario(b, 1.0)
-    link_url = b.endpoint.link.url
+    link_url = b.fc.endpoint.link.url
     os.kill(b.target.proc.pid, signal.SIGKILL)
     b.target.proc.wait()
     with pytest.raises(FcLinkError) as err:
@@ -157,7 +157,7 @@ def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_be
     detected_s = b.physics.time_s - t_stop
     print(f"\nstall detected {detected_s * 1e3:.1f} ms of sim time after the FC stopped")
     assert detected_s <= 0.1 + 0.01, str(e.value)
-    assert b.endpoint.link.url in str(e.value)
+    assert b.fc.endpoint.link.url in str(e.value)
 
 
 def test_a_machine_pause_longer_than_the_stall_limit_is_not_a_stall(make_bench):

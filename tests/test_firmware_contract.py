@@ -55,7 +55,7 @@ def test_static_parts_match_the_code(contract):
     outputs = load_vehicle().outputs  # the bench reads the emulated FC's outputs by the vehicle file's map
     for name, chans in contract["channels"].items():
         assert [outputs.index_of(f"{name}_{side}") for side in ("left", "right")] == chans
-    from hil.bench.bench import SIM_STREAMS
+    from hil.bench.schedule import SIM_STREAMS
     assert set(contract["hil_link"]["sim_streams_on_request"]) == set(SIM_STREAMS.values())
     assert contract["modes"] == {m.name: int(m) for m in hil.Mode}
     assert contract["mavlink"]["fc_compid"] == hil.FC_COMPONENT_ID and contract["mavlink"]["sim_compid"] == hil.SIM_COMPONENT_ID
@@ -146,7 +146,7 @@ def test_connect_requests_commands_and_ping(contract, make_bench):
     for name in g["connect_requests"]:
         v.command(mavlink.MAV_CMD_REQUEST_MESSAGE, getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
     v.command(mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
-    b.queue(mavlink.MAVLink_ping_message(123456, 7, 0, 0))
+    b.gcs.queue(mavlink.MAVLink_ping_message(123456, 7, 0, 0))
     b.run_for(0.01)
     got = {m.get_type() for m in heard}
     assert set(g["connect_requests"]) <= got
@@ -190,10 +190,10 @@ def test_hil_state_quaternion_on_request_in_frd_ned_at_whole_periods(make_bench)
     b.hold_at_pitch(math.radians(30.0))
     ask = lambda us: mavlink.MAVLink_command_long_message(0, 0, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                                           mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, us, 0, 0, 0, 0, 0)
-    b._hil_other(hil.RxFrame(ask(5000.0), b""))
+    b.fc.other(hil.RxFrame(ask(5000.0), b""))
     b.run_for(0.1)
-    b._hil_other(hil.RxFrame(ask(-1.0), b""))
-    t_stop = b.time_us
+    b.fc.other(hil.RxFrame(ask(-1.0), b""))
+    t_stop = b.clock.now_us
     b.run_for(0.05)
     b.close()
     mav = mavlink.MAVLink(None)

@@ -21,7 +21,7 @@ def test_param_protocol_lists_reads_and_sets_live(make_bench):
     v.set_param("GND_KP", -9.5)
     assert v.get_param("GND_KP") == -9.5
     n = len(v.status_texts)
-    b.queue(mavlink.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    b.gcs.queue(mavlink.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
     b.run_for(0.01)
     assert any("NO_SUCH_PARAM" in t for t in v.status_texts[n:])
 
@@ -63,7 +63,7 @@ def test_rc_override_drives_the_decoupled_pitch_set_point(make_bench):
     v.arm()
     v.on_period = lambda t_us: None  # no MANUAL_CONTROL: the RC override alone holds the sticks
     # throttle channel 1500 us = mid stick = pitch set-point 0 deg (upright)
-    b.queue(mavlink.MAVLink_rc_channels_override_message(1, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0))
+    b.gcs.queue(mavlink.MAVLink_rc_channels_override_message(1, 1, 1500, 1500, 1500, 1500, 0, 0, 0, 0))
     b.wait_and_maintain(lambda: math.degrees(b.physics.pitch_rad()), 0.0, 3.0, 1.0, 8.0, "upright on RC override")
     assert v.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
 

@@ -184,7 +184,7 @@ def test_a_corrupted_hil_link_in_real_time_is_survived_and_counted(make_bench):
     b = make_bench("faulty", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S, hil_link_faults=LinkFaults(corrupt=0.01, directions=("rx",)))
     stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(1.0)
-    st, fst = b.endpoint.stats, b.faulty_link.stats
+    st, fst = b.fc.endpoint.stats, b.fc.faulty["hil"].stats
     assert fst.bytes_corrupted > 100 and st.bad_frames > 0 and st.bad_bytes > 0
     assert st.frames_rx > 0.3 * b.timing.cycles  # about 40 % of the 60-byte replies arrive whole
     assert abs(math.degrees(b.physics.pitch_rad())) < 10  # still balancing on the intact ones
@@ -231,7 +231,7 @@ def test_real_time_with_link_latency_and_jitter_still_balances(make_bench):
     b.run_for(2.0)
     stale0, n0 = b.pacing.stale_commands, len(b.pacing.errors_s)
     b.run_for(1.0)
-    assert b.faulty_link.stats.chunks_delayed > 100
+    assert b.fc.faulty["hil"].stats.chunks_delayed > 100
     periods = len(b.pacing.errors_s) - n0
     assert b.pacing.stale_commands - stale0 == periods  # a delay longer than the window: never this period's
     assert abs(math.degrees(b.physics.pitch_rad())) < 10

@@ -159,7 +159,7 @@ def test_a_peer_that_closes_its_end_is_a_read_error_naming_the_link():
 
 def test_closing_the_deadline_link_stops_its_thread_before_its_fd_closes():
     """The thread polls the fd; closed after it, a reused fd number is never read."""
-    from hil.bench.pacing import DeadlineLink
+    from hil.bench.realtime import DeadlineLink
     link = PtyLink()
     peer = os.open(link.slave_path, os.O_RDWR | os.O_NOCTTY)
     w = hil_core.DeadlineWriter(link.fileno(), PERIOD_S, REPLY, name=link.url)

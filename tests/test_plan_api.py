@@ -86,7 +86,7 @@ def test_mavlink_names_are_the_dialects():
 
 
 def test_import_hil_loads_neither_the_sim_nor_the_wire():
-    code = ("import sys, hil; heavy = [m for m in ('mujoco', 'pymavlink', 'numpy', 'bridges', 'sim_server', 'hil.plan')"
+    code = ("import sys, hil; heavy = [m for m in ('mujoco', 'pymavlink', 'numpy', 'bridges', 'sim_server', 'hil.plans.plan')"
             " if m in sys.modules]; assert not heavy, heavy; "
             "from hil import Mode, truth, stand_up_and_arm; assert 'mujoco' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

@@ -21,7 +21,7 @@ needs_px4 = pytest.mark.skipif(PX4_DIR is None, reason="PX4 SITL not found; look
 def test_missing_px4_names_the_three_places_looked(tmp_path, monkeypatch):
     import hil.targets.px4
     monkeypatch.setenv("PX4_SITL_DIR", str(tmp_path / "env"))
-    monkeypatch.setattr(hil.px4, "SHARED_DIR", tmp_path / "shared")
+    monkeypatch.setattr(hil.targets.px4, "SHARED_DIR", tmp_path / "shared")
     target = Px4SitlFc(str(tmp_path / "given"), tmp_path)
     why = target.unavailable()
     assert why is not None and all(p in why for p in ("--fc " + str(tmp_path / "given"),
@@ -41,17 +41,17 @@ def test_real_px4_runs_in_lockstep_and_its_estimate_agrees_with_the_truth(make_b
     pacing = bench.pacing
     bench.run_until(lambda: pacing.replying, 60.0, "PX4's first HIL_ACTUATOR_CONTROLS")
     assert pacing.free_periods > 0  # PX4 answered only once its outputs existed, in wall time
-    rx = bench.endpoint.stats.frames_rx
+    rx = bench.fc.endpoint.stats.frames_rx
     bench.run_for(8.0)
     # lockstep: a reply every period (IMU_INTEG_RATE 400), each matched to its HIL_SENSOR
-    assert bench.endpoint.stats.frames_rx - rx >= 8.0 * 400
+    assert bench.fc.endpoint.stats.frames_rx - rx >= 8.0 * 400
     v = bench.vehicle
     assert v.heartbeats > 0 and not math.isnan(v.attitude.roll_rad)  # its GCS port heard the bench
     r, p = roll_pitch_deg(truth(bench))
     assert abs(math.degrees(v.attitude.roll_rad) - r) < 1.0     # aviation roll = the truth's roll
     assert abs(-math.degrees(v.attitude.pitch_rad) - p) < 1.0   # aviation pitch = minus the truth's
     # PX4 asked for HIL_STATE_QUATERNION at 200 Hz on connect, and logs it as its ground truth
-    assert bench.sim_streams[HSQ][0] == 5000
+    assert bench.schedule.streams[HSQ][0] == 5000
     gt = bench.target.shell("listener", "vehicle_attitude_groundtruth")
     q = [float(x) for x in re.search(r"q: \[([^]]+)\]", gt).group(1).split(",")]
     w, x, y, z = q  # body FRD -> NED
@@ -73,7 +73,7 @@ def test_real_px4_in_real_time_boots_free_then_answers_within_its_window(make_be
     """Real time over TCP: PX4's unanswered boot is neither a stall nor stale commands
     (FreeStartRealtimePacing); once it answers, its replies are matched within the PX4 target's
     reply window. How many land inside the window is a figure: `hil bench --realtime --fc px4-sitl`."""
-    from hil.bench.pacing import FreeStartRealtimePacing
+    from hil.bench.realtime import FreeStartRealtimePacing
     bench = make_bench(fc="px4-sitl", realtime=True, stall_timeout_s=1.0)
     pacing = bench.pacing
     assert isinstance(pacing, FreeStartRealtimePacing) and pacing.reply_window_s == bench.target.reply_window_s

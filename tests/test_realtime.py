@@ -14,7 +14,7 @@ from conftest import LENIENT_STALL_S, ground_scenario
 
 def test_realtime_loop_against_the_emulated_fc_without_lockstep(make_bench):
     b = make_bench("rt", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)
-    assert not b.pacing.lockstep and b.endpoint.link.url.startswith("pty:/dev/pts/")
+    assert not b.pacing.lockstep and b.fc.endpoint.link.url.startswith("pty:/dev/pts/")
     ground_scenario(b, 2.0)
     assert abs(math.degrees(b.physics.pitch_rad())) < 5.0  # balances on the latest command received
     periods = b.timing.cycles
@@ -77,7 +77,7 @@ def test_a_restarted_fc_in_real_time_boots_while_the_sim_runs_on(make_bench):
     pid = b.target.proc.pid
     b.inject(FcRestart(0.2))
     t0 = b.physics.time_s
-    b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
+    b.run_until(lambda: b.life.up, 10.0, "the restarted FC heard")
     boot_s = b.physics.time_s - t0  # sim time is wall time: the kill, 0.2 s, and the new process's start-up
     assert 0.2 <= boot_s < 8.0 and b.target.proc.pid != pid and b.target.health() is None
     replies = len(b.pacing.rtt_s)

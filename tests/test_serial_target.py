@@ -35,7 +35,7 @@ def test_serial_target_runs_real_time_against_a_device_path(tmp_path):
     fc = subprocess.Popen([sys.executable, "-m", "ci", "--link", fc_side.peer_url, "--realtime", "--gcs", "none"])
     try:
         b = Bench(BenchConfig(out_dir=tmp_path, fc=bench_side.slave_path + ",921600", stall_timeout_s=LENIENT_STALL_S)).start()
-        assert not b.pacing.lockstep and b.endpoint.link.url == f"serial:{bench_side.slave_path},921600"
+        assert not b.pacing.lockstep and b.fc.endpoint.link.url == f"serial:{bench_side.slave_path},921600"
         with b:
             b.hold_at_pitch(0.0)
             b.run_for(1.2)

@@ -53,13 +53,13 @@ def test_signed_links_work_and_unsigned_or_badly_signed_frames_are_rejected_and_
     # a ground station without the key: an unsigned disarm, then one signed with another key
     intruder = mavlink.MAVLink(None, 255, 190)
     unsigned = mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
-    b.queue_raw(unsigned.pack(intruder), 1)
+    b.gcs.queue_raw(unsigned.pack(intruder), 1)
     b.run_for(0.05)
     SigningConfig(hashlib.sha256(b"wrong").digest(), wall_clock=False).apply(intruder)
-    b.queue_raw(unsigned.pack(intruder), 1)
+    b.gcs.queue_raw(unsigned.pack(intruder), 1)
     b.run_for(0.05)
     assert b.vehicle.armed, "a frame without the key disarmed the FC"
-    assert b.endpoint.stats.unsigned_rejected == 0 and b.endpoint.stats.badsig_rejected == 0
+    assert b.fc.endpoint.stats.unsigned_rejected == 0 and b.fc.endpoint.stats.badsig_rejected == 0
     b.close()
     stats = b.fc_stats
     assert stats["gcs_rejected"] == [[1, 1]]  # the unsigned one and the badly signed one
@@ -79,7 +79,7 @@ def test_bench_rejects_an_fc_with_another_key(make_bench, tmp_path):
     try:
         with pytest.raises(FcLinkError, match="no HEARTBEAT on the HIL and GCS links.*2 frames rejected by signing"):
             b.start()
-        assert b.endpoint.stats.badsig_rejected >= 1
+        assert b.fc.endpoint.stats.badsig_rejected >= 1
     finally:
         b.close()
 
@@ -100,15 +100,15 @@ def _signed_restart(make_bench, key, name, **kw):
     stand_up_and_arm(b, pitch_deg=-20.0)
     b.run_for(0.3)
     b.inject(FcRestart(0.2))
-    b.run_until(lambda: b.fc_up, 10.0, "the restarted FC heard")
+    b.run_until(lambda: b.life.up, 10.0, "the restarted FC heard")
     assert b.vehicle.mode == Mode.IDLE and not b.vehicle.armed  # a new life: booted disarmed
     stand_up_and_arm(b, pitch_deg=-20.0)  # commands over the signed GCS link reach the new FC and are answered
     b.run_for(0.3)
     assert b.vehicle.mode == Mode.GROUND and b.vehicle.armed
     b.close()
     # nothing either side rejected: the new FC's timestamps went on past its previous life's
-    assert b.endpoint.stats.unsigned_rejected == 0 and b.endpoint.stats.badsig_rejected == 0
-    assert b.gcs.stats.unsigned_rejected == 0 and b.gcs.stats.badsig_rejected == 0
+    assert b.fc.endpoint.stats.unsigned_rejected == 0 and b.fc.endpoint.stats.badsig_rejected == 0
+    assert b.gcs.endpoint.stats.unsigned_rejected == 0 and b.gcs.endpoint.stats.badsig_rejected == 0
     assert b.fc_stats["unsigned_rejected"] == 0 and b.fc_stats["badsig_rejected"] == 0
     return b
 

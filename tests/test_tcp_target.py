@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from hil.targets.base import FcTargetError, make_target
+from hil.targets.base import FcTargetError
+from hil.targets.registry import make_target
 
 
 def _free_port() -> int:
@@ -29,10 +30,10 @@ def test_a_firmware_connecting_over_tcp_is_run_free_until_it_replies_then_in_loc
         # how many periods run free (none, if the reply is in by the first read) depends on the
         # firmware's wall time; PX4, which needs sim time before it answers, is tests/test_px4.py
         bench.run_until(lambda: pacing.replying, 60.0, "the firmware's first HIL_ACTUATOR_CONTROLS")
-        sent, replies = bench.endpoint.stats.frames_tx, bench.endpoint.stats.frames_rx
+        sent, replies = bench.fc.endpoint.stats.frames_tx, bench.fc.endpoint.stats.frames_rx
         bench.run_for(1.0)  # lockstep now: one reply a period, every one matched to its HIL_SENSOR
-        assert bench.endpoint.stats.frames_rx - replies >= 400
-        assert bench.vehicle.heartbeats > 0 and bench.endpoint.stats.frames_tx > sent
+        assert bench.fc.endpoint.stats.frames_rx - replies >= 400
+        assert bench.vehicle.heartbeats > 0 and bench.fc.endpoint.stats.frames_tx > sent
         bench.close()
         assert fc.wait(timeout=5) == 0  # the bench closed the link: a normal end
     finally:

@@ -1,9 +1,10 @@
 """One fault injector, one fault protocol: every fault the bench can inject goes through here.
 
 A fault is a small dataclass: where it acts (`target`), its parameters, and three steps the
-injector calls at sim times: `start(bench)`, `tick(bench)` at each period start while it is
-active, and `end(bench)`, which undoes it. `check(bench)` runs first, at injection, and
-refuses a bad fault with one line naming it, before anything has changed.
+injector calls at sim times on the period's parts (hil/bench/parts.py): `start(parts)`,
+`tick(parts)` at each period start while it is active, and `end(parts)`, which undoes it.
+`check(parts)` runs first, at injection, and refuses a bad fault with one line naming it,
+before anything has changed.
 
     fault = bench.inject(SensorFault("imu", "noise", 0.02))          # now, until ended
     bench.inject(CanNodeFault("wheel_left", "silent"), at_s=5.0)      # at 5 s of sim time
@@ -23,9 +24,12 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from bridges.faults import FaultyLink, LinkFaults
+from sim_server.faults import KINDS, SENSORS
 
-if TYPE_CHECKING:
-    from hil.bench.bench import Bench
+from hil.bench.errors import FcLinkError
+
+if TYPE_CHECKING:  # for annotations: the plan API's faults load no MuJoCo
+    from hil.bench.parts import Parts
 
 
 class Fault(ABC):
@@ -35,17 +39,17 @@ class Fault(ABC):
         """Refuse a fault whose own fields are wrong: ValueError naming the fault and why (no
         bench needed: a campaign file's faults are checked on loading)."""
 
-    def check(self, bench: "Bench") -> None:
+    def check(self, parts: Parts) -> None:
         """Refuse a fault this bench cannot take: ValueError naming the fault and why."""
         self.validate()
 
     @abstractmethod
-    def start(self, bench: "Bench") -> None: ...
+    def start(self, parts: Parts) -> None: ...
 
-    def tick(self, bench: "Bench") -> None:
+    def tick(self, parts: Parts) -> None:
         """At each period start while active; most faults act through the layer they set."""
 
-    def end(self, bench: "Bench") -> None:
+    def end(self, parts: Parts) -> None:
         raise ValueError(f"{self}: cannot be ended; it ends by itself")
 
     def fields(self) -> dict[str, Any]:
@@ -76,23 +80,22 @@ class SensorFault(Fault):
     value: float = 0.0
 
     def validate(self) -> None:
-        from sim_server.faults import KINDS, SENSORS  # here: `from hil import SensorFault` loads no MuJoCo
         _one_of("sensor fault: sensor", self.sensor, SENSORS)
         _one_of("sensor fault: kind", self.kind, KINDS)
         if not math.isfinite(self.value):
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: value must be finite, got {self.value!r}")
 
-    def check(self, bench: "Bench") -> None:
+    def check(self, parts: Parts) -> None:
         self.validate()
-        if bench.endpoint is None:
+        if parts.fc.endpoint is None:
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: the sensor models' faults act on the HIL "
-                             f"link's sensors, and {bench.target.describe()} has no HIL link")
+                             f"link's sensors, and {parts.target.describe()} has no HIL link")
 
-    def start(self, bench: "Bench") -> None:
-        bench.sensor_faults.set(self.sensor, self.kind, self.value)
+    def start(self, parts: Parts) -> None:
+        parts.sensor_faults.set(self.sensor, self.kind, self.value)
 
-    def end(self, bench: "Bench") -> None:
-        bench.sensor_faults.set(self.sensor, None)
+    def end(self, parts: Parts) -> None:
+        parts.sensor_faults.set(self.sensor, None)
 
 
 @dataclass
@@ -108,12 +111,12 @@ class ActuatorFault(Fault):
         if len(self.servo_stuck) != 2:
             raise ValueError(f"actuator fault: servo_stuck must be two flags, got {self.servo_stuck!r}")
 
-    def start(self, bench: "Bench") -> None:
-        bench.plant.set_actuator_faults((float(self.thrust_scale[0]), float(self.thrust_scale[1])),
+    def start(self, parts: Parts) -> None:
+        parts.plant.set_actuator_faults((float(self.thrust_scale[0]), float(self.thrust_scale[1])),
                                         (bool(self.servo_stuck[0]), bool(self.servo_stuck[1])))
 
-    def end(self, bench: "Bench") -> None:
-        bench.plant.set_actuator_faults()
+    def end(self, parts: Parts) -> None:
+        parts.plant.set_actuator_faults()
 
 
 @dataclass
@@ -132,17 +135,17 @@ class CanNodeFault(Fault):
         if not self.down_s > 0:
             raise ValueError(f"CAN fault {self.node} {self.kind}: down_s must be > 0, got {self.down_s!r}")
 
-    def check(self, bench: "Bench") -> None:
-        if bench.can_nodes is None:
-            raise ValueError(f"CAN fault {self.node} {self.kind}: no CAN bus on {bench.target.describe()}")
+    def check(self, parts: Parts) -> None:
+        if parts.can.nodes is None:
+            raise ValueError(f"CAN fault {self.node} {self.kind}: no CAN bus on {parts.target.describe()}")
         self.validate()
-        _one_of("CAN fault: node", self.node, [n.spec.name for n in bench.can_nodes.nodes])
+        _one_of("CAN fault: node", self.node, [n.spec.name for n in parts.can.nodes.nodes])
 
-    def start(self, bench: "Bench") -> None:
-        nodes = bench.can_nodes
+    def start(self, parts: Parts) -> None:
+        nodes = parts.can.nodes
         assert nodes is not None
         if self.kind == "reset":
-            nodes.reset(self.node, bench.time_us, self.down_s)
+            nodes.reset(self.node, parts.clock.now_us, self.down_s)
         elif self.kind == "silent":
             nodes.silence(self.node)
         else:
@@ -166,12 +169,12 @@ class CanBusFault(Fault):
         if not 0 < self.count <= 1000 or not self.down_s > 0:
             raise ValueError(f"CAN bus fault {self.kind}: count must be 1..1000 and down_s > 0")
 
-    def check(self, bench: "Bench") -> None:
-        if bench.can_nodes is None:
-            raise ValueError(f"CAN bus fault {self.kind}: no CAN bus on {bench.target.describe()}")
+    def check(self, parts: Parts) -> None:
+        if parts.can.nodes is None:
+            raise ValueError(f"CAN bus fault {self.kind}: no CAN bus on {parts.target.describe()}")
         self.validate()
-        if bench._can_hub is None:
-            raise ValueError(f"CAN bus faults need the bench's own CAN hub (loopback); {bench.target.describe()} "
+        if parts.can.hub is None:
+            raise ValueError(f"CAN bus faults need the bench's own CAN hub (loopback); {parts.target.describe()} "
                              f"has a real bus (error frames on a real bus need a hardware disruptor)")
 
     def fields(self) -> dict[str, Any]:  # as recorded: the error frames actually put on the bus
@@ -182,22 +185,21 @@ class CanBusFault(Fault):
     def errors(self) -> int:
         return self.BUS_OFF_ERRORS if self.kind == "bus_off" else self.count
 
-    def start(self, bench: "Bench") -> None:
-        from hil.bench.bench import FcLinkError
-        assert bench._can_hub is not None
+    def start(self, parts: Parts) -> None:
+        assert parts.can.hub is not None
         try:
-            bench._can_hub.error_frames(self.errors)
+            parts.can.hub.error_frames(self.errors)
         except (OSError, RuntimeError) as exc:  # the hub was stopped
             raise FcLinkError(f"CAN bus fault {self.kind!r}: {exc}") from exc
         if self.kind == "bus_off":
-            assert bench.can_nodes is not None
-            bench.can_nodes.bus_off(bench.time_us, self.down_s)
+            assert parts.can.nodes is not None
+            parts.can.nodes.bus_off(parts.clock.now_us, self.down_s)
 
 
 @dataclass
 class FcRestart(Fault):
     """The FC process is killed now and started again down_s of sim time later on the same
-    links, as after a watchdog reset or a brown-out (Bench docs: what the bench does meanwhile)."""
+    links, as after a watchdog reset or a brown-out (hil/bench/life.py: what the bench does meanwhile)."""
     target: ClassVar[str] = "fc"
     down_s: float = 1.0
     kind: str = field(default="restart", init=False)
@@ -206,9 +208,8 @@ class FcRestart(Fault):
         if not self.down_s > 0:
             raise ValueError(f"FC restart: down_s must be > 0, got {self.down_s!r}")
 
-    def start(self, bench: "Bench") -> None:
-        bench.target.kill()
-        bench._fc_down_until_s = bench.physics.time_s + self.down_s
+    def start(self, parts: Parts) -> None:
+        parts.life.kill(parts.plant.physics.time_s, self.down_s)
 
 
 @dataclass
@@ -226,31 +227,27 @@ class LinkFault(Fault):
                 raise ValueError(f"link fault {self.link}: {name} is a probability in 0..1, got "
                                  f"{getattr(self.faults, name)!r}")
 
-    def check(self, bench: "Bench") -> None:
+    def check(self, parts: Parts) -> None:
         self.validate()
-        if {"hil": bench.endpoint, "gcs": bench.gcs}[self.link] is None:
-            raise ValueError(f"no {self.link!r} link to inject a fault into ({bench.target.describe()})")
+        if {"hil": parts.fc.endpoint, "gcs": parts.gcs.endpoint}[self.link] is None:
+            raise ValueError(f"no {self.link!r} link to inject a fault into ({parts.target.describe()})")
 
     def fields(self) -> dict[str, Any]:
         return {"link": self.link, **{k: _plain(v) for k, v in vars(self.faults).items()}}
 
-    def start(self, bench: "Bench") -> None:
-        self._faulty(bench).faults = self.faults
+    def start(self, parts: Parts) -> None:
+        self._faulty(parts).faults = self.faults
 
-    def end(self, bench: "Bench") -> None:
-        self._faulty(bench).faults = LinkFaults()
+    def end(self, parts: Parts) -> None:
+        self._faulty(parts).faults = LinkFaults()
 
-    def _faulty(self, bench: "Bench") -> FaultyLink:
-        ep = bench.endpoint if self.link == "hil" else bench.gcs
+    def _faulty(self, parts: Parts) -> FaultyLink:
+        ep = parts.fc.endpoint if self.link == "hil" else parts.gcs.endpoint
         assert ep is not None
         if not isinstance(ep.link, FaultyLink):
-            ep.link = FaultyLink(ep.link, seed=bench.config.seed)
-        faulty = ep.link
-        if self.link == "hil":
-            bench.faulty_link = faulty
-        else:
-            bench._faulty_gcs = faulty
-        return faulty
+            ep.link = FaultyLink(ep.link, seed=parts.config.seed)
+        parts.fc.faulty[self.link] = ep.link
+        return ep.link
 
 
 FAULTS: dict[str, type[Fault]] = {cls.target: cls for cls in (SensorFault, ActuatorFault, CanNodeFault,
@@ -301,15 +298,15 @@ def fault_from_spec(spec: dict[str, Any]) -> PlannedFault:
 class FaultInjector:
     """Starts, ticks and ends the bench's faults at sim times, and records each alike."""
 
-    def __init__(self, bench: "Bench") -> None:
-        self.bench = bench
+    def __init__(self, parts: Parts) -> None:
+        self.parts = parts
         self.active: list[Fault] = []
         self._due: list[tuple[float, int, str, Fault]] = []  # (sim time, order, "start"/"end", fault)
         self._order = 0
 
     def inject(self, fault: Fault, at_s: float | None = None, for_s: float | None = None) -> Fault:
-        fault.check(self.bench)
-        now = self.bench.physics.time_s
+        fault.check(self.parts)
+        now = self.parts.plant.physics.time_s
         if at_s is not None and at_s < now - 1e-9:
             raise ValueError(f"{fault}: at_s={at_s} is in the past (sim time is {now:.4f} s)")
         if for_s is not None and not for_s > 0:
@@ -326,13 +323,13 @@ class FaultInjector:
     def end(self, fault: Fault) -> None:
         if fault not in self.active:
             raise ValueError(f"{fault}: not active")
-        fault.end(self.bench)
+        fault.end(self.parts)
         self.active.remove(fault)
         self._record(fault, "end")
 
     def tick(self) -> None:
         """At each period start: what is due, then every active fault's tick."""
-        now = self.bench.physics.time_s
+        now = self.parts.plant.physics.time_s
         while self._due and self._due[0][0] <= now + 1e-9:
             _, _, phase, fault = self._due.pop(0)
             if phase == "start":
@@ -340,7 +337,7 @@ class FaultInjector:
             elif fault in self.active:
                 self.end(fault)
         for f in self.active:
-            f.tick(self.bench)
+            f.tick(self.parts)
 
     def _schedule(self, t_s: float, phase: str, fault: Fault) -> None:
         self._order += 1
@@ -348,7 +345,7 @@ class FaultInjector:
         self._due.sort(key=lambda d: (d[0], d[1]))
 
     def _start(self, fault: Fault) -> None:
-        fault.start(self.bench)
+        fault.start(self.parts)
         if type(fault).end is not Fault.end:  # one that can be ended stays active until then
             for other in [f for f in self.active if _same_place(f, fault)]:
                 self.active.remove(other)  # a new fault in the same place replaces the old one
@@ -356,7 +353,7 @@ class FaultInjector:
         self._record(fault, "start")
 
     def _record(self, fault: Fault, phase: str) -> None:
-        self.bench._fault_record(fault.target, phase=phase, **fault.fields())
+        self.parts.tap.fault(fault.target, phase=phase, **fault.fields())
 
 
 def _same_place(a: Fault, b: Fault) -> bool:

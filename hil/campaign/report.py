@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-from hil.campaign.runner import Campaign, summarise, write_csv
+from hil.campaign.model import Campaign, summarise, write_csv
 from hil.inspect.html_report import write_html_report
 
 W, H, PAD = 260, 46, 8  # one variant's strip: px

@@ -32,11 +32,23 @@ from sim_server.physics import DoubleBeePhysics
 from sim_server.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 from hil.bench.bench import Bench, BenchConfig
-from hil.bench.pacing import FreeRunLockstepPacing, RealtimePacing
+from hil.bench.pacing import FreeRunLockstepPacing
+from hil.bench.realtime import RealtimePacing
 from hil.plans.pilot import stand_up_and_arm
+from hil.campaign.model import load_campaign
+from hil.campaign.runner import run_campaign
 from hil.cli.floor import lockstep_floor, realtime_floor
+from hil.inspect.view import convert
 
 FLOOR_PERIODS = 4000
+
+
+def reset_timing(b: Bench) -> None:
+    """Zero the wall-time counters of the bench and its HIL endpoint: steady stepping only."""
+    b.timing.reset()
+    if b.fc.endpoint is not None:
+        st = b.fc.endpoint.stats
+        st.pack_s = st.write_s = st.read_s = st.parse_s = 0.0
 
 
 def physics_rtf(vehicle_path: Path, sim_s: float) -> float:
@@ -52,7 +64,7 @@ def full_stack(vehicle_path: Path, sim_s: float, out_dir: Path, fc: str, record:
     b = Bench(BenchConfig(out_dir=out_dir, fc=fc, vehicle_path=vehicle_path, record=record))
     with b:
         stand_up_and_arm(b, pitch_deg=-20.0)  # the ground-recovery scenario's start
-        b.reset_timing()  # measure steady stepping only, not the start-up
+        reset_timing(b)  # measure steady stepping only, not the start-up
         b.run_for(sim_s)
     return b
 
@@ -70,20 +82,19 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         mcap_bytes = b.mcap_path.stat().st_size
         # the same run with the recorder off: what recording costs per period, measured here
         quiet = full_stack(vehicle_path, sim_s, out / "no_recording", fc, record=False)
-        from hil.inspect.view import convert
         view = convert(b.mcap_path, out / "run.rrd")
         floors.append((lockstep_floor(b.physics, FLOOR_PERIODS // 2),
                        lockstep_floor(b.physics, FLOOR_PERIODS // 2, spin_s=LOCKSTEP_SPIN_S)))
         floor = _merged([f for f, _ in floors])
         floor_spin = _merged([f for _, f in floors])
-    tm, ls = b.timing, b.endpoint.stats
+    tm, ls = b.timing, b.fc.endpoint.stats
     n = tm.cycles
     per = lambda s: s / n * 1e6
     fc_busy_us = b.fc_stats.get("busy_s", math.nan) / max(1, b.fc_stats.get("cycles", 1)) * 1e6
     parse_us, pack_us, write_us = per(ls.parse_s), per(ls.pack_s), per(ls.write_s)
     round_trip_us = per(tm.reply_s) - parse_us - per(tm.can_rx_s)  # HIL_SENSOR written -> reply in hand
     return {
-        "sim_s": tm.sim_s, "cycles": n, "rtf_full": b.real_time_factor, "rtf_physics": rtf_phys,
+        "sim_s": tm.sim_s, "cycles": n, "rtf_full": b.timing.real_time_factor, "rtf_physics": rtf_phys,
         "period_us": per(tm.wall_s), "physics_us": per(tm.physics_s), "sensors_us": per(tm.sensors_s),
         "build_us": per(tm.send_s) - pack_us - write_us - per(tm.can_tx_s), "pack_us": pack_us, "parse_us": parse_us,
         "write_us": write_us, "apply_us": per(tm.apply_s), "record_us": per(tm.record_s),
@@ -93,14 +104,14 @@ def run_benchmark(sim_s: float = 20.0, out_dir: Path | None = None, fc: str = "l
         "fc_can_us": b.fc_stats.get("can_s", 0.0) / max(1, b.fc_stats.get("cycles", 1)) * 1e6,
         "sim_rate_hz": 1.0 / b.physics.control_period_s,
         "period_norec_us": quiet.timing.wall_s / max(1, quiet.timing.cycles) * 1e6,
-        "rtf_norec": quiet.real_time_factor,
+        "rtf_norec": quiet.timing.real_time_factor,
         "view_s": view["seconds"], "view_rows": sum(view["rows"].values()),
-        "rtf_floor": floor["rtf"], "floor_ratio": b.real_time_factor / floor["rtf"],
+        "rtf_floor": floor["rtf"], "floor_ratio": b.timing.real_time_factor / floor["rtf"],
         "floor_periods": floor["periods"], "floor_period_us": floor["period_us_mean"],
         "floor_period_p50_us": floor["period_us_p50"], "floor_period_p99_us": floor["period_us_p99"],
         "floor_physics_us": floor["physics_us_mean"], "floor_link_us": floor["link_us_mean"],
         "floor_period_us_each": floor["period_us_each"],
-        "rtf_floor_spin": floor_spin["rtf"], "floor_ratio_spin": b.real_time_factor / floor_spin["rtf"],
+        "rtf_floor_spin": floor_spin["rtf"], "floor_ratio_spin": b.timing.real_time_factor / floor_spin["rtf"],
         "floor_spin_period_us": floor_spin["period_us_mean"], "floor_spin_link_us": floor_spin["link_us_mean"],
         "spin_s": LOCKSTEP_SPIN_S, "bench_waits_spun_pct": b.pacing.waiter.spun_pct,
         "fc_waits_spun_pct": b.fc_stats.get("waits_spun_pct", math.nan),
@@ -224,7 +235,7 @@ def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE
                 slave = -1
                 b.hold_at_pitch(0.0)
                 b.run_for(0.5)  # start-up out of the figures
-                b.reset_timing()
+                reset_timing(b)
                 pacing = b.pacing
                 assert isinstance(pacing, RealtimePacing)
                 n0 = len(pacing.errors_s)
@@ -257,7 +268,6 @@ SITL_SPEEDUPS = (1, 5, 10, 100)
 def run_campaign_benchmark(campaign: Path, plans: str | None = None, seeds: str = "1-4") -> dict:
     """The same slice of a campaign (its first plan unless told, seeds 1-4) with one Ray worker
     and with two, in the same run: runs per minute each, and the ratio (the scaling here)."""
-    from hil.campaign.runner import load_campaign, run_campaign
     c = load_campaign(campaign, plans=plans, seeds=seeds)
     if plans is None:
         c = dataclasses.replace(c, plans=c.plans[:1])
@@ -301,7 +311,7 @@ def run_free_start_benchmark(sim_s: float = 30.0, fc: str = "px4-sitl", vehicle_
             w0 = time.perf_counter()
             b.run_until(lambda: pacing.replying, 60.0, f"{fc}: the firmware's first HIL_ACTUATOR_CONTROLS")
             boot_wall_s, boot_sim_s = time.perf_counter() - w0, b.time_s
-            b.reset_timing()
+            reset_timing(b)
             m0, u0 = pacing.matched, pacing.unmatched
             move_s = sim_s / (2 * len(CARRY_SWEEP))
             while b.timing.sim_s < sim_s - 1e-9:
@@ -310,10 +320,10 @@ def run_free_start_benchmark(sim_s: float = 30.0, fc: str = "px4-sitl", vehicle_
                     b.run_for(move_s)
         floor = lockstep_floor(b.physics, FLOOR_PERIODS // 2)
     tm = b.timing
-    return {"fc": b.target.describe(), "sim_s": tm.sim_s, "wall_s": tm.wall_s, "rtf_full": b.real_time_factor,
+    return {"fc": b.target.describe(), "sim_s": tm.sim_s, "wall_s": tm.wall_s, "rtf_full": b.timing.real_time_factor,
             "periods": tm.cycles, "matched": pacing.matched - m0, "unmatched": pacing.unmatched - u0,
             "free_periods": pacing.free_periods, "boot_wall_s": boot_wall_s, "boot_sim_s": boot_sim_s,
-            "rtf_floor": floor["rtf"], "floor_ratio": b.real_time_factor / floor["rtf"]}
+            "rtf_floor": floor["rtf"], "floor_ratio": b.timing.real_time_factor / floor["rtf"]}
 
 
 def format_free_start_report(r: dict) -> str:

@@ -7,49 +7,39 @@ import math
 import os
 import signal
 import sys
+import ctypes
 import tempfile
 from pathlib import Path
 
-PLAN_DIR = Path("test_plans")
-PROJECT_PLANS = Path(__file__).resolve().parents[2] / "test_plans"  # when run from elsewhere
+import pytest
+import yaml
 
+from bridges.link import LinkError
+from bridges.signing import SigningError
+from sim_server.stand import StandConfig
+from sim_server.vehicle import ConfigError
 
-def resolve_plan(arg: str) -> str:
-    """A plan by path or by name: test_plans/ground_recovery, ground_recovery, or a file;
-    looked up here, then in the project (so `hil run` works from any folder)."""
-    looked: list[str] = []
-    for root in (Path("."), PROJECT_PLANS.parent):
-        p = root / arg
-        base = p.parent if Path(arg).parent != Path(".") else root / PLAN_DIR
-        candidates = [p, p.with_suffix(".py"), base / f"test_{p.name}.py", base / f"{p.name}.py"]
-        for c in candidates:
-            if c.exists():
-                return str(c)
-        looked += [str(c) for c in candidates]
-    raise SystemExit(f"hil run: no plan {arg!r} (looked for {', '.join(looked)})")
-
-
-def resolve_plans(arg: str) -> list[str]:
-    """A plan, or a pattern of plan names: test_plans/faults_* is every test_faults_*.py."""
-    if not any(c in arg for c in "*?["):
-        return [resolve_plan(arg)]
-    p = Path(arg)
-    for root in (Path("."), PROJECT_PLANS.parent):
-        base = root / (p.parent if str(p.parent) != "." else PLAN_DIR)
-        found = sorted(str(c) for c in base.glob(f"test_{p.name}.py")) + sorted(str(c) for c in base.glob(p.name))
-        if found:
-            return sorted(set(found))
-    raise SystemExit(f"hil run: no plan matches {arg!r}")
+from hil.bench.errors import FcLinkError
+from hil.campaign.model import load_campaign
+from hil.campaign.runner import run_campaign
+from hil.cli import benchmark as bm
+from hil.cli.serve import ServeConfig, serve
+from hil.inspect.view import convert
+from hil.plans.files import PLAN_DIR, PROJECT_PLANS, resolve_plans
+from hil.plans.paper_table import main_paper_table
+from hil.record.tlog import scenario_from_tlog
+from hil.scenario.replay import replay_recording, replay_scenario
+from hil.targets.base import FcTargetError
+from hil.targets.registry import make_target
 
 
 def _exit_with_parent() -> None:
-    """A campaign's run (hil/campaign.py): SIGTERM when the worker that started it dies, checked
+    """A campaign's run (hil/campaign/runner.py): SIGTERM when the worker that started it dies, checked
     against a parent that died before the request, and SIGTERM as Ctrl-C, so the plan's teardown
     closes its bench and FC."""
     parent = os.environ.get("HIL_EXIT_WITH_PARENT")
     if not parent:
         return
-    import ctypes
     ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     if os.getppid() != int(parent):
         raise SystemExit(130)
@@ -68,7 +58,6 @@ def _exit_with_parent() -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import pytest
     _exit_with_parent()
     plans = [p for a in args.plans for p in resolve_plans(a)] or [str(PLAN_DIR if PLAN_DIR.is_dir() else PROJECT_PLANS)]
     out = Path(args.out)
@@ -93,36 +82,30 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from hil.cli.benchmark import format_realtime_report, format_report, run_benchmark, run_realtime_benchmark
     kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
     if args.campaign:
-        from hil.cli.benchmark import format_campaign_report, run_campaign_benchmark
-        print(format_campaign_report(run_campaign_benchmark(Path(args.campaign))))
+        print(bm.format_campaign_report(bm.run_campaign_benchmark(Path(args.campaign))))
         return 0
     if args.no_fc and not args.realtime:
         print("hil bench: --no-fc measures the bench alone in real time; add --realtime", file=sys.stderr)
         return 2
     if args.no_fc:
-        from hil.cli.benchmark import format_realtime_alone_report, run_realtime_alone
-        print(format_realtime_alone_report(run_realtime_alone(sim_s=args.seconds or 60.0, **kw)))
+        print(bm.format_realtime_alone_report(bm.run_realtime_alone(sim_s=args.seconds or 60.0, **kw)))
         return 0
     if args.realtime:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
-        print(format_realtime_report(run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
+        print(bm.format_realtime_report(bm.run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
         return 0
-    from hil.cli import benchmark as bm
-    from hil.targets.base import make_target
     # what a lockstep run measures depends on how the target is paced (hil/pacing.py)
     run, fmt, seconds = {"sitl-json": (bm.run_sitl_benchmark, bm.format_sitl_report, 20.0),  # SITL paces itself
                          "lockstep-free-start": (bm.run_free_start_benchmark, bm.format_free_start_report, 30.0),
                          }.get(make_target(args.fc, Path(tempfile.gettempdir())).pacing,
-                               (run_benchmark, format_report, 20.0))
+                               (bm.run_benchmark, bm.format_report, 20.0))
     print(fmt(run(sim_s=args.seconds or seconds, fc=args.fc, **kw)))
     return 0
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from hil.campaign.runner import load_campaign, run_campaign
     c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
     out = Path(args.resume or args.out)
     summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=bool(args.resume),
@@ -140,7 +123,6 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from hil.inspect.view import convert
     if not Path(args.mcap).is_file():
         print(f"hil view: {args.mcap}: no such file", file=sys.stderr)
         return 2
@@ -153,13 +135,10 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from hil.scenario.replay import replay_recording, replay_scenario
     say = lambda line: print(line, flush=True)
     out = Path(args.out)
     src = Path(args.source)
     if src.suffix == ".tlog":  # a scenario of the log's pilot inputs, then that scenario
-        import yaml
-        from hil.record.tlog import scenario_from_tlog
         out.mkdir(parents=True, exist_ok=True)
         sc_path = out / f"{src.stem}.scenario.yaml"
         sc_path.write_text(yaml.safe_dump(scenario_from_tlog(src, start_pitch_deg=args.start_pitch_deg,
@@ -176,12 +155,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_paper_table(args: argparse.Namespace) -> int:
-    from hil.plans.paper_table import main_paper_table
     return main_paper_table(Path(args.report), Path(args.out) if args.out else None)
 
 
 def _serve_config(args: argparse.Namespace, fc: str):
-    from hil.cli.serve import ServeConfig
     return ServeConfig(fc=fc, out_dir=Path(args.out), gcs_url=getattr(args, "gcs", ServeConfig.gcs_url),
                        api_url=getattr(args, "api", ServeConfig.api_url), seed=args.seed,
                        vehicle_path=Path(args.vehicle) if args.vehicle else None, pitch_deg=args.pitch_deg,
@@ -193,7 +170,6 @@ def _serve_config(args: argparse.Namespace, fc: str):
 
 def _stand_config(args: argparse.Namespace):
     """--stand, --stand-release, --stand-catch -> a StandConfig, or None without --stand."""
-    from sim_server.stand import StandConfig
     if not args.stand:
         if args.stand_release is not None or args.stand_catch is not None:
             raise SystemExit("hil serve: --stand-release and --stand-catch need --stand")
@@ -206,13 +182,11 @@ def _stand_config(args: argparse.Namespace):
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from hil.cli.serve import serve
     return serve(_serve_config(args, args.fc), say=lambda line: print(line, flush=True))
 
 
 def cmd_sitl_json(args: argparse.Namespace) -> int:
     """`hil sitl-json` = `hil serve --fc sitl-json:HOST:PORT`."""
-    from hil.cli.serve import serve
     return serve(_serve_config(args, f"sitl-json:{args.host}:{args.port}"), say=lambda line: print(line, flush=True))
 
 
@@ -314,11 +288,6 @@ def main(argv: list[str] | None = None) -> int:
     # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it
     # then waits for the rest, which is normal on a stream. Keep real errors only.
     logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
-    from bridges.link import LinkError
-    from bridges.signing import SigningError
-    from sim_server.vehicle import ConfigError
-    from hil.bench.bench import FcLinkError
-    from hil.targets.base import FcTargetError
     try:
         return args.func(args)
     except (ConfigError, LinkError, FcLinkError, FcTargetError, SigningError, ValueError) as exc:  # CampaignError too

@@ -24,19 +24,16 @@ from pathlib import Path
 from types import FrameType
 from typing import Callable, Iterator
 
-from pymavlink.dialects.v20 import common as mavlink
 
-from bridges.link import Link, PeerUnreachable, open_link
+from sim_server.plant import Plant
 from sim_server.stand import StandConfig
+from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
 
 from hil.bench.bench import Bench, BenchConfig
-from hil.targets.base import check_target_spec
-from hil.gcs.vehicle import BenchPort, GcsPeer, register_client
-
-# frames that belong to the bench on a shared port, never routed to a ground station
-_HIL_ONLY = {mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, mavlink.MAVLINK_MSG_ID_HIL_SENSOR,
-             mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIL_GPS}
-
+from hil.record.provenance import open_run_recording
+from hil.targets.registry import check_target_spec
+from hil.targets.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
+from hil.gcs.router import GcsRouter
 
 @dataclass
 class ServeConfig:
@@ -70,44 +67,6 @@ def _until_stopped() -> Iterator[None]:
         pass
     finally:
         signal.signal(signal.SIGTERM, old)
-
-
-@register_client("router")
-class GcsRouter(GcsPeer):
-    """Routes ground-station frames between a shared FC port and UDP links (serial targets)."""
-
-    def __init__(self, bench: BenchPort) -> None:
-        self._bench = bench
-        self.links: list[Link] = []
-        self.routed_to_gcs = 0
-        self.routed_to_fc = 0
-        self.unheard = 0  # writes to a ground-station port nobody listens on (yet): dropped, as MAVProxy does
-
-    def open(self, urls: list[str]) -> None:
-        self.links = [open_link(u) for u in urls]
-
-    def on_period(self, t_us: int) -> None:
-        for link in self.links:
-            try:
-                while data := link.read(0.0):
-                    self._bench.queue_raw(data, 1)
-                    self.routed_to_fc += 1
-            except PeerUnreachable:  # the ICMP of an earlier write to a closed port: nobody there
-                self.unheard += 1
-
-    def on_frames(self, frames: list) -> None:
-        out = b"".join(f.raw for f in frames if f.msg.get_msgId() not in _HIL_ONLY)
-        if out:
-            for link in self.links:
-                try:
-                    link.write(out)
-                except PeerUnreachable:
-                    self.unheard += 1
-            self.routed_to_gcs += len(frames)
-
-    def close(self) -> None:
-        for link in self.links:
-            link.close()
 
 
 def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
@@ -152,10 +111,6 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
 
     `--fc sitl-json[:HOST[:PORT]]`, default 127.0.0.1:9002. SITL paces the physics: one step per
     servo frame, so there is no clock here. Recorded into cfg.out_dir/run.mcap."""
-    from sim_server.plant import Plant
-    from hil.targets.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
-    from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
-    from hil.record.provenance import open_run_recording
 
     host, _, port = cfg.fc.partition(":")[2].partition(":")
     host = host or "127.0.0.1"

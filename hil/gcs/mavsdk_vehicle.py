@@ -30,8 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
-from hil.gcs.vehicle import (PARAM_TIMEOUT_S, STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError,
-                      register_client)
+from hil.gcs.vehicle import (PARAM_TIMEOUT_S, STICK_PERIOD_US, Attitude, BenchPort, GroundStation, VehicleCommandError)
 
 WALL_TIMEOUT_S = 2.0   # MAVSDK's threads answer in well under a millisecond; this is for a stuck core
 MAVSDK_SYSID, MAVSDK_COMPID = 245, 190  # MAVSDK's own ground-station ids (MAV_COMP_ID_MISSIONPLANNER)
@@ -43,12 +42,11 @@ class MavsdkError(RuntimeError):
     """MAVSDK did not connect or did not act; the message says what it was waiting for."""
 
 
-@register_client("mavsdk")
 class MavsdkVehicle(GroundStation):
     def __init__(self, bench: BenchPort) -> None:
-        # imported here: loading MAVSDK's native library is a side effect kept out of import time
-        from mavsdk import Configuration, Mavsdk
-        from mavsdk.logging import log_subscribe
+        # imported here, not at the top: loading MAVSDK's native library is a side effect kept out of import time
+        from mavsdk import Configuration, Mavsdk  # heavy optional: MAVSDK
+        from mavsdk.logging import log_subscribe  # heavy optional: MAVSDK
 
         self._bench = bench
         self.mode: Mode | None = None
@@ -129,11 +127,11 @@ class MavsdkVehicle(GroundStation):
 
     # --- the bench's side ------------------------------------------------------------------------
     def connect(self) -> None:
-        from mavsdk.plugins.action import Action
-        from mavsdk.plugins.manual_control import ManualControl
-        from mavsdk.plugins.mavlink_direct import MavlinkDirect
-        from mavsdk.plugins.param import Param
-        from mavsdk.plugins.telemetry import Telemetry
+        from mavsdk.plugins.action import Action  # heavy optional: MAVSDK
+        from mavsdk.plugins.manual_control import ManualControl  # heavy optional: MAVSDK
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect  # heavy optional: MAVSDK
+        from mavsdk.plugins.param import Param  # heavy optional: MAVSDK
+        from mavsdk.plugins.telemetry import Telemetry  # heavy optional: MAVSDK
 
         if not self._bench.has_gcs_link:
             raise MavsdkError(f"MAVSDK needs a GCS link; {self._bench.fc_description} has none")
@@ -175,7 +173,7 @@ class MavsdkVehicle(GroundStation):
         self.battery_remaining = b.remaining_percent
 
     def close(self) -> None:
-        from mavsdk.logging import log_unsubscribe
+        from mavsdk.logging import log_unsubscribe  # heavy optional: MAVSDK
 
         self._mavsdk.destroy()
         log_unsubscribe()
@@ -269,7 +267,7 @@ class MavsdkVehicle(GroundStation):
         return box[0]
 
     def _command_long(self, command: int, params: list[float]) -> Any:
-        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage  # heavy optional: MAVSDK
         fields = {"target_system": hil.FC_SYSTEM_ID, "target_component": hil.FC_COMPONENT_ID,
                   "command": command, "confirmation": 0,
                   **{f"param{i + 1}": float(p) for i, p in enumerate(params)}}
@@ -278,7 +276,7 @@ class MavsdkVehicle(GroundStation):
                               fields_json=json.dumps(fields))
 
     def try_command(self, command: int, *params: float, timeout_s: float = 1.0) -> int:
-        from mavsdk.plugins.mavlink_direct import MavlinkDirectResult
+        from mavsdk.plugins.mavlink_direct import MavlinkDirectResult  # heavy optional: MAVSDK
         p = list(params) + [0.0] * (7 - len(params))
         result, ack, _ud = self._call(lambda done: self._direct.send_command_async(self._command_long(command, p), done),
                                       lambda m: m.get_type() == "COMMAND_LONG" and m.command == command,
@@ -288,7 +286,7 @@ class MavsdkVehicle(GroundStation):
         return int(json.loads(ack.fields_json)["result"])
 
     def _arm_disarm(self, name: str, arm: bool) -> None:
-        from mavsdk.plugins.action import ActionResult
+        from mavsdk.plugins.action import ActionResult  # heavy optional: MAVSDK
         call = self._action.arm_async if arm else self._action.disarm_async
         cmd = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
         result, _ud = self._call(call, lambda m: m.get_type() == "COMMAND_LONG" and m.command == cmd,

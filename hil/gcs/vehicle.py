@@ -11,7 +11,6 @@ asks for one with `@pytest.mark.gcs_client("mavsdk")` and sees the same methods 
 """
 from __future__ import annotations
 
-import importlib
 import math
 import struct
 from dataclasses import dataclass
@@ -129,21 +128,6 @@ class GroundStation(GcsPeer):
                                 *mode.do_set_mode)
 
 
-_CLIENTS: dict[str, Callable[[BenchPort], GcsPeer]] = {}
-
-
-def register_client(name: str) -> Callable:
-    def deco(factory: Callable[[BenchPort], GcsPeer]) -> Callable[[BenchPort], GcsPeer]:
-        _CLIENTS[name] = factory
-        return factory
-    return deco
-
-
-# clients in modules of their own, imported when first asked for: MAVSDK loads a native library
-_LAZY_CLIENTS = {"mavsdk": "hil.gcs.mavsdk_vehicle", "router": "hil.cli.serve"}
-
-
-@register_client("replayer")
 class RecordedGroundStation(GcsPeer):
     """Sends a recording's ground-station frames again, byte for byte, in the periods they were
     sent in (hil replay RUN.mcap); it listens only to know the mode."""
@@ -165,16 +149,6 @@ class RecordedGroundStation(GcsPeer):
                     self.mode = Mode(m.custom_mode)
                 except ValueError:
                     pass
-
-
-def make_client(name: str, bench: BenchPort) -> GcsPeer:
-    if name not in _CLIENTS and name in _LAZY_CLIENTS:
-        importlib.import_module(_LAZY_CLIENTS[name])  # registers itself
-    factory = _CLIENTS.get(name)
-    if factory is None:
-        known = sorted(set(_CLIENTS) | set(_LAZY_CLIENTS))
-        raise ValueError(f"ground-station client {name!r} unknown; known: {', '.join(known)}")
-    return factory(bench)
 
 
 def sticks_to_manual_control(roll: float, pitch: float, throttle: float, yaw: float) -> tuple[int, int, int, int]:
@@ -199,7 +173,6 @@ def param_value(msg: mavlink.MAVLink_param_value_message, autopilot: int | None)
     return float(struct.unpack_from(fmt, raw)[0])
 
 
-@register_client("pymavlink")
 class Vehicle(GroundStation):
     """The bench's own ground station: pymavlink messages, queued to the next period."""
 
@@ -303,10 +276,10 @@ class Vehicle(GroundStation):
         """Send msg, and again every PARAM_RETRY_S of sim time, until PARAM_VALUE `name` comes back,
         as the parameter protocol has a ground station do: a busy autopilot can miss a request
         (PX4 beside two busy loops did). TimeoutError after timeout_s of sim time."""
-        t0 = self._bench.physics.time_s
+        t0 = self._bench.time_s
         while True:
             self._bench.queue(msg)
-            left = timeout_s - (self._bench.physics.time_s - t0)
+            left = timeout_s - (self._bench.time_s - t0)
             try:
                 self._bench.run_until(lambda: name in self.params, min(PARAM_RETRY_S, left), what)
                 return

@@ -29,7 +29,8 @@ _UNIT_AXIS = {"deg": 0, "m": 3}
 
 def plot_run(run: RunData, title: str) -> bytes:
     """The key traces of one run as a PNG."""
-    from matplotlib.figure import Figure  # not pyplot: no backend or figure manager, files only
+    # heavy optional: matplotlib (not pyplot: no backend or figure manager, files only)
+    from matplotlib.figure import Figure
 
     gt = run.columns.get("ground_truth", {})
     t = gt.get("time_s", np.empty(0))

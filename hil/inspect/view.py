@@ -26,6 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from sim_server.physics import DoubleBeePhysics
+from sim_server.vehicle import load_vehicle
+
 from hil.record.runfile import RunData, axle_tilt_deg, mode_names, read_run, roll_yaw_deg
 
 APP_ID = "doublebee_hil"
@@ -43,8 +46,6 @@ def _about_y_xyzw(angle: np.ndarray) -> np.ndarray:
 
 def robot_geometry(run: RunData) -> tuple[list[dict], dict[str, tuple[float, float, float]]]:
     """Geoms and hinge positions from the vehicle file inside the recording."""
-    from sim_server.physics import DoubleBeePhysics
-    from sim_server.vehicle import load_vehicle
     toml = run.attachments.get("vehicle.toml")
     if toml is None:
         raise ValueError(f"{run.path}: no vehicle.toml attachment; recorded by an older bench?")
@@ -104,7 +105,7 @@ def _text(rr: Any, rec: Any, path: str, rows: list[tuple[float, str, str]]) -> i
 
 
 def blueprint() -> Any:
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # heavy optional: rerun-sdk, loaded by a view only
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -132,7 +133,7 @@ def blueprint() -> Any:
 
 def convert(mcap_path: Path | str, out: Path | str | None = None, spawn: bool = False) -> dict:
     """Write (or spawn a viewer with) the run; return what went in: rows per entity, timing."""
-    import rerun as rr
+    import rerun as rr  # heavy optional: rerun-sdk, loaded by a view only
     t0 = time.perf_counter()
     run = read_run(mcap_path)
     rid = hashlib.sha256(str(Path(mcap_path).resolve()).encode()).hexdigest()[:32]

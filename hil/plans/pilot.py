@@ -12,11 +12,12 @@ from typing import TYPE_CHECKING
 
 from bridges.mavlink_hil import Mode
 
-if TYPE_CHECKING:  # for annotations only: importing the pilot (and hil.plan) loads no MuJoCo
+from hil.gcs.vehicle import GroundStation, VehicleCommandError
+
+if TYPE_CHECKING:  # for annotations only
     from sim_server.physics import GroundTruth
 
     from hil.bench.bench import Bench
-    from hil.gcs.vehicle import GroundStation
 
 GYRO_CAL_S = 1.2  # held still this long after boot, the FC's gyro calibration is done
 
@@ -50,7 +51,6 @@ def arm_when_ready(bench: "Bench", vehicle: "GroundStation", mode: int, timeout_
     down, select `mode` and try to arm once a second of sim time until its pre-arm checks
     pass (ArduCopter's EKF, gyros and GPS settle in 20-30 s of sim time after boot). Returns
     the sim time at which it armed; TimeoutError with its last STATUSTEXT otherwise."""
-    from hil.gcs.vehicle import VehicleCommandError
     t0 = bench.time_s
     bench.run_until(lambda: getattr(vehicle, "heartbeats", 1) > 0, timeout_s, "the FC's first HEARTBEAT")
     vehicle.set_sticks(throttle=0.0)

@@ -27,7 +27,7 @@ import math
 from typing import TYPE_CHECKING
 
 from bridges.faults import LinkFaults
-from bridges.mavlink_hil import Mode
+from bridges.mavlink_hil import CopterMode, Mode, Px4Mode
 
 from sim_server.stand import StandConfig
 
@@ -47,41 +47,6 @@ __all__ = [
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
     "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
-
-
-class CopterMode(enum.IntEnum):
-    """ArduCopter's flight modes, as its HEARTBEAT.custom_mode and DO_SET_MODE's custom mode
-    (ArduCopter/mode.h; `vehicle.custom_mode` is the raw value heard)."""
-    STABILIZE = 0
-    ACRO = 1
-    ALT_HOLD = 2
-    AUTO = 3
-    GUIDED = 4
-    LOITER = 5
-    RTL = 6
-    LAND = 9
-
-    @property
-    def do_set_mode(self) -> tuple[int, int]:
-        """DO_SET_MODE's param2 (custom mode) and param3 (custom sub-mode)."""
-        return int(self), 0
-
-
-class Px4Mode(enum.IntEnum):
-    """PX4's flight modes as its HEARTBEAT.custom_mode carries them: the main mode in bits 16-23,
-    the sub-mode (of AUTO) in bits 24-31 (PX4's px4_custom_mode.h); DO_SET_MODE takes them apart."""
-    MANUAL = 1 << 16
-    ALTCTL = 2 << 16
-    POSCTL = 3 << 16
-    AUTO_LOITER = 4 << 16 | 3 << 24
-    AUTO_RTL = 4 << 16 | 5 << 24
-    AUTO_LAND = 4 << 16 | 6 << 24
-    ACRO = 5 << 16
-    STABILIZED = 7 << 16
-
-    @property
-    def do_set_mode(self) -> tuple[int, int]:
-        return (int(self) >> 16) & 0xFF, (int(self) >> 24) & 0xFF
 
 
 class MavResult(enum.IntEnum):

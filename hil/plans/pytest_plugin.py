@@ -13,12 +13,15 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import pytest
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from bridges.signing import SigningConfig, SigningError
 from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from hil.bench.bench import Bench, BenchConfig
-from hil.targets.base import FcTargetError, check_target_spec, make_target
+from hil.targets.base import FcTargetError
+from hil.targets.registry import check_target_spec, make_target
 from hil.bench.faults import PlannedFault, fault_from_spec
 from hil.inspect.html_report import write_html_report, write_traces
 from hil.record.results import Measurement, PlanRecord, write_junit, write_report
@@ -57,8 +60,6 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     plans = [i for i in session.items if i.get_closest_marker("hil")]
     if not plans or not sys.stderr.isatty() or session.config.getoption("collectonly"):
         return
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     progress = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} plans"),
                         TimeElapsedColumn(), console=Console(stderr=True), transient=True)
     progress.add_task("HIL plans", total=len(plans))

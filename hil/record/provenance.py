@@ -10,20 +10,18 @@ import subprocess
 import tomllib
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-if TYPE_CHECKING:
-    from hil.record.recorder import McapRecorder
+from hil.record.recorder import McapRecorder
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("doublebee-hil", "mujoco", "numpy", "pymavlink", "mcap", "protobuf", "python-can", "dronecan",
             "mavsdk", "rerun-sdk", "foxglove-schemas-protobuf")
 
 
-def open_run_recording(path: Path, params: Any, run: dict[str, str]) -> "McapRecorder":
+def open_run_recording(path: Path, params: Any, run: dict[str, str]) -> McapRecorder:
     """run.mcap with the run's metadata (`run`, plus the revision and the physics rates), the
     vehicle file's provenance and the package versions, and the vehicle file attached."""
-    from hil.record.recorder import McapRecorder
     return McapRecorder(path, {**run, "git_revision": git_revision(), "timestep_s": repr(params.physics.timestep_s),
                                "control_rate_hz": repr(params.physics.control_rate_hz)},
                         extra_metadata={"vehicle": vehicle_metadata(params.source), "versions": package_versions()},

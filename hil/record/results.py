@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -86,7 +87,6 @@ def write_report(path: Path, records: list[PlanRecord], meta: dict) -> None:
 def write_junit(path: Path, records: list[PlanRecord], suite: str = "hil") -> None:
     """JUnit XML of plan records (one testcase each, measurements as properties), for CI
     systems that read JUnit: pytest's own --junitxml covers a whole run, this one a plan."""
-    import xml.etree.ElementTree as ET
     failures = sum(1 for r in records if r.outcome == "failed" or (r.outcome == "passed" and not r.passed))
     errors = sum(1 for r in records if r.outcome == "error")
     ts = ET.Element("testsuite", name=suite, tests=str(len(records)), failures=str(failures), errors=str(errors),

@@ -26,6 +26,8 @@ from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
+from bridges.mavlink_hil import CopterMode, Mode, Px4Mode
+
 from hil.record.recorder import PROTO_MESSAGES, TOPICS, proto_classes
 
 _BY_TOPIC = {topic: (key, schema) for key, (topic, _, schema) in TOPICS.items()}
@@ -50,8 +52,6 @@ class RunData:
 def mode_names(run: RunData) -> dict[int, str]:
     """HEARTBEAT.custom_mode -> name, in the recorded firmware's own modes (DoubleBee's by
     default; ArduCopter's for a run of `--fc ardupilot-sitl`)."""
-    from bridges.mavlink_hil import Mode
-    from hil.plans.plan import CopterMode, Px4Mode
     firmware = run.metadata.get("run", {}).get("firmware", "doublebee")
     return {int(m): m.name for m in {"ardupilot": CopterMode, "px4": Px4Mode}.get(firmware, Mode)}
 

@@ -19,10 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from bridges.mavlink_hil import Mode
 from sim_server.power import usable_energy_wh
 from sim_server.stand import StandConfig
 
 from hil.bench.bench import Bench, BenchConfig
+from hil.record.runfile import iter_messages, read_run
 from hil.scenario.scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
 
 FIELDS = ["name", "label", "mode", "t_start_s", "duration_s", "mean_power_w", "peak_power_w", "energy_wh",
@@ -88,7 +90,8 @@ def _orig(original: list[dict] | None, name: str, key: str) -> str:
 
 def plot_power(trace: list, results: list[PhaseResult], title: str) -> bytes:
     """Stacked electrical power, altitude and pitch over the phases, as the paper's Fig. 4."""
-    from matplotlib.figure import Figure  # not pyplot: no backend or figure manager, files only
+    # heavy optional: matplotlib (not pyplot: no backend or figure manager, files only)
+    from matplotlib.figure import Figure
     t = [x[0] for x in trace]
     fig = Figure(figsize=(10, 7), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
@@ -182,8 +185,6 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
                      params: list[str] = (), say: Callable[[str], None] = print) -> ReplayResult:
     """Re-drive a recorded run: the ground station's frames, byte for byte, on the sim periods
     they were sent in, and the world events (place, hold, release) at theirs."""
-    from hil.record.runfile import read_run
-    from bridges.mavlink_hil import Mode
     rec = read_run(path)
     meta = rec.metadata.get("run", {})
     schedule = _gcs_schedule(path)
@@ -229,7 +230,6 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
 
 
 def _mode_name_at(fc_state: dict, t: float) -> str:
-    from bridges.mavlink_hil import Mode
     ts, ms = fc_state.get("time_s", []), fc_state.get("mode", [])
     last = None
     for ti, m in zip(ts, ms):
@@ -258,7 +258,6 @@ def _world_event(bench: Bench, e: dict) -> None:
 def _gcs_schedule(path: Path) -> dict[int, list[bytes]]:
     """The ground station's frames of a recording, by the sim time (us) of the period they went in
     (a cut-off recording: what it has)."""
-    from hil.record.runfile import iter_messages
     out: dict[int, list[bytes]] = {}
     for _, log_time_ns, data in iter_messages(path, ["/gcs/mavlink/tx"]):
         out.setdefault(round(log_time_ns / 1000), []).append(data)

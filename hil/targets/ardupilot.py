@@ -23,7 +23,7 @@ from bridges.link import Link, LinkError, open_link
 
 from hil.targets.base import (FcLinks, FcTarget, FcTargetError, TargetOptions, claim_instance, find_firmware,
                                  firmware_params,
-                                 process_health, register_target, stop_process)
+                                 process_health, stop_process)
 from hil.targets.sitl_json import DEFAULT_SERVO_MAP
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,7 +51,6 @@ def _tcp_port_free(port: int) -> bool:
     return True
 
 
-@register_target("ardupilot-sitl")
 class ArduPilotSitlFc(FcTarget):
     """ArduCopter SITL, started by the bench, on its JSON physics."""
 

@@ -26,9 +26,10 @@ from pathlib import Path
 
 from bridges.link import Link, open_link
 
-from hil.targets.base import (FcLinks, FcTargetError, TargetOptions, TcpHilFc, claim_instance, find_firmware,
+from hil.targets.serial import TcpHilFc
+from hil.targets.base import (FcLinks, FcTargetError, TargetOptions, claim_instance, find_firmware,
                                  firmware_params,
-                                 process_health, register_target, stop_process)
+                                 process_health, stop_process)
 
 ROOT = Path(__file__).resolve().parents[2]
 SHARED_DIR = ROOT.parent / "shared" / "px4"
@@ -91,7 +92,6 @@ def find_px4(given: str = "") -> tuple[Path | None, list[str]]:
     return find_firmware(given, "PX4_SITL_DIR", SHARED_DIR, lambda p: (p / "bin" / "px4").is_file() and (p / "etc").is_dir())
 
 
-@register_target("px4-sitl")
 class Px4SitlFc(TcpHilFc):
     """PX4 SITL, started by the bench, on the HIL wire over TCP."""
 

@@ -23,7 +23,6 @@ Hand-written framing: the packet is a fixed struct and the reply plain JSON, as 
 """
 from __future__ import annotations
 
-import json
 import math
 import socket
 import struct
@@ -39,6 +38,7 @@ from sim_server.plant import SENSOR_LAYOUT, Plant
 from sim_server.stand import Stand, StandConfig
 
 from hil.record.recorder import McapRecorder
+from hil.targets.base import FcLinks, FcTarget, FcTargetError, TargetOptions
 
 MAGIC_16, MAGIC_32 = 18458, 29569
 _PKT_16 = struct.Struct("<HHI16H")
@@ -223,3 +223,31 @@ class SitlJsonServer:
 
 def quaternion_is_unit(q: list[float]) -> bool:
     return abs(math.sqrt(sum(v * v for v in q)) - 1.0) < 1e-6
+
+
+class SitlJsonFc(FcTarget):
+    """ArduPilot SITL over its JSON backend (`sitl-json:HOST[:PORT]`, this module).
+
+    SITL, started by someone else, is the FC and paces the physics itself, one step per servo
+    frame: it is served by `hil serve --fc sitl-json`. For plans, the bench starts SITL itself
+    (`--fc ardupilot-sitl`, hil/targets/ardupilot.py)."""
+
+    lockstep = False
+
+    def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
+        self.args = args
+
+    def open(self) -> FcLinks:
+        raise FcTargetError(
+            f"--fc sitl-json:{self.args}: a SITL someone else started is served by `hil serve --fc sitl-json`; "
+            f"for plans the bench starts ArduPilot SITL itself: --fc ardupilot-sitl (docs/sitl.md)")
+
+    def health(self) -> str | None:
+        return None
+
+    def close(self) -> dict:
+        return {}
+
+    def describe(self) -> str:
+        return f"ArduPilot SITL over JSON ({self.args or '127.0.0.1'})"
+

@@ -1,0 +1,38 @@
+"""The targets by name, as python-can's interface table: `--fc NAME[:ARGS]` picks one.
+Adding a firmware target is a module in this folder and a line here."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from hil.targets.ardupilot import ArduPilotSitlFc
+from hil.targets.base import FcTarget, FcTargetError, TargetOptions
+from hil.targets.loopback import LoopbackFc
+from hil.targets.px4 import Px4SitlFc
+from hil.targets.serial import SerialFc, TcpHilFc
+from hil.targets.sitl_json import SitlJsonFc
+
+TARGETS: dict[str, type[FcTarget]] = {
+    "loopback": LoopbackFc,           # the emulated FC (ci/), lockstep on a pty, CAN on the bench's hub
+    "serial": SerialFc,               # a real FC on a serial port, real time
+    "tcpin": TcpHilFc,                # firmware that connects to the bench's HIL port over TCP
+    "sitl-json": SitlJsonFc,          # an ArduPilot SITL someone else started (hil serve)
+    "ardupilot-sitl": ArduPilotSitlFc,  # ArduCopter SITL, started by the bench, over its JSON backend
+    "px4-sitl": Px4SitlFc,            # PX4 SITL, started by the bench, on the HIL wire over TCP
+}
+
+
+def check_target_spec(spec: str) -> type[FcTarget]:
+    """The target class for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets.
+    A bare device path (`/dev/ttyACM0,921600`) means `serial:`, as in MAVProxy."""
+    if spec.startswith("/"):
+        return TARGETS["serial"]
+    name = spec.partition(":")[0]
+    target = TARGETS.get(name)
+    if target is None:
+        raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(sorted(TARGETS))}")
+    return target
+
+
+def make_target(spec: str, workdir: Path, options: TargetOptions = TargetOptions()) -> FcTarget:
+    args = spec if spec.startswith("/") else spec.partition(":")[2]
+    return check_target_spec(spec)(args, workdir, options)

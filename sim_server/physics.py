@@ -50,7 +50,7 @@ def _layout(cls: type) -> list[tuple[str, int]]:
             for f in dataclasses.fields(cls)]
 
 
-# Flat layouts of the recorded records, in field order (hil.recorder packs and unpacks these)
+# Flat layouts of the recorded records, in field order (hil.record.recorder packs and unpacks these)
 GROUND_TRUTH_LAYOUT = _layout(GroundTruth)
 ACTUATORS_LAYOUT = [("time_s", 1), *_layout(ActuatorCommand), ("controls", 6)]
 

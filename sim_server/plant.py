@@ -7,7 +7,7 @@ A period is three calls, in this order:
   limit, a wheel driver's duty into volts), after any actuator fault;
 - `step()`: MuJoCo's substeps in one call, then the power model over the period;
 - `sense(time_us)`: every sensor at the new instant, with its bias and noise.
-Each returns its record as flat floats (the layouts of hil/recorder.py), so the period costs
+Each returns its record as flat floats (the layouts of hil/record/recorder.py), so the period costs
 three native calls and no Python objects. The physics (`DoubleBeePhysics`) stays Python's: the
 model's construction, placement, the hand that holds it, the named getters. The random stream
 stays numpy's (biases once, then noise in blocks), so a seed gives the noise it always gave.

@@ -5,7 +5,7 @@ ArduCopter maps full stick to ANGLE_MAX (30 deg in its defaults, read from the F
 of the stick asks for 10 deg. Each step is held 2 s; the error is the mean absolute difference
 between the true angle (sim ground truth) and the step over its last second, with the aerial
 plan's limit of 3 deg (test_aerial_takeoff_hover_land.py). Forward stick pitches the nose
-down, toward +x: in the bench's paper sign that is a positive pitch (hil/pilot.py).
+down, toward +x: in the bench's paper sign that is a positive pitch (hil/plans/pilot.py).
 """
 import pytest
 

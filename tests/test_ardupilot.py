@@ -1,4 +1,4 @@
-"""The ArduPilot SITL target (hil/ardupilot.py) and its pacing (hil/pacing.py SitlJsonPacing):
+"""The ArduPilot SITL target (hil/targets/ardupilot.py) and its pacing (hil/bench/pacing.py SitlJsonPacing):
 where the binary is looked for, bad options, SITL's frame rate against the bench's period, and
 the real ArduCopter booting on the bench's physics, recorded like any run. The flights
 themselves are plans: test_plans/test_ardupilot_*.py, `hil run --fc ardupilot-sitl`."""

@@ -1,4 +1,4 @@
-"""`hil campaign` (hil/campaign.py): campaign files checked in one line, a small campaign through
+"""`hil campaign` (hil/campaign/runner.py): campaign files checked in one line, a small campaign through
 local Ray whose aggregates are recomputed here from each run's own report.json, --resume, and a
 run whose bench is killed (kill -9) retried by Ray while the campaign finishes."""
 import csv

@@ -1,4 +1,4 @@
-"""The fault injector (hil/fault_injector.py): one protocol for every fault, checked at once,
+"""The fault injector (hil/bench/faults.py): one protocol for every fault, checked at once,
 schedulable in sim time, each start and end recorded alike on /hil/faults."""
 import json
 

@@ -44,7 +44,7 @@ def recorded(tmp_path_factory):
 
 
 def test_the_run_reader_splits_chunks_as_the_mcap_library_does_whole_and_cut_off(recorded, tmp_path):
-    """hil.runfile splits a chunk's message records itself (the library's per-record parsing was
+    """hil.record.runfile splits a chunk's message records itself (the library's per-record parsing was
     most of a report's time): every topic's messages, in order, as the library reads them; and a
     file cut mid-chunk yields what the library yields before it gives up."""
     from mcap.reader import NonSeekingReader

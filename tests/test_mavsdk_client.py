@@ -68,7 +68,7 @@ def test_mavsdk_connects_commands_params_telemetry_without_timeouts(make_bench):
     assert sticks and sticks[-1].z == 600
     log = _events(b.mcap_path, "mavsdk_log")
     assert log, "MAVSDK's log is recorded"
-    # lines from before the FC's first frame reached MAVSDK are its own start-up (hil/mavsdk_vehicle.py)
+    # lines from before the FC's first frame reached MAVSDK are its own start-up (hil/gcs/mavsdk_vehicle.py)
     bad = [e for e in log if not e.get("before_link") and (e["level"] in ("WARN", "ERROR")
            or "timeout" in e["text"].lower() or "again" in e["text"].lower())]
     assert not bad, f"MAVSDK complained: {bad}"

@@ -1,7 +1,7 @@
 """The plan API's contract (issue 13): plans import only `hil`, the standard library and pytest.
 
 Every test_plans/*.py is parsed, not imported, so a plan that breaks the rule fails here by
-file, line and import, without a bench. `hil` means the package's own names (hil/plan.py,
+file, line and import, without a bench. `hil` means the package's own names (hil/plans/plan.py,
 re-exported by hil/__init__.py), not its inner modules: `from hil.plans.pilot import ...` is refused
 too, so what plans use stays in one place.
 """
@@ -49,7 +49,7 @@ def test_there_are_plans():
 def test_plan_imports_only_hil_stdlib_and_pytest(plan):
     bad = plan_import_violations(plan.read_text(), str(plan.relative_to(ROOT)))
     assert not bad, ("plans import only hil, the standard library and pytest; import these from hil "
-                     "(hil/plan.py) instead:\n  " + "\n  ".join(bad))
+                     "(hil/plans/plan.py) instead:\n  " + "\n  ".join(bad))
 
 
 def test_the_check_names_the_file_and_the_import():

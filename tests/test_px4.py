@@ -1,4 +1,4 @@
-"""The PX4 SITL target (hil/px4.py) against the real binary: the bench listens, PX4 connects
+"""The PX4 SITL target (hil/targets/px4.py) against the real binary: the bench listens, PX4 connects
 and says HEARTBEAT, the sim runs free until PX4's first HIL_ACTUATOR_CONTROLS and is lockstep
 from then on with every reply matched (IMU_INTEG_RATE set to the control rate), and PX4's own
 estimate, read from its ground-station port, agrees with the truth, held upright or at 30 deg

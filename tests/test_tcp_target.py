@@ -1,7 +1,7 @@
-"""`--fc tcpin:HOST:PORT` (hil/flight_controllers.py TcpHilFc): firmware that connects to the
+"""`--fc tcpin:HOST:PORT` (hil/targets/serial.py TcpHilFc): firmware that connects to the
 bench as a TCP client, as PX4 SITL's simulator_mavlink does. The bench listens first, hears the
 firmware's HEARTBEAT, runs free until its first HIL_ACTUATOR_CONTROLS (PX4 sends none until its
-outputs exist) and is lockstep from then on (hil/pacing.py FreeRunLockstepPacing). The emulated
+outputs exist) and is lockstep from then on (hil/bench/pacing.py FreeRunLockstepPacing). The emulated
 FC connects here as the client; a real PX4 is issue 16's next step."""
 import socket
 import subprocess

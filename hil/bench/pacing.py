@@ -150,7 +150,7 @@ class FreeRunLockstepPacing(LockstepPacing):
 
 class SitlJsonPacing(Pacing):
     """ArduPilot SITL's own lockstep over its JSON backend: the period's servo frames, each
-    applied and stepped as it comes (hil/sitl_json.py), then SITL's MAVLink of the period."""
+    applied and stepped as it comes (hil/targets/sitl_json.py), then SITL's MAVLink of the period."""
 
     lockstep = True
     start_periods = 0  # SITL's JSON clock starts at 0, as its own physics backends do

@@ -15,7 +15,7 @@ Results in DIR: runs/<variant>/<plan>/seed-N/ (each run's report.json, run.mcap,
 record.json per run (what `--resume` skips), campaign.json (per plan and variant: the pass
 rate with its Wilson 95 % interval, per measurement n, min, p5, p50, p95, max and the fraction
 within limits, the worst seed), campaign.csv (a row per run and measurement) and campaign.html
-(hil/campaign_report.py).
+(hil/campaign/report.py).
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ Figures come from one run on this machine, as ratios, never as a pass/fail test:
 - rtf_full: the whole loopback stack in lockstep (FC process, pty link, recording on),
   running the ground-recovery scenario;
 - a per-period breakdown of the full stack;
-- rtf_floor: this machine's native lockstep floor in the same run (hil/floor.py): mj_step on
+- rtf_floor: this machine's native lockstep floor in the same run (hil/cli/floor.py): mj_step on
   the same model plus a frame round trip over a pty to a native echo process, no Python.
 `--realtime` prints the native real-time floor (an empty 400 Hz loop) beside its figures.
 `--fc ardupilot-sitl` measures ArduPilot SITL paced over its JSON backend at SITL speed-ups of
@@ -218,7 +218,7 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
 
 def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
     """The bench alone in real time, as with real hardware: its serial target on a pty whose far
-    end is a peer that only echoes (hil/echo_peer.py); the robot held still. The bench's own CPU
+    end is a peer that only echoes (hil/cli/echo_peer.py); the robot held still. The bench's own CPU
     per period (sensors to actuators, recording included) and its period error, beside the floor."""
     master, slave = os.openpty()
     tty.setraw(slave, termios.TCSANOW)

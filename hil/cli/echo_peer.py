@@ -4,7 +4,7 @@ HIL_ACTUATOR_CONTROLS of the same time_usec and says HEARTBEAT once a wall secon
 estimator, no controller, no CAN. A benchmark double beside the real targets, never a target
 a plan can fly.
 
-    python -m hil.echo_peer --fd N    # N: an inherited pty master, raw
+    python -m hil.cli.echo_peer --fd N    # N: an inherited pty master, raw
 """
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def serve(fd: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.echo_peer", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m hil.cli.echo_peer", description=__doc__.splitlines()[0])
     ap.add_argument("--fd", type=int, required=True, help="the pty master to serve (inherited)")
     args = ap.parse_args(argv)
     serve(args.fd)

@@ -96,7 +96,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
         print(bm.format_realtime_report(bm.run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
         return 0
-    # what a lockstep run measures depends on how the target is paced (hil/pacing.py)
+    # what a lockstep run measures depends on how the target is paced (hil/bench/pacing.py)
     run, fmt, seconds = {"sitl-json": (bm.run_sitl_benchmark, bm.format_sitl_report, 20.0),  # SITL paces itself
                          "lockstep-free-start": (bm.run_free_start_benchmark, bm.format_free_start_report, 30.0),
                          }.get(make_target(args.fc, Path(tempfile.gettempdir())).pacing,

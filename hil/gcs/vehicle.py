@@ -6,7 +6,7 @@ start of the next control period, so in lockstep a command lands on a known cycl
 replays exactly. Waits are in sim time.
 
 `GroundStation` is the capability; its clients are registered by name: `pymavlink` (this
-file, the bench's own codec) and `mavsdk` (hil/mavsdk_vehicle.py, MAVSDK's C++ core). A plan
+file, the bench's own codec) and `mavsdk` (hil/gcs/mavsdk_vehicle.py, MAVSDK's C++ core). A plan
 asks for one with `@pytest.mark.gcs_client("mavsdk")` and sees the same methods either way.
 """
 from __future__ import annotations

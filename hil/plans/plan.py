@@ -12,13 +12,13 @@ the same whatever is behind the bench, and this module is the one place to chang
   plans send with `vehicle.try_command`);
 - the world: `StandConfig`, for `bench.stand(pitch_rad, config)` (sim_server/stand.py);
 - faults, for `bench.inject(fault, at_s=None, for_s=None)` and `bench.end_fault(fault)`
-  (hil/fault_injector.py): `SensorFault`, `ActuatorFault`, `CanNodeFault`, `CanBusFault`,
+  (hil/bench/faults.py): `SensorFault`, `ActuatorFault`, `CanNodeFault`, `CanBusFault`,
   `FcRestart`, `LinkFault` (with `LinkFaults`, what a link fault applies);
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
 - the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`,
   `arm_when_ready` (another firmware's pre-arm checks);
 - signal measures on sim-time traces: `settle_time_s`, `rms`, `hf_rms`, `overshoot`, `window`,
-  `step_response` (hil/analysis.py).
+  `step_response` (hil/plans/analysis.py).
 """
 from __future__ import annotations
 

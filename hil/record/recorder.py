@@ -10,7 +10,7 @@ Channels (docs/recording.md):
 - /sim/ground_truth, /sim/actuators_applied: protobuf, schemas shipped in the file as a
   FileDescriptorSet, so Foxglove and `rerun mcap` read them without our code.
 - /hil/events: JSON with a JSON schema; low rate.
-- /sitl/servo, /sitl/state: ArduPilot SITL's JSON backend (hil/sitl_json.py), each servo
+- /sitl/servo, /sitl/state: ArduPilot SITL's JSON backend (hil/targets/sitl_json.py), each servo
   packet as received and each JSON reply as sent.
 
 The bench hands its records over in the window where it waits for the FC's reply (in

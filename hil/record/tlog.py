@@ -69,7 +69,7 @@ def read_tlog(path: Path | str) -> Iterator[tuple[int, mavlink.MAVLink_message]]
 
 def scenario_from_tlog(path: Path | str, name: str | None = None, start_pitch_deg: float = 0.0,
                        start_held: bool = False) -> dict:
-    """A scenario (the YAML structure of hil/scenario.py) of what a log's ground station sent:
+    """A scenario (the YAML structure of hil/scenario/scenario.py) of what a log's ground station sent:
     mode requests (COMMAND_LONG DO_SET_MODE), arming and disarming (ARM_DISARM) and sticks
     (MANUAL_CONTROL, or RC_CHANNELS_OVERRIDE channels 1-4).
 

@@ -3,10 +3,10 @@
 `--fc ardupilot-sitl[:BINARY][,instance=N][,speedup=S]` starts the SITL binary (from BINARY,
 else $ARDUPILOT_SITL, else ../shared/ardupilot/arducopter) in a scratch folder of the run, with
 ArduPilot's copter SITL defaults and the project's `fixtures/ardupilot/doublebee_bicopter.parm`.
-The bench is its JSON physics server (hil/sitl_json.py, paced by hil/pacing.py SitlJsonPacing):
+The bench is its JSON physics server (hil/targets/sitl_json.py, paced by hil/bench/pacing.py SitlJsonPacing):
 SITL paces the simulation, three servo frames a 400 Hz period. SITL's own MAVLink (SERIAL0, TCP
 5760 + 10 x instance) is the bench's ground-station link, so plans drive it with the usual
-clients and ArduCopter's flight modes (hil.plan `CopterMode`). The JSON port is a free one of the bench's
+clients and ArduCopter's flight modes (hil.plans.plan `CopterMode`). The JSON port is a free one of the bench's
 (`--sim-port-out`), and the instance is the first whose TCP ports are free, so runs can be side
 by side.
 """

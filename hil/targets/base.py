@@ -76,7 +76,7 @@ class FcTarget(ABC):
 
     @property
     def pacing(self) -> str:
-        """How the bench paces this FC (hil/pacing.py): lockstep or real time on the HIL link."""
+        """How the bench paces this FC (hil/bench/pacing.py): lockstep or real time on the HIL link."""
         return "lockstep" if self.lockstep else "realtime"
 
     def heard_on_hil(self) -> bool:

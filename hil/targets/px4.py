@@ -2,9 +2,9 @@
 
 `--fc px4-sitl[:DIR]` starts PX4 built for SITL (`DIR/bin/px4`, else $PX4_SITL_DIR, else
 ../shared/px4) in a scratch folder of the run. PX4's simulator_mavlink connects to the bench as
-a TCP client on 4560 + instance, so the bench listens first (hil/flight_controllers.py
+a TCP client on 4560 + instance, so the bench listens first (hil/targets/serial.py
 TcpHilFc) and paces it with Gazebo's rule: free until PX4's first HIL_ACTUATOR_CONTROLS, then
-one reply a period (hil/pacing.py FreeRunLockstepPacing). The airframe is PX4's multicopter
+one reply a period (hil/bench/pacing.py FreeRunLockstepPacing). The airframe is PX4's multicopter
 defaults (PX4_SYS_AUTOSTART 10016) with a parameter file of fixtures/px4/ over them, given as
 PX4_PARAM_* in its environment (`,airframe=NAME`: NAME.params and NAME_outputs.toml, the output
 map; DoubleBee's bicopter by default, none_iris for PX4's quad as shipped). IMU_INTEG_RATE is

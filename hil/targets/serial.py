@@ -55,7 +55,7 @@ class TcpHilFc(OneLinkFc):
     `,realtime` for the wall clock. PX4 SITL's simulator_mavlink does (TCP 4560), as can firmware
     on a companion link. The bench listens before the firmware starts and waits for its first
     HEARTBEAT. In lockstep the sim runs free until the firmware's first HIL_ACTUATOR_CONTROLS,
-    then each period waits for its reply (hil/pacing.py FreeRunLockstepPacing). Ground-station
+    then each period waits for its reply (hil/bench/pacing.py FreeRunLockstepPacing). Ground-station
     traffic shares the link unless a subclass gives the firmware a GCS link of its own."""
 
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:

@@ -73,7 +73,7 @@ class SitlJsonServer:
 
     Standalone (`hil serve --fc sitl-json`) it owns the world: it places the robot, resets it
     when SITL restarts, and records the ground truth of every frame. Inside a bench
-    (`--fc ardupilot-sitl`, hil/pacing.py SitlJsonPacing) the bench owns the world and its
+    (`--fc ardupilot-sitl`, hil/bench/pacing.py SitlJsonPacing) the bench owns the world and its
     clock: `bench_rate_hz` is its control rate, which SITL's frame rate must be a whole
     multiple of, and a SITL restart is an event, not a reset of the world."""
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Set up .venv/ and run the bench's main job or its tests. Needs only python3 and pip.
 
-    python3 dev.py run    # the default loopback suite (every plan), then the ArduPilot and PX4 SITL plans; under runs/
+    python3 dev.py run    # the default loopback suite (every plan), then the ArduPilot and PX4 SITL and PX4 HITL plans; under runs/
     python3 dev.py test   # the unit and integration tests (tests/); pytest arguments pass through
     python3 dev.py bench  # hil bench: real-time factors and the per-period breakdown
 """
@@ -71,6 +71,9 @@ def main(argv: list[str]) -> int:
                 sh(BIN / "hil", "run", "test_plans/ardupilot_*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot",
                    "--workers", "auto")
                 sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4", "--workers", "auto")
+                # PX4 HITL on a serial port, in real time: two at once, each PX4 and bench on the wall clock
+                sh(BIN / "hil", "run", "test_plans/px4_hitl_*", "--fc", "px4-hitl", "--out", "runs/px4-hitl",
+                   "--workers", "2")
         elif cmd == "test":
             # the plans are the main job (`run`): here the tests, unless told what to run
             # pytest-xdist: a worker a core and one more, since the real-time tests wait on the wall

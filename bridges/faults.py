@@ -97,7 +97,8 @@ class FaultyLink(Link):
                     self._delayed and self._delayed[0][0] <= time.monotonic()):
                 return b""
 
-    def _blacked_out(self) -> bool:
+    def blacked_out(self) -> bool:
+        """Nothing crosses now (a blackout: a cut cable, between two sim times)."""
         return self.faults.blackout_from_s <= self.now_s < self.faults.blackout_until_s
 
     def _read_ready(self) -> bytes:
@@ -109,7 +110,7 @@ class FaultyLink(Link):
         f = self.faults
         if "rx" not in f.directions or not data:
             return data
-        if self._blacked_out():
+        if self.blacked_out():
             self.stats.bytes_blacked_out += len(data)
             return b""
         if f.drop and self._rng.random() < f.drop:
@@ -129,7 +130,7 @@ class FaultyLink(Link):
     def write(self, data: bytes) -> None:
         f = self.faults
         if "tx" in f.directions:
-            if self._blacked_out():
+            if self.blacked_out():
                 self.stats.bytes_blacked_out += len(data)
                 return
             if f.drop and self._rng.random() < f.drop:

@@ -12,6 +12,7 @@ __all__ = [
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
+    "px4_hover_from_stand", "px4_prearm_ok", "px4_take_off", "px4_hold", "px4_land",
     "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
 
@@ -33,5 +34,7 @@ def __dir__() -> list:
 if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
     from hil.plans.plan import (GYRO_CAL_S, ActuatorFault, AltitudePilot, CanBusFault, CanNodeFault, CopterMode,
                                 FcRestart, LinkFault, LinkFaults, MavCmd, MavResult, Mode, Px4Mode, SensorFault,
+                                px4_hold, px4_hover_from_stand, px4_land, px4_prearm_ok,
+                                px4_take_off,
                                 StandConfig, arm_when_ready, hf_rms, overshoot, period_s, pitch_deg, rms,
                                 roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s, truth, window)

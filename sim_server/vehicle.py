@@ -384,3 +384,15 @@ def vehicle_from_table(raw: dict, path: Path) -> VehicleParams:
     ph = params.physics
     snapped = 1.0 / (ph.control_rate_hz * ph.substeps)
     return dataclasses.replace(params, physics=dataclasses.replace(ph, timestep_s=snapped))
+
+
+def with_control_rate(params: VehicleParams, rate_hz: float) -> VehicleParams:
+    """The same vehicle at another control rate (a firmware's HIL sensor rate: PX4 HITL's 250 Hz),
+    its physics step no coarser than the file's: whole substeps of the new period."""
+    ph = params.physics
+    if not rate_hz > 0 or (1e6 / rate_hz) % 1 > 1e-9:
+        raise ConfigError(Path(params.source), "physics.control_rate_hz",
+                          f"{rate_hz} Hz: its period is not a whole number of microseconds")
+    substeps = math.ceil(1.0 / (rate_hz * ph.timestep_s) - 1e-9)
+    return dataclasses.replace(params, physics=dataclasses.replace(ph, control_rate_hz=float(rate_hz),
+                                                                   timestep_s=1.0 / (rate_hz * substeps)))

@@ -263,7 +263,7 @@ variants:
 def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
     """loopback:NAME=VALUE for the emulated FC; the firmware targets take the same form
     (tests/test_px4.py reads such parameters back from a booted PX4)."""
-    from hil.campaign.runner import fc_spec
+    from hil.targets.registry import fc_spec
     assert fc_spec("loopback", {}) == "loopback"
     assert fc_spec("loopback", {"GND_KV": 0.1}) == "loopback:GND_KV=0.1"
     assert fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}) == "px4-sitl:EKF2_NOAID_TOUT=2000000.0"

@@ -61,7 +61,7 @@ def test_a_dronecan_transfer_crosses_between_two_buses(buses):
 
 
 def test_bad_datagrams_are_counted_and_skipped(buses):
-    node = buses()
+    node = buses(channel=6)  # not the crossing test's bus 7: xdist runs the two at once, and each would hear the other
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
     good = encode_packet(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))

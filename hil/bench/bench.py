@@ -14,7 +14,7 @@ from sim_server.faults import SensorFaults
 from sim_server.gps import GpsModel
 from sim_server.plant import Plant
 from sim_server.stand import StandConfig
-from sim_server.vehicle import load_outputs, load_vehicle
+from sim_server.vehicle import load_outputs, load_vehicle, with_control_rate
 
 from hil.bench.can_side import CanSide
 from hil.bench.config import BenchConfig, Clock, Timing
@@ -29,6 +29,7 @@ from hil.bench.parts import Parts
 from hil.bench.period import Period
 from hil.bench.realtime import FreeStartRealtimePacing, RealtimePacing
 from hil.bench.schedule import HilSchedule
+from hil.bench.streaming import StreamingRealtimePacing
 from hil.bench.tap import RecordingTap
 from hil.gcs.clients import make_client
 from hil.gcs.vehicle import GcsPeer
@@ -40,21 +41,24 @@ __all__ = ["Bench", "BenchConfig", "FcLinkError", "Port", "PACINGS"]
 # the pacing each target asks for by name (FcTarget.pacing)
 PACINGS: dict[str, type[Pacing]] = {"lockstep": LockstepPacing, "lockstep-free-start": FreeRunLockstepPacing,
                                     "realtime": RealtimePacing, "realtime-free-start": FreeStartRealtimePacing,
-                                    "sitl-json": SitlJsonPacing}
+                                    "realtime-stream": StreamingRealtimePacing, "sitl-json": SitlJsonPacing}
 
 
 class Bench:
     def __init__(self, config: BenchConfig) -> None:
         self.config = config
-        self.params = params = load_vehicle(config.vehicle_path)
+        self.target = make_target(config.fc, config.out_dir, TargetOptions(
+            signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
+        params = load_vehicle(config.vehicle_path)
+        if self.target.control_rate_hz is not None:  # the firmware's HIL rate (PX4 HITL's), not the file's
+            params = with_control_rate(params, self.target.control_rate_hz)
+        self.params = params
         self.plant = plant = Plant(params, config.seed)
         self.physics = plant.physics
         self.period_s = self.physics.control_period_s   # one control period, s
         self.mcap_path = config.out_dir / "run.mcap"
         self.sensor_faults = SensorFaults(config.seed)
         self.signing = SigningConfig.from_key_file(config.signing_key) if config.signing_key else None
-        self.target = make_target(config.fc, config.out_dir, TargetOptions(
-            signing_key=config.signing_key, gcs_urls=config.gcs_urls, realtime=config.realtime))
         # which FC output drives which actuator: the firmware's own order, else the vehicle file's
         self.outputs = load_outputs(self.target.output_map) if self.target.output_map else params.outputs
         self.timing = Timing()

@@ -15,6 +15,7 @@ deadline passed that way counts as missed, as the native floor counts.
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import time
@@ -99,6 +100,7 @@ class RealtimePacing(Pacing):
         self._next_stats_us = 1_000_000
         self._marks = (0, 0, 0, 0)        # errors, round trips, missed, stale at the last stats
         self._sched: sched.Scheduling | None = None
+        self._frozen = False
 
     @property
     def policy(self) -> str:
@@ -131,6 +133,10 @@ class RealtimePacing(Pacing):
     def begin(self, sim_time_s: float) -> None:
         assert self.link is not None
         if self._anchor is None:
+            # what the run set up is kept out of the collector's full passes: one over a plan's
+            # objects took 64 ms mid-flight, 16 deadlines, and PX4 HITL sank 0.3 m meanwhile
+            gc.freeze()
+            self._frozen = True
             self._anchor = (hil_core.monotonic_ns(), sim_time_s)
         wall0, sim0 = self._anchor
         deadline = wall0 + round((sim_time_s - sim0) * 1e9)
@@ -241,6 +247,9 @@ class RealtimePacing(Pacing):
             self.writer.take_replies()
 
     def close(self) -> None:
+        if self._frozen:
+            gc.unfreeze()
+            self._frozen = False
         if self.writer is not None:
             self.writer.close()
         if self._sched is not None:

@@ -35,6 +35,7 @@ from sim_server.vehicle import DEFAULT_VEHICLE, read_vehicle_table
 
 from hil.campaign.model import Campaign, RunSpec, Variant, vehicle_overrides
 from hil.campaign.report import write_results
+from hil.targets.registry import fc_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN_TIMEOUT_S = 1800.0   # wall time for one plan run: a bench that hangs fails its run, not the campaign
@@ -79,13 +80,6 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
               "recording": entry.get("artifacts", {}).get("mcap"), "wall_s": round(time.monotonic() - t0, 2)}
     (out / "record.json").write_text(json.dumps(record, indent=1))
     return record
-
-
-def fc_spec(fc: str, params: dict[str, float]) -> str:
-    """The target spec with a variant's parameters: `TARGET:NAME=VALUE,...`, as every target takes them."""
-    if not params:
-        return fc
-    return fc + (":" if ":" not in fc else ",") + ",".join(f"{k}={v!r}" for k, v in params.items())
 
 
 def died_record(spec: RunSpec, out_dir: Path, why: str) -> dict:

@@ -23,6 +23,7 @@ from hil.bench.errors import FcLinkError
 from hil.campaign.model import load_campaign
 from hil.campaign.runner import run_campaign
 from hil.cli import benchmark as bm
+from hil.cli.bench_stream import format_stream_report, run_stream_benchmark
 from hil.cli.serve import ServeConfig, serve
 from hil.inspect.view import convert
 from hil.plans.files import PLAN_DIR, PROJECT_PLANS, resolve_plans
@@ -92,6 +93,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.no_fc:
         print(bm.format_realtime_alone_report(bm.run_realtime_alone(sim_s=args.seconds or 60.0, **kw)))
         return 0
+    pacing = make_target(args.fc, Path(tempfile.gettempdir())).pacing
+    if pacing == "realtime-stream":  # an FC that streams its commands (PX4 HITL): real time only
+        if not args.realtime:
+            print(f"hil bench: --fc {args.fc} runs in real time only (no lockstep); add --realtime", file=sys.stderr)
+            return 2
+        print(format_stream_report(run_stream_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)))
+        return 0
     if args.realtime:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
         print(bm.format_realtime_report(bm.run_realtime_benchmark(sim_s=args.seconds or 60.0, fc=fc, **kw)))
@@ -99,8 +107,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     # what a lockstep run measures depends on how the target is paced (hil/bench/pacing.py)
     run, fmt, seconds = {"sitl-json": (bm.run_sitl_benchmark, bm.format_sitl_report, 20.0),  # SITL paces itself
                          "lockstep-free-start": (bm.run_free_start_benchmark, bm.format_free_start_report, 30.0),
-                         }.get(make_target(args.fc, Path(tempfile.gettempdir())).pacing,
-                               (bm.run_benchmark, bm.format_report, 20.0))
+                         }.get(pacing, (bm.run_benchmark, bm.format_report, 20.0))
     print(fmt(run(sim_s=args.seconds or seconds, fc=args.fc, **kw)))
     return 0
 
@@ -239,8 +246,9 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--servo-map", help="sitl-json: SITL output -> actuator map (default fixtures/sitl/servo_map.toml)")
         p.add_argument("--vehicle", help="vehicle parameter file")
         p.add_argument("--seed", type=int, default=1)
-        p.add_argument("--pitch-deg", type=float, default=-90.0,
-                       help="start pitch on the wheels (default -90: lying on its back; stand up in DECOUPLED)")
+        p.add_argument("--pitch-deg", type=float, default=None,
+                       help="start pitch on the wheels (default -90, lying on its back, to stand up in DECOUPLED; "
+                            "another firmware, PX4's, starts upright on the take-off stand)")
         p.add_argument("--seconds", type=float, help="stop after this much sim time (default: run until Ctrl-C)")
         p.add_argument("--stand", action="store_true",
                        help="start on a take-off stand: held where placed until the propellers' thrust reaches "

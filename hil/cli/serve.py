@@ -43,7 +43,7 @@ class ServeConfig:
     api_url: str = "udpout:127.0.0.1:14540"
     seed: int = 1
     vehicle_path: Path | None = None
-    pitch_deg: float = -90.0     # lying on its back, stable: stand it up in DECOUPLED, as the paper does
+    pitch_deg: float | None = None  # None: the firmware's start (start_pose)
     seconds: float = math.inf    # stop after this much sim time (tests); Ctrl-C otherwise
     signing_key: Path | None = None
     servo_map: Path | None = None  # sitl-json: SITL output -> actuator (fixtures/sitl/servo_map.toml)
@@ -87,10 +87,11 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
     try:
         with _until_stopped():
             bench.start()
-            if cfg.stand is not None:
-                bench.stand(math.radians(cfg.pitch_deg), cfg.stand)
+            pitch_deg, stand = start_pose(cfg, bench.target.firmware)
+            if stand is not None:
+                bench.stand(math.radians(pitch_deg), stand)
             else:
-                bench.place_at_pitch(math.radians(cfg.pitch_deg))
+                bench.place_at_pitch(math.radians(pitch_deg))
             say(f"hil serve: {bench.target.describe()}, real time, "
                 f"{bench.params.physics.control_rate_hz:g} Hz sensors")
             say(f"  ground station (QGroundControl, MAVProxy): {cfg.gcs_url}  -> mavproxy.py --master "
@@ -104,6 +105,15 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
     say(f"hil serve: stopped after {bench.physics.time_s:.1f} s sim ({time.monotonic() - wall0:.1f} s wall); "
         f"{bench.pacing.summary()}; recording closed: {bench.mcap_path}")
     return 0
+
+
+def start_pose(cfg: ServeConfig, firmware: str) -> tuple[float, StandConfig | None]:
+    """Where the robot starts: DoubleBee's firmware lying on its back (stable; it stands up in
+    DECOUPLED, as in the paper), another firmware's (PX4 refuses to arm lying down: "Attitude
+    failure (roll)") upright on the take-off stand; --pitch-deg and --stand say otherwise."""
+    if firmware == "doublebee":
+        return (-90.0 if cfg.pitch_deg is None else cfg.pitch_deg), cfg.stand
+    return (0.0 if cfg.pitch_deg is None else cfg.pitch_deg), cfg.stand or StandConfig()
 
 
 def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
@@ -124,7 +134,8 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
         rec = stack.enter_context(open_run_recording(mcap, params, {
             "vehicle": str(params.source), "seed": str(cfg.seed), "fc": cfg.fc, "plan": "serve", "firmware": "ardupilot"}))
         srv = SitlJsonServer(plant, servo_map, host=host, port=int(port or 9002),
-                             initial_pitch_rad=math.radians(cfg.pitch_deg), stand=cfg.stand, recorder=rec)
+                             initial_pitch_rad=math.radians(-90.0 if cfg.pitch_deg is None else cfg.pitch_deg),
+                                 stand=cfg.stand, recorder=rec)
         stack.callback(srv.close)
         say(f"hil serve: JSON SITL physics on udp {host}:{srv.port}; run: arducopter --model JSON:{host} "
             f"--defaults fixtures/ardupilot/doublebee_bicopter.parm (docs/sitl.md; its MAVLink is its own, "

@@ -17,6 +17,9 @@ the same whatever is behind the bench, and this module is the one place to chang
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
 - the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`,
   `arm_when_ready` (another firmware's pre-arm checks);
+- PX4's flights, the same over SITL and HITL: `px4_hover_from_stand` (`px4_take_off`,
+  `px4_hold`, `px4_land`), `px4_prearm_ok`
+  (hil/plans/px4_flights.py);
 - signal measures on sim-time traces: `settle_time_s`, `rms`, `hf_rms`, `overshoot`, `window`,
   `step_response` (hil/plans/analysis.py).
 """
@@ -33,6 +36,7 @@ from sim_server.stand import StandConfig
 
 from hil.plans.analysis import hf_rms, overshoot, rms, settle_time_s, step_response, window
 from hil.bench.faults import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
+from hil.plans.px4_flights import px4_hold, px4_hover_from_stand, px4_land, px4_prearm_ok, px4_take_off
 from hil.plans.pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
 
 if TYPE_CHECKING:
@@ -45,6 +49,7 @@ __all__ = [
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
+    "px4_hover_from_stand", "px4_prearm_ok", "px4_take_off", "px4_hold", "px4_land",
     "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
 

@@ -21,7 +21,7 @@ from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, load_vehicle
 
 from hil.bench.bench import Bench, BenchConfig
 from hil.targets.base import FcTargetError
-from hil.targets.registry import check_target_spec, make_target
+from hil.targets.registry import check_target_spec, fc_spec, make_target
 from hil.bench.faults import PlannedFault, fault_from_spec
 from hil.inspect.html_report import write_html_report, write_traces
 from hil.record.results import Measurement, PlanRecord, write_junit, write_report
@@ -85,6 +85,10 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "gcs_client(name): the plan's ground station: pymavlink or mavsdk")
     config.addinivalue_line("markers", "firmware(name): the firmware whose modes the plan flies: doublebee "
                                        "(default: the emulated FC, a DoubleBee Cube) or ardupilot (--fc ardupilot-sitl)")
+    config.addinivalue_line("markers", "fc_options(NAME=VALUE, ...): options the plan adds to the --fc target "
+                                       "(px4-hitl's baud=115200)")
+    config.addinivalue_line("markers", "realtime: a plan for a flight controller on the wall clock (PX4 HITL, a "
+                                       "Cube on serial); skipped on a lockstep target")
     config.stash[RECORDS] = []
     config.pluginmanager.register(_RecordCollector(config.stash[RECORDS]), "hil-record-collector")
     # wrong options fail once, in one line, before any plan runs
@@ -150,13 +154,18 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
     key = opt("--signing-key")
     wanted = request.node.get_closest_marker("firmware")
     wanted_fw = wanted.args[0] if wanted else "doublebee"
-    target = make_target(opt("--fc"), out_dir)
+    options = request.node.get_closest_marker("fc_options")
+    fc = fc_spec(opt("--fc"), options.kwargs if options else {})
+    target = make_target(fc, out_dir)
     if target.firmware != wanted_fw:
         pytest.skip(f"a plan for {wanted_fw} firmware; --fc {opt('--fc')} runs {target.firmware}")
+    if request.node.get_closest_marker("realtime") and target.lockstep:
+        pytest.skip(f"a plan for a flight controller in real time (--fc px4-hitl, or a Cube on serial); "
+                    f"--fc {opt('--fc')} runs in lockstep")
     why = target.unavailable()
     if why:
         pytest.skip(why)
-    b = Bench(BenchConfig(out_dir=out_dir, fc=opt("--fc"), seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
+    b = Bench(BenchConfig(out_dir=out_dir, fc=fc, seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
                           real_can_nodes=tuple(opt("--real-can-node")), gcs_client=client, plan=plan_record.name,
                           signing_key=Path(key) if key else None))
     plan_record.artifacts["gcs_client"] = client

@@ -25,6 +25,7 @@ from sim_server.stand import StandConfig
 
 from hil.bench.bench import Bench, BenchConfig
 from hil.record.runfile import iter_messages, read_run
+from hil.targets.registry import fc_spec
 from hil.scenario.scenario import PhaseResult, ScenarioRunner, check_expectations, endurance_min, load_scenario
 
 FIELDS = ["name", "label", "mode", "t_start_s", "duration_s", "mean_power_w", "peak_power_w", "energy_wh",
@@ -39,13 +40,6 @@ class ReplayResult:
     endurance_min: dict[str, float]
     usable_wh: float
     original: list[dict] | None = None
-
-
-def _fc_spec(fc: str, params: list[str]) -> str:
-    if not params:
-        return fc
-    sep = "," if ":" in fc else ":"
-    return fc + sep + ",".join(params)
 
 
 def write_outputs(out: Path, title: str, results: list[PhaseResult], trace: list, failures: list[str],
@@ -131,7 +125,7 @@ def replay_scenario(path: Path, fc: str = "loopback", out: Path = Path("runs/rep
     sc = load_scenario(path)
     kw = {"vehicle_path": vehicle} if vehicle else {}
     run_dir = out / sc.name
-    bench = Bench(BenchConfig(out_dir=run_dir, fc=_fc_spec(fc, list(params)), seed=seed, plan=f"scenario:{sc.name}", **kw))
+    bench = Bench(BenchConfig(out_dir=run_dir, fc=fc_spec(fc, dict(p.partition("=")[::2] for p in params)), seed=seed, plan=f"scenario:{sc.name}", **kw))
     with bench:
         runner = ScenarioRunner(bench, sc)
         results = runner.run()
@@ -195,7 +189,7 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
     t_end = float(rec.series("ground_truth", "time_s")[-1]) if len(rec.series("ground_truth", "time_s")) else 0.0
     kw = {"vehicle_path": vehicle} if vehicle else {}
     name = Path(path).parent.name or "replay"
-    bench = Bench(BenchConfig(out_dir=out / name, fc=_fc_spec(fc, list(params)), seed=int(meta.get("seed", 1)),
+    bench = Bench(BenchConfig(out_dir=out / name, fc=fc_spec(fc, dict(p.partition("=")[::2] for p in params)), seed=int(meta.get("seed", 1)),
                               gcs_client="replayer", plan=f"replay:{meta.get('plan', name)}", **kw))
     bench.vehicle.schedule = schedule  # type: ignore[attr-defined]
     t, pw, vv, ee, qq, trace, modes = [], [], [], [], [], [], []

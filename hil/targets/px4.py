@@ -128,7 +128,7 @@ class Px4SitlFc(TcpHilFc):
         if why:
             raise FcTargetError(why)
         assert self.dir is not None
-        self.instance, self._lock = claim_instance("px4-sitl", 10)
+        self.instance, self._lock = claim_instance("px4", 10)
         self.address = f"127.0.0.1:{SIM_BASE_PORT + self.instance}"
         self.listen()  # before PX4 starts: it waits for the simulator
         if self.workdir.exists():

@@ -8,6 +8,7 @@ from hil.targets.ardupilot import ArduPilotSitlFc
 from hil.targets.base import FcTarget, FcTargetError, TargetOptions
 from hil.targets.loopback import LoopbackFc
 from hil.targets.px4 import Px4SitlFc
+from hil.targets.px4_hitl import Px4HitlFc
 from hil.targets.serial import SerialFc, TcpHilFc
 from hil.targets.sitl_json import SitlJsonFc
 
@@ -18,6 +19,7 @@ TARGETS: dict[str, type[FcTarget]] = {
     "sitl-json": SitlJsonFc,          # an ArduPilot SITL someone else started (hil serve)
     "ardupilot-sitl": ArduPilotSitlFc,  # ArduCopter SITL, started by the bench, over its JSON backend
     "px4-sitl": Px4SitlFc,            # PX4 SITL, started by the bench, on the HIL wire over TCP
+    "px4-hitl": Px4HitlFc,            # PX4 HITL, started by the bench on a pty: a Cube's serial path, real time
 }
 
 
@@ -36,3 +38,12 @@ def check_target_spec(spec: str) -> type[FcTarget]:
 def make_target(spec: str, workdir: Path, options: TargetOptions = TargetOptions()) -> FcTarget:
     args = spec if spec.startswith("/") else spec.partition(":")[2]
     return check_target_spec(spec)(args, workdir, options)
+
+
+def fc_spec(fc: str, options: dict[str, object]) -> str:
+    """The target spec with options added: `TARGET:NAME=VALUE,...`, as every target takes them
+    (a campaign variant's parameters, a plan's `fc_options`)."""
+    if not options:
+        return fc
+    return fc + (":" if ":" not in fc else ",") + ",".join(f"{k}={v if isinstance(v, str) else repr(v)}"
+                                                          for k, v in options.items())

@@ -29,25 +29,43 @@ class OneLinkFc(FcTarget):
 
 
 class SerialFc(OneLinkFc):
-    """A real flight controller on a serial port (a Cube Orange's USB): `serial:/dev/ttyACM0,921600`.
+    """A real flight controller on a serial port (a Cube Orange's USB):
+    `serial:/dev/ttyACM0[,BAUD][,firmware=px4]`, or the bare device path.
 
     Real hardware cannot lockstep, so the bench runs in real time. Ground-station traffic
-    shares the port, as on a Cube's USB; CAN is not bridged from here."""
+    shares the port, as on a Cube's USB; CAN is not bridged from here. Its firmware says how it
+    answers: the DoubleBee contract replies to each HIL_SENSOR (docs/firmware-contract.md); PX4
+    in HITL streams its commands at its own rate (hil/bench/streaming.py)."""
 
     lockstep = False
+    PACING = {"doublebee": "realtime", "px4": "realtime-stream"}  # how each firmware answers
+    DEFAULT_BAUD = 921600
 
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
-        self.url = args
+        device, *items = args.split(",")
+        self.baud, self.firmware = self.DEFAULT_BAUD, "doublebee"
+        for item in items:
+            key, _, value = item.partition("=")
+            if item.isdigit():
+                self.baud = int(item)
+            elif key == "firmware" and value in self.PACING:
+                self.firmware = value
+            else:
+                raise FcTargetError(f"--fc serial:{args}: unknown option {item!r} (serial:DEVICE[,BAUD]"
+                                    f"[,firmware={'|'.join(self.PACING)}])")
+        self.url = f"{device},{self.baud}"
         self.link: Link | None = None
 
+    @property
+    def pacing(self) -> str:
+        return self.PACING[self.firmware]
+
     def open(self) -> FcLinks:
-        self.link = open_link(self.url if "," in self.url else self.url + ",921600")
+        self.link = open_link(self.url)
         return FcLinks(self.link)
 
     def describe(self) -> str:
-        return f"flight controller on serial {self.url}"
-
-
+        return f"flight controller on serial {self.url}" + (f" ({self.firmware})" if self.firmware != "doublebee" else "")
 
 
 class TcpHilFc(OneLinkFc):

@@ -220,8 +220,17 @@ def ray_head(tmp_path):
     head = subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--port",
                              str(port), "--node-ip-address", "127.0.0.1", "--num-cpus", "2", "--include-dashboard",
                              "false", "--disable-usage-stats"], stdout=log, stderr=subprocess.STDOUT)
+    address = f"127.0.0.1:{port}"
     try:
-        yield f"127.0.0.1:{port}"
+        # the address only once the head answers: a client that joins earlier races the head's
+        # first auth token (~/.ray/auth_token on a machine that never ran Ray) and is refused
+        deadline = time.monotonic() + 120.0
+        while subprocess.run([str(Path(sys.executable).with_name("ray")), "status", "--address", address],
+                             capture_output=True).returncode != 0:
+            assert head.poll() is None, (tmp_path / "ray_head.log").read_text(errors="replace")[-2000:]
+            assert time.monotonic() < deadline, "ray start --head did not answer `ray status` within 120 s"
+            time.sleep(0.5)
+        yield address
     finally:
         head.terminate()
         head.wait(timeout=60)

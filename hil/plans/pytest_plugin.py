@@ -154,14 +154,16 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
     key = opt("--signing-key")
     wanted = request.node.get_closest_marker("firmware")
     wanted_fw = wanted.args[0] if wanted else "doublebee"
-    options = request.node.get_closest_marker("fc_options")
-    fc = fc_spec(opt("--fc"), options.kwargs if options else {})
-    target = make_target(fc, out_dir)
+    target = make_target(opt("--fc"), out_dir)
     if target.firmware != wanted_fw:
         pytest.skip(f"a plan for {wanted_fw} firmware; --fc {opt('--fc')} runs {target.firmware}")
     if request.node.get_closest_marker("realtime") and target.lockstep:
         pytest.skip(f"a plan for a flight controller in real time (--fc px4-hitl, or a Cube on serial); "
                     f"--fc {opt('--fc')} runs in lockstep")
+    options = request.node.get_closest_marker("fc_options")  # the target's own options, once it is the plan's
+    fc = fc_spec(opt("--fc"), options.kwargs if options else {})
+    if options:
+        target = make_target(fc, out_dir)
     why = target.unavailable()
     if why:
         pytest.skip(why)

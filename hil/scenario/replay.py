@@ -120,12 +120,17 @@ def endurance_by_mode(results: list[PhaseResult], usable_wh: float) -> dict[str,
     return {m: endurance_min(usable_wh, energy[m] / time[m]) for m in energy if time[m] > 0}
 
 
+def _with_params(fc: str, params: list[str] | tuple[str, ...]) -> str:
+    """`--param NAME=VALUE`s on the target spec (hil.targets.registry.fc_spec)."""
+    return fc_spec(fc, dict(p.partition("=")[::2] for p in params))
+
+
 def replay_scenario(path: Path, fc: str = "loopback", out: Path = Path("runs/replay"), seed: int = 1,
                     vehicle: Path | None = None, params: list[str] = (), say: Callable[[str], None] = print) -> ReplayResult:
     sc = load_scenario(path)
     kw = {"vehicle_path": vehicle} if vehicle else {}
     run_dir = out / sc.name
-    bench = Bench(BenchConfig(out_dir=run_dir, fc=fc_spec(fc, dict(p.partition("=")[::2] for p in params)), seed=seed, plan=f"scenario:{sc.name}", **kw))
+    bench = Bench(BenchConfig(out_dir=run_dir, fc=_with_params(fc, params), seed=seed, plan=f"scenario:{sc.name}", **kw))
     with bench:
         runner = ScenarioRunner(bench, sc)
         results = runner.run()
@@ -189,7 +194,7 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
     t_end = float(rec.series("ground_truth", "time_s")[-1]) if len(rec.series("ground_truth", "time_s")) else 0.0
     kw = {"vehicle_path": vehicle} if vehicle else {}
     name = Path(path).parent.name or "replay"
-    bench = Bench(BenchConfig(out_dir=out / name, fc=fc_spec(fc, dict(p.partition("=")[::2] for p in params)), seed=int(meta.get("seed", 1)),
+    bench = Bench(BenchConfig(out_dir=out / name, fc=_with_params(fc, params), seed=int(meta.get("seed", 1)),
                               gcs_client="replayer", plan=f"replay:{meta.get('plan', name)}", **kw))
     bench.vehicle.schedule = schedule  # type: ignore[attr-defined]
     t, pw, vv, ee, qq, trace, modes = [], [], [], [], [], [], []

@@ -5,9 +5,10 @@ stream runs at 200 Hz, at 115200 at 0.13 of that (25.9 Hz measured by the README
 hover of test_px4_hitl_bicopter_hover.py (`--fc px4-hitl`, with `baud=115200` added here).
 
 What it does, measured: the stream ran at 28.8 Hz (p99 51 ms between commands); the hover held
-its altitude (0.05 m) but its roll and pitch swung to 29 deg, against 0.7 deg at 921600, and the
-landing to 35 deg. So the limits here are not the hover's: altitude 0.5 m, attitude 45 deg (it
-flies, it does not flip), and it lands on the stand. Fly HITL at 921600 (docs/hitl.md).
+its altitude (0.05-0.07 m) but its roll and pitch swung to 6 deg in this plan's 5 s hold, and to
+29 deg in a 15 s one, against 0.7 deg at 921600; a landing once reached 35 deg. So the limits
+here are not the hover's: altitude 0.5 m, attitude 45 deg (it flies, it does not flip), and it
+lands on the stand. Fly HITL at 921600 (docs/hitl.md).
 """
 import pytest
 

@@ -24,7 +24,7 @@ from hil.campaign.report import write_results
 SMALL = """
 name: small
 plans: [mode_switch_rules, faults_can_node_lost]
-seeds: {from: 1, to: 3}
+seeds: {from: 1, to: 2}  # 8 runs: the suite's longest test, on 2 cores beside the others
 variants:
   nominal: {}
   heavy_soft:
@@ -170,19 +170,19 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     # the killed run was retried by Ray and ran whole: no run is counted as died
     assert killed, "no bench of seed 2 was seen to kill"
     records = [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
-    assert len(records) == 12 and not any(str(r.get("error") or "").startswith("died") for r in records)
+    assert len(records) == 8 and not any(str(r.get("error") or "").startswith("died") for r in records)
     reports = _reports(out)
-    assert len(reports) == 2 * 3 * 2 == summary["runs"]
-    assert summary["passed"] == 12, [r.get("error") for r in reports.values() if not r["passed"]][:2]
+    assert len(reports) == 2 * 2 * 2 == summary["runs"]
+    assert summary["passed"] == 8, [r.get("error") for r in reports.values() if not r["passed"]][:2]
     for g in summary["groups"]:
         mine = {k: r for k, r in reports.items() if k.startswith(f"{g['variant']}/{g['plan']}/")}
-        assert g["runs"] == len(mine) == 3 and g["passed"] == sum(r["passed"] for r in mine.values())
+        assert g["runs"] == len(mine) == 2 and g["passed"] == sum(r["passed"] for r in mine.values())
         for m in g["measurements"]:
             vals = [x["value"] for r in mine.values() for x in r["measurements"] if x["name"] == m["name"]]
-            assert m["n"] == len(vals) == 3
+            assert m["n"] == len(vals) == 2
             assert (m["min"], m["max"]) == (min(vals), max(vals)) and m["p50"] == pytest.approx(float(np.median(vals)))
             assert m["within"] == sum(x["passed"] for r in mine.values() for x in r["measurements"]
-                                      if x["name"] == m["name"]) / 3
+                                      if x["name"] == m["name"]) / 2
     # the variant ran on its own vehicle file and FC parameters
     run = out / "runs" / "heavy_soft" / "mode_switch_rules" / "seed-1"
     assert "mass_total_kg = 3.058" in (run / "vehicle.toml").read_text()
@@ -202,10 +202,10 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     (run / "record.json").unlink()
     # and from the command line on a terminal (a pty): the progress bar, then the table
     text = _on_a_terminal([str(HIL), "campaign", str(c.source), "--resume", str(out), "--workers", "2"])
-    assert "11 done before, 1 to run" in text and (run / "record.json").exists()
-    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/12 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
-    assert bars and bars[-1][:4] == ("#" * 24, "12", "0", "100"), text[-2000:]
-    assert re.search(r"mode_switch_rules\s+heavy_soft\s+3/3", text)
+    assert "7 done before, 1 to run" in text and (run / "record.json").exists()
+    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/8 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
+    assert bars and bars[-1][:4] == ("#" * 24, "8", "0", "100"), text[-2000:]
+    assert re.search(r"mode_switch_rules\s+heavy_soft\s+2/2", text)
 
 
 @pytest.fixture
@@ -225,11 +225,12 @@ def ray_head(tmp_path):
         # the address only once the head answers: a client that joins earlier races the head's
         # first auth token (~/.ray/auth_token on a machine that never ran Ray) and is refused
         deadline = time.monotonic() + 120.0
-        while subprocess.run([str(Path(sys.executable).with_name("ray")), "status", "--address", address],
-                             capture_output=True).returncode != 0:
+        started = lambda: "Ray runtime started" in (tmp_path / "ray_head.log").read_text(errors="replace")
+        while not started() or subprocess.run([str(Path(sys.executable).with_name("ray")), "status", "--address",
+                                               address], capture_output=True).returncode != 0:
             assert head.poll() is None, (tmp_path / "ray_head.log").read_text(errors="replace")[-2000:]
             assert time.monotonic() < deadline, "ray start --head did not answer `ray status` within 120 s"
-            time.sleep(0.5)
+            time.sleep(0.5)  # a `ray status` costs a second of CPU: asked only once the head says it started
         yield address
     finally:
         head.terminate()

@@ -49,8 +49,8 @@ class StreamingRealtimePacing(RealtimePacing):
         # (arrival ns, controls) of every command, when a benchmark asks (None: not kept)
         self.command_log: list[tuple[int, list[float]]] | None = None
         self._stream_marks = (0, 0, 0, 0, 0, 0)  # errors, ages, gaps, no_new_cmd, commands, missed at the last stats
-        # an ordinary firmware thread, not SCHED_FIFO like the emulated FC's loop: on a loaded
-        # machine it pauses longer than the emulated FC's limit, so the target may ask for more
+        # a firmware's stream has gaps of its own (PX4's mavlink thread is one of some 30), so
+        # the target may ask for a longer silence than the emulated FC's 0.1 s before a stall
         self.stall_timeout_s = max(self.config.stall_timeout_s, self.fc.target.stall_timeout_s)
 
     @property
@@ -80,7 +80,8 @@ class StreamingRealtimePacing(RealtimePacing):
     def _signal(self, t_us: int) -> list[float]:
         """The latest command, or none once it is older than the actuators' signal-loss limit:
         an ESC or a servo that hears nothing for that long stops, whatever the link does."""
-        lost = bool(self._last_arrival_ns) and (hil_core.monotonic_ns() - self._last_arrival_ns) * 1e-9 > self.SIGNAL_LOSS_S
+        age_s = (hil_core.monotonic_ns() - self._last_arrival_ns) * 1e-9
+        lost = bool(self._last_arrival_ns) and age_s > self.SIGNAL_LOSS_S
         if lost != self.signal_lost:
             self.signal_lost = lost
             self.tap.event("commands_lost" if lost else "commands_back", after_s=self.SIGNAL_LOSS_S)

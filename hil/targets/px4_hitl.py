@@ -43,7 +43,7 @@ class Px4HitlFc(SerialFc):
     """PX4 HITL, started by the bench on a pty it owns: the serial target, real time only."""
 
     firmware = "px4"
-    stall_timeout_s = 0.5  # PX4's mavlink thread is an ordinary thread: beside busy loops it pauses longer
+    stall_timeout_s = 0.5  # a silent link for this long is a stall: a hundred of PX4's 200 Hz commands
 
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         self.options = options

@@ -23,6 +23,7 @@ import os
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Iterable
 
 from bridges.link import Link, open_link
 
@@ -87,6 +88,30 @@ def load_params(path: Path) -> dict[str, str]:
     return out
 
 
+def scratch_folder(workdir: Path, firmware_dir: Path, modules: Iterable[str]) -> Path:
+    """A run's PX4 folder, new: bin/ with a link to the binary, the module commands PX4's start
+    scripts call (links to it: a copied tree may have lost them) and px4-alias.sh. Its bin/."""
+    if workdir.exists():
+        shutil.rmtree(workdir)  # eeprom/, parameters, dataman, log/: a run starts from the airframe alone
+    bindir = workdir / "bin"
+    bindir.mkdir(parents=True)
+    (bindir / "px4").symlink_to(firmware_dir / "bin" / "px4")
+    for m in modules:
+        (bindir / f"px4-{m}").symlink_to("px4")
+    shutil.copy(firmware_dir / "bin" / "px4-alias.sh", bindir / "px4-alias.sh")
+    return bindir
+
+
+def px4_shell(what: str, proc: subprocess.Popen | None, workdir: Path, instance: int, module: str, *args: str,
+              timeout_s: float = 10.0) -> str:
+    """A PX4 shell command (`px4-MODULE --instance N ARGS`) against a running PX4: what it printed."""
+    if proc is None or proc.poll() is not None:
+        raise FcTargetError(f"{what}: not running, cannot run `{module} {' '.join(args)}`")
+    cmd = [str(workdir / "bin" / f"px4-{module}"), "--instance", str(instance), *args]
+    done = subprocess.run(cmd, cwd=workdir, capture_output=True, text=True, timeout=timeout_s)
+    return done.stdout + done.stderr
+
+
 def find_px4(given: str = "") -> tuple[Path | None, list[str]]:
     """The PX4 SITL folder (bin/px4, etc/) and where it was looked for: `given`, $PX4_SITL_DIR, ../shared."""
     return find_firmware(given, "PX4_SITL_DIR", SHARED_DIR, lambda p: (p / "bin" / "px4").is_file() and (p / "etc").is_dir())
@@ -116,7 +141,7 @@ class Px4SitlFc(TcpHilFc):
         self.gcs: Link | None = None
         self._lock = None
         self.instance = 0
-        self.control_rate_hz = 400
+        self.control_rate_hz = 400  # the bench's period and PX4's IMU_INTEG_RATE: a reply a HIL_SENSOR
 
     def unavailable(self) -> str | None:
         if self.dir is None:
@@ -131,14 +156,7 @@ class Px4SitlFc(TcpHilFc):
         self.instance, self._lock = claim_instance("px4", 10)
         self.address = f"127.0.0.1:{SIM_BASE_PORT + self.instance}"
         self.listen()  # before PX4 starts: it waits for the simulator
-        if self.workdir.exists():
-            shutil.rmtree(self.workdir)  # eeprom/, dataman, log/: a run starts from the airframe alone
-        bindir = self.workdir / "bin"
-        bindir.mkdir(parents=True)
-        (bindir / "px4").symlink_to(self.dir / "bin" / "px4")
-        for m in MODULES:
-            (bindir / f"px4-{m}").symlink_to("px4")
-        shutil.copy(self.dir / "bin" / "px4-alias.sh", bindir / "px4-alias.sh")
+        bindir = scratch_folder(self.workdir, self.dir, MODULES)
         # the airframe's parameters over 10016's multicopter defaults; PX4 applies PX4_PARAM_* last
         env = dict(os.environ, PX4_SYS_AUTOSTART=AIRFRAME, PX4_SIM_MODEL="none_iris")
         env.update({f"PX4_PARAM_{k}": v for k, v in self.params.items()})
@@ -154,11 +172,7 @@ class Px4SitlFc(TcpHilFc):
     def shell(self, module: str, *args: str, timeout_s: float = 10.0) -> str:
         """A PX4 shell command against this running instance (`listener vehicle_attitude`,
         `commander check`): what it printed."""
-        if self.proc is None or self.proc.poll() is not None:
-            raise FcTargetError(f"{self.describe()}: not running, cannot run `{module} {' '.join(args)}`")
-        cmd = [str(self.workdir / "bin" / f"px4-{module}"), "--instance", str(self.instance), *args]
-        done = subprocess.run(cmd, cwd=self.workdir, capture_output=True, text=True, timeout=timeout_s)
-        return done.stdout + done.stderr
+        return px4_shell(self.describe(), self.proc, self.workdir, self.instance, module, *args, timeout_s=timeout_s)
 
     def health(self) -> str | None:
         return process_health("PX4 SITL", self.proc, self.log_path)

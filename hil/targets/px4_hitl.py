@@ -17,7 +17,6 @@ PWM_MAIN_FUNCn; a Cube in HITL takes them from HIL_ACT_FUNCn (docs/hitl.md). HIL
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from bridges.link import PtyLink
 
 from hil.targets.base import (FcLinks, FcTargetError, TargetOptions, claim_instance, find_firmware, firmware_params,
                               process_health, stop_process)
-from hil.targets.px4 import AIRFRAME, DEFAULT_AIRFRAME, FIXTURES, ROOT, load_params
+from hil.targets.px4 import AIRFRAME, DEFAULT_AIRFRAME, FIXTURES, ROOT, load_params, px4_shell, scratch_folder
 from hil.targets.serial import SerialFc
 
 SHARED_DIR = ROOT.parent / "shared" / "px4-hitl"
@@ -109,15 +108,8 @@ class Px4HitlFc(SerialFc):
 
     def _start(self, device: str) -> None:
         assert self.dir is not None
-        if self.workdir.exists():
-            shutil.rmtree(self.workdir)  # parameters.bson, dataman, log/: a run starts from the airframe alone
-        bindir = self.workdir / "bin"
-        bindir.mkdir(parents=True)
-        (bindir / "px4").symlink_to(self.dir / "bin" / "px4")
-        for f in (self.dir / "bin").iterdir():  # the module commands PX4's start-up calls
-            if f.name.startswith("px4-") and f.name != "px4-alias.sh":
-                (bindir / f.name).symlink_to("px4")
-        shutil.copy(self.dir / "bin" / "px4-alias.sh", bindir / "px4-alias.sh")
+        modules = [f.name[4:] for f in (self.dir / "bin").iterdir() if f.name.startswith("px4-") and f.name != "px4-alias.sh"]
+        bindir = scratch_folder(self.workdir, self.dir, modules)
         env = dict(os.environ, PX4_SYS_AUTOSTART=AIRFRAME, PX4_HITL_DEVICE=device, PX4_HITL_BAUD=str(self.baud))
         env.update({f"PX4_PARAM_{k}": v for k, v in self.params.items()})
         self._log = open(self.log_path, "wb")
@@ -132,11 +124,7 @@ class Px4HitlFc(SerialFc):
 
     def shell(self, module: str, *args: str, timeout_s: float = 10.0) -> str:
         """A PX4 shell command against this instance (`commander check`, `listener vehicle_status`)."""
-        if self.proc is None or self.proc.poll() is not None:
-            raise FcTargetError(f"{self.describe()}: not running, cannot run `{module} {' '.join(args)}`")
-        cmd = [str(self.workdir / "bin" / f"px4-{module}"), "--instance", str(self.instance), *args]
-        done = subprocess.run(cmd, cwd=self.workdir, capture_output=True, text=True, timeout=timeout_s)
-        return done.stdout + done.stderr
+        return px4_shell(self.describe(), self.proc, self.workdir, self.instance, module, *args, timeout_s=timeout_s)
 
     def health(self) -> str | None:
         return process_health("PX4 HITL", self.proc, self.log_path)

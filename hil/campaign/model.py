@@ -40,7 +40,7 @@ class Variant:
     name: str
     vehicle: dict[str, Any] = field(default_factory=dict)   # dotted vehicle-file field -> value
     params: dict[str, float] = field(default_factory=dict)  # FC parameter -> value
-    faults: tuple[dict, ...] = ()                            # fault specs (hil.fault_injector.fault_from_spec)
+    faults: tuple[dict, ...] = ()                            # fault specs (hil.bench.faults.fault_from_spec)
 
 
 @dataclass(frozen=True)

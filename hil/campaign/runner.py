@@ -4,7 +4,7 @@ A campaign file (YAML, docs/campaigns.md) names plans (patterns, as `hil run` ta
 (a list, or `{from: A, to: B}`), the FC target (`fc:`, loopback by default; any lockstep
 target, such as px4-sitl) and variants: each a set of vehicle-file overrides (dotted field
 names: `vehicle.mass_total_kg`), FC parameters (the emulated FC's PARAM names, or the
-firmware's own) and faults (hil.fault_injector.fault_from_spec, injected in every plan). The
+firmware's own) and faults (hil.bench.faults.fault_from_spec, injected in every plan). The
 campaign runs their product. Each run is a Ray task that runs the ordinary bench (`hil run PLAN
 --seed S --vehicle V --fc TARGET:PARAM=V,... --fault JSON`) in a process of its own and
 returns its report record; Ray retries a run whose bench died (killed, crashed) once, and a

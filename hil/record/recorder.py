@@ -192,7 +192,7 @@ class McapRecorder:
     thread of its own: a record costs the period one call that queues its bytes. If a write
     fails (ENOSPC, EFBIG, EIO) the recorder stops and raises RecordingError once, naming the
     file and how far it got: every chunk written before is complete and readable
-    (hil.runfile.read_run), so at most the last second is lost."""
+    (hil.record.runfile.read_run), so at most the last second is lost."""
 
     def __init__(self, path: Path, metadata: dict[str, str],
                  extra_metadata: dict[str, dict[str, str]] | None = None,

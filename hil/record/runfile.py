@@ -2,7 +2,7 @@
 
 It reads a file that was closed properly, and one whose writer was killed (no summary): then
 every complete chunk is recovered and the rest is reported, not raised. Our protobuf channels
-decode with the classes built from the file's own schema (hil.recorder.proto_classes).
+decode with the classes built from the file's own schema (hil.record.recorder.proto_classes).
 
 The records come from the mcap library's StreamReader; the message records inside a chunk are
 split here (`iter_messages`), not by the library: its per-field Python parsing of every record

@@ -1,2 +1,2 @@
-"""The flight controllers the bench can fly, one module each, registered by name (`--fc NAME`).
-May import hil.record, bridges, devices, sim_server and ci's entry point; never gcs, plans or bench."""
+"""The flight controllers the bench can fly, one module each, in a table by name (`--fc NAME`).
+May import hil.record, bridges and sim_server; never gcs, plans or bench."""

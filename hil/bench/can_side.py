@@ -69,16 +69,16 @@ class CanSide:
             tilt_units=(nodes.tilt_units[0] if measured[0] is None else measured[0] / tilt_range,
                         nodes.tilt_units[1] if measured[1] is None else measured[1] / tilt_range),
             wheel_duty=(nodes.wheel_duty[0], nodes.wheel_duty[1]))
-        t_ns = t_us * 1000
-        for f in nodes.frames_rx:
-            self.tap.keep("can_rx", t_ns, f)
-        for f in nodes.frames_tx:
-            self.tap.keep("can_tx", t_ns, f)
+        if self.tap.active:
+            t_ns = t_us * 1000
+            for key, frames in (("can_rx", nodes.frames_rx), ("can_tx", nodes.frames_tx)):
+                for f in frames:
+                    self.tap.keep(key, t_ns, f)
+            if t_us >= self._next_stats_us:
+                self._next_stats_us = t_us + 1_000_000
+                self.tap.keep("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate))
         nodes.frames_rx.clear()
         nodes.frames_tx.clear()
-        if t_us >= self._next_stats_us and self.tap.active:
-            self._next_stats_us = t_us + 1_000_000
-            self.tap.keep("can_stats", t_ns, nodes.stats(1.0, self.params.can.bitrate))
         return controls
 
     def close(self) -> None:

@@ -49,7 +49,8 @@ class Period:
             # the physics steps: actuators (a sagging pack gives less thrust; actuator faults), then
             # one control period of physics (substeps in one call) and the power model over it
             cmd = p.plant.actuate(controls)
-            p.tap.keep("actuators", t_us * 1000, [t_us * 1e-6, *cmd, *hil_controls[:6]])  # ACTUATORS_LAYOUT
+            if p.tap.active:  # ACTUATORS_LAYOUT; no row built for a run that records nothing
+                p.tap.keep("actuators", t_us * 1000, [t_us * 1e-6, *cmd, *hil_controls[:6]])
             t4 = pc()
             p.tap.keep("power", t_us * 1000, p.plant.step(t_us * 1e-6))
             tm.reply_s += t3 - t2

@@ -17,8 +17,11 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from bridges.link import LinkClosedError
 
+from hil.bench.config import BenchConfig
+from hil.bench.fc_link import FcLink
 from hil.bench.pacing import NO_CONTROLS
 from hil.bench.realtime import RealtimePacing
+from hil.bench.tap import RecordingTap
 
 _HIL_ACTUATOR_CONTROLS = mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS
 
@@ -33,8 +36,8 @@ class StreamingRealtimePacing(RealtimePacing):
     BOOT_TIMEOUT_S = 30.0   # wall time from the first HIL_SENSOR to the FC's first command
     SIGNAL_LOSS_S = 0.5     # an actuator's own failsafe: no command for this long, and it stops
 
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
+    def __init__(self, fc: FcLink, tap: RecordingTap, config: BenchConfig, period_s: float) -> None:
+        super().__init__(fc, tap, config, period_s)
         self.commands = 0                 # HIL_ACTUATOR_CONTROLS taken
         self.no_new_cmd = 0               # periods with no command newer than the last period's
         self.ages_s: list[float] = []     # per period: apply time minus the latest command's arrival

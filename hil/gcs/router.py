@@ -14,7 +14,6 @@ _HIL_ONLY = {mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS, mavlink.MAVLINK_MSG_I
              mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, mavlink.MAVLINK_MSG_ID_HIL_GPS}
 
 
-
 class GcsRouter(GcsPeer):
     """Routes ground-station frames between a shared FC port and UDP links (serial targets)."""
 

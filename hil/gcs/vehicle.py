@@ -23,7 +23,6 @@ from bridges import mavlink_hil as hil
 from bridges.mavlink_hil import Mode
 
 
-
 class BenchPort(Protocol):
     """What a ground-station client may use of the bench: a protocol, not the class (labgrid's
     bindings), so clients and the bench do not import each other."""

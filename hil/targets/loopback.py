@@ -6,10 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-
 from bridges.can.hub import CanHub, HubBus, parse_scale
 from bridges.link import PtyLink, UdpInLink, open_link
-
 
 from hil.targets.base import FcLinks, FcTarget, FcTargetError, TargetOptions, process_health
 

@@ -5,9 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-
 from bridges.link import Link, TcpInLink, open_link
-
 
 from hil.targets.base import FcLinks, FcTarget, FcTargetError, TargetOptions
 
@@ -24,8 +22,6 @@ class OneLinkFc(FcTarget):
         if self.link is not None:
             self.link.close()
         return {}
-
-
 
 
 class SerialFc(OneLinkFc):

@@ -296,6 +296,22 @@ class TcpLink(_TcpStream):
         self._sock.settimeout(None)
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
+    @classmethod
+    def over(cls, sock: socket.socket, host: str, port: int) -> "TcpLink":
+        """Connect a socket made elsewhere (inside a firmware's network namespace) to HOST:PORT."""
+        link = cls.__new__(cls)
+        Link.__init__(link, "tcp", f"{host}:{port}")
+        try:
+            sock.settimeout(5.0)
+            sock.connect((host, port))
+        except OSError as exc:
+            sock.close()
+            raise LinkError(f"link {link.url}: cannot connect: {exc}") from exc
+        sock.settimeout(None)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        link._sock = sock
+        return link
+
 
 @register_link("tcpin")
 class TcpInLink(_TcpStream):

@@ -16,6 +16,7 @@ from time import perf_counter
 from typing import Callable, Iterable, Union
 
 import hil_core
+from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink
 
 from .link import Link, Wait
@@ -139,8 +140,22 @@ class LinkStats:
 Message = Union[mavlink.MAVLink_message, hil_core.HilSensor, hil_core.HilActuatorControls]
 # packed and decoded natively; every other message's payload is pymavlink's
 _NATIVE = (hil_core.HilSensor, hil_core.HilActuatorControls)
-# every message id of the dialect: (CRC_EXTRA, full payload length), handed to the native framer
-DIALECT: dict[int, tuple[int, int]] = {i: (c.crc_extra, c.unpacker.size) for i, c in mavlink.mavlink_map.items()}
+# ArduPilot's own messages (ESC_TELEMETRY_1_TO_4, ...), beyond common: decoded by its dialect
+_ARDUPILOT_ONLY = {i: c for i, c in ardupilotmega.mavlink_map.items() if i not in mavlink.mavlink_map}
+# every message id known: (CRC_EXTRA, full payload length), handed to the native framer
+DIALECT: dict[int, tuple[int, int]] = {i: (c.crc_extra, c.unpacker.size)
+                                       for i, c in {**mavlink.mavlink_map, **_ARDUPILOT_ONLY}.items()}
+
+
+class _Decoder:
+    """pymavlink's decode of a frame the native side checked: common's, or ArduPilot's for its own."""
+
+    def __init__(self) -> None:
+        self._common, self._ardupilot = mavlink.MAVLink(None), ardupilotmega.MAVLink(None)
+
+    def __call__(self, frame: bytes) -> mavlink.MAVLink_message:
+        msg_id = frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == 0xFD else frame[5]
+        return (self._ardupilot if msg_id in _ARDUPILOT_ONLY else self._common).decode(frame)
 
 
 @dataclass
@@ -172,8 +187,7 @@ class MavlinkEndpoint:
         self.component_id = component_id
         # pymavlink objects for payloads only: never framing or signing (so signing stays off)
         self._payload_packer = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._payload_decoder = mavlink.MAVLink(None)
-        self.codec = hil_core.MavlinkCodec(system_id, component_id, DIALECT, self._payload_decoder.decode,
+        self.codec = hil_core.MavlinkCodec(system_id, component_id, DIALECT, _Decoder(),
                                            name=getattr(link, "url", repr(link)))
         self.signing = signing
         if signing is not None:

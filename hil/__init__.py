@@ -13,6 +13,8 @@ __all__ = [
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
     "px4_hover_from_stand", "px4_prearm_ok", "px4_take_off", "px4_hold", "px4_land",
+    "ardupilot_take_off", "ardupilot_hold", "ardupilot_land", "ardupilot_stream", "ardupilot_log_nodes",
+    "can_sensors", "can_fix", "can_node_names", "esc_rpm",
     "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
 

@@ -189,9 +189,9 @@ def test_get_node_info_service_frames_match_dronecan():
 
 def test_an_unknown_type_and_an_error_frame_are_counted():
     dec = dc.DroneCanCodec(99)
-    assert dec.feed(can.Message(arbitration_id=(16 << 24) | (20000 << 8) | 5, data=b"\x01\xc0")) is None
+    assert dec.feed(can.Message(arbitration_id=(16 << 24) | (30000 << 8) | 5, data=b"\x01\xc0")) is None
     assert dec.feed(can.Message(is_error_frame=True)) is None
-    assert dec.stats.bad_transfers == 1 and "Unrecognised message type ID 20000" in dec.stats.last_errors[0]
+    assert dec.stats.bad_transfers == 1 and "Unrecognised message type ID 30000" in dec.stats.last_errors[0]
     assert dec.stats.error_frames == 1
 
 

@@ -45,8 +45,11 @@ DTID_RAW_COMMAND = hil_core.DTID_RAW_COMMAND
 DTID_ESC_STATUS = hil_core.DTID_ESC_STATUS
 DTID_GET_NODE_INFO = 1     # service
 
-# types framed natively whose DSDL the dronecan package packs: (dtid, service) -> type
-_COLD_TYPES = {(DTID_GET_NODE_INFO, True): dronecan.DATATYPES[(DTID_GET_NODE_INFO, CompoundType.KIND_SERVICE)]}
+# every other type dronecan knows is framed natively with its DSDL packed by the dronecan
+# package: (dtid, service) -> type. A real firmware's bus carries many (ArduPilot's arming
+# status, indications, node-ID allocation): their transfers reassemble and count as good.
+_COLD_TYPES = {(dtid, kind == CompoundType.KIND_SERVICE): t for (dtid, kind), t in dronecan.DATATYPES.items()
+               if isinstance(dtid, int)}
 _COLD_CRCS = {key: t.base_crc for key, t in _COLD_TYPES.items()}
 
 
@@ -84,6 +87,11 @@ class DroneCanCodec:
     def encode(self, payload: Any) -> list[can.Message]:
         """One broadcast of a native payload -> python-can frames, transfer ID advanced."""
         return _frames(self._native.encode(payload))
+
+    def encode_dsdl(self, payload: Any) -> list[can.Message]:
+        """One broadcast of a dronecan CompoundValue (a sensor's message), transfer ID advanced."""
+        dt = dronecan.get_dronecan_data_type(payload)
+        return _frames(self._native.encode_raw(dt.default_dtid, dt.base_crc, dsdl_bytes(payload)))
 
     def encode_service(self, payload: Any, dest_node_id: int, request: bool,
                        transfer_id: int | None = None) -> list[can.Message]:

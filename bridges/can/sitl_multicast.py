@@ -9,7 +9,9 @@ the datagrams it sent itself (multicast loop-back), as SITL does. A datagram tha
 has another magic or a bad CRC is counted in `bad_packets` and skipped.
 
 `interface_address` picks the interface the group is joined on and sent from: 127.0.0.1 by
-default, so the traffic stays on this machine. A SITL of this ArduPilot (4.7.0-dev, 2598e9d4)
+default, so the traffic stays on this machine. `socket_factory` makes the bus's two UDP sockets
+(the default: in this process's network); a firmware's private network namespace hands out its
+own (hil/targets/netns.py), so the bus is the one inside. A SITL of this ArduPilot (4.7.0-dev, 2598e9d4)
 sends by the default route instead; later ones take `SITL_MULTICAST_IF_ADDR=127.0.0.1`
 (docs/sitl.md).
 
@@ -23,6 +25,7 @@ import select
 import socket
 import struct
 import time
+from typing import Callable
 
 import can
 
@@ -55,7 +58,7 @@ def decode_packet(data: bytes) -> can.Message | None:
 
 class SitlMulticastBus(can.BusABC):
     def __init__(self, channel: int | str = 0, port: int = PORT, interface_address: str = "127.0.0.1",
-                 **kwargs: object) -> None:
+                 socket_factory: Callable[[], socket.socket] | None = None, **kwargs: object) -> None:
         try:
             bus = int(channel)
         except (TypeError, ValueError):
@@ -65,12 +68,13 @@ class SitlMulticastBus(can.BusABC):
         self.group = (GROUP_BASE + str(bus), int(port))
         self.bad_packets = 0
         try:
-            self._rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            make = socket_factory or (lambda: socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+            self._rx = make()
             self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._rx.bind((self.group[0], self.group[1]))
             self._rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
                                 socket.inet_aton(self.group[0]) + socket.inet_aton(interface_address))
-            self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._tx = make()
             self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(interface_address))
             self._tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
             self._tx.bind((interface_address, 0))

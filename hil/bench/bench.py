@@ -16,6 +16,8 @@ from sim_server.plant import Plant
 from sim_server.stand import StandConfig
 from sim_server.vehicle import load_outputs, load_vehicle, with_control_rate
 
+from devices.sensor_nodes import SensorSource
+
 from hil.bench.can_side import CanSide
 from hil.bench.config import BenchConfig, Clock, Timing
 from hil.bench.errors import FcLinkError
@@ -66,12 +68,13 @@ class Bench:
         self.clock = Clock(self.period_s, pacing_cls.start_periods, str(config.vehicle_path))
         self.physics.start_clock(self.clock.start_us * 1e-6)
         self.tap = RecordingTap(self.clock, self.physics, params.physics.control_rate_hz)
-        self.schedule = HilSchedule(params, plant, GpsModel(params, config.seed), self.sensor_faults,
-                                    self.clock.period_us)
+        gps = GpsModel(params, config.seed)
+        self.schedule = HilSchedule(params, plant, gps, self.sensor_faults, self.clock.period_us)
         self.fc = FcLink(self.target, config, self.clock, self.tap, self.schedule, self.signing)
         self.gcs = GcsSide(self.fc, self.tap)
         self.fc.hear_shared = self.gcs.hear
-        self.can = CanSide(plant, params, self.outputs, config, self.fc, self.tap, self.timing)
+        self.can = CanSide(plant, params, self.outputs, config, self.fc, self.tap, self.timing,
+                           SensorSource(plant, self.sensor_faults, gps))
         self.pacing: Pacing = pacing_cls(self.fc, self.tap, config, self.period_s)
         self.life = FcLife(self.fc, self.gcs, self.can, self.pacing, self.tap, config)
         self.hand = Hand(plant, self.tap)

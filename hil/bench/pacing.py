@@ -27,6 +27,7 @@ from bridges.link import LOCKSTEP_SPIN_S, LinkClosedError, LinkError
 from sim_server.actuators import OutputMap
 from sim_server.plant import Plant
 
+from hil.bench.can_side import CanSide
 from hil.bench.config import BenchConfig
 from hil.bench.fc_link import FcLink
 from hil.bench.tap import RecordingTap
@@ -46,8 +47,9 @@ class Pacing(ABC):
         self.fc, self.tap, self.config, self.period_s = fc, tap, config, period_s
         self.last_controls: list[float] = list(NO_CONTROLS)
 
-    def attach(self, plant: Plant, outputs: OutputMap) -> None:
-        """The FC's links are open: take what the pacing needs of them."""
+    def attach(self, plant: Plant, outputs: OutputMap, can: CanSide) -> None:
+        """The FC's links are open: take what the pacing needs of them (a pacing that steps the
+        plant frame by frame, SITL's, gives each frame to the CAN side)."""
 
     @abstractmethod
     def begin(self, sim_time_s: float) -> None:
@@ -160,14 +162,15 @@ class SitlJsonPacing(Pacing):
         self.server: SitlJsonServer | None = None
         self.plant: Plant | None = None
 
-    def attach(self, plant: Plant, outputs: OutputMap) -> None:
+    def attach(self, plant: Plant, outputs: OutputMap, can: CanSide) -> None:
         target = self.fc.target
         sock = getattr(target, "json_socket", None)
         if sock is None:
             raise LinkError(f"{target.describe()}: no JSON physics socket to serve")
         self.plant = plant
         self.server = SitlJsonServer(plant, outputs, sock=sock, recorder=self.tap.recorder,
-                                     bench_rate_hz=plant.params.physics.control_rate_hz)
+                                     bench_rate_hz=plant.params.physics.control_rate_hz,
+                                     can_controls=can.frame_controls if can.nodes is not None else None)
 
     def begin(self, sim_time_s: float) -> None:
         return None

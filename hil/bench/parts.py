@@ -56,11 +56,11 @@ class Parts:
         signing = self.signing.with_clock(not self.pacing.lockstep) if self.signing else None
         if links.hil is not None:
             self.fc.open(links.hil, signing)
-        self.pacing.attach(self.plant, self.outputs)  # before any link fault: faults act on what it writes
+        self.can.open(links)
+        self.pacing.attach(self.plant, self.outputs, self.can)  # before any link fault: faults act on what it writes
         if links.gcs is not None:
             self.gcs.open(links.gcs, signing)
         self.fc.shared = links.gcs is None
-        self.can.open(links)
 
     def connect(self) -> None:
         """The FC heard (its first HEARTBEAT), then the plan's ground station connected."""

@@ -28,6 +28,7 @@ from bridges.link import Link, LinkClosedError, LinkError, Wait
 from sim_server.actuators import OutputMap
 from sim_server.plant import Plant
 
+from hil.bench.can_side import CanSide
 from hil.bench.config import BenchConfig
 from hil.bench.fc_link import FcLink
 from hil.bench.pacing import NO_CONTROLS, Pacing
@@ -113,7 +114,7 @@ class RealtimePacing(Pacing):
         """The FC's unanswered periods are its boot (FreeStartRealtimePacing), not stale commands."""
         return False
 
-    def attach(self, plant: Plant, outputs: OutputMap) -> None:
+    def attach(self, plant: Plant, outputs: OutputMap, can: CanSide) -> None:
         endpoint = self.fc.endpoint
         assert endpoint is not None
         inner = endpoint.link

@@ -17,6 +17,10 @@ the same whatever is behind the bench, and this module is the one place to chang
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
 - the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`,
   `arm_when_ready` (another firmware's pre-arm checks);
+- ArduCopter's flights and its DroneCAN bus as it reports it: `ardupilot_take_off`,
+  `ardupilot_hold`, `ardupilot_land`, `ardupilot_stream` (its telemetry rates),
+  `ardupilot_log_nodes` (the nodes its own log names), and what the bench's CAN nodes last
+  sent, to hold against it: `can_sensors`, `can_fix`, `esc_rpm` (hil/plans/ardupilot_flights.py);
 - PX4's flights, the same over SITL and HITL: `px4_hover_from_stand` (`px4_take_off`,
   `px4_hold`, `px4_land`), `px4_prearm_ok`
   (hil/plans/px4_flights.py);
@@ -36,6 +40,8 @@ from sim_server.stand import StandConfig
 
 from hil.plans.analysis import hf_rms, overshoot, rms, settle_time_s, step_response, window
 from hil.bench.faults import ActuatorFault, CanBusFault, CanNodeFault, FcRestart, LinkFault, SensorFault
+from hil.plans.ardupilot_flights import (ardupilot_hold, ardupilot_land, ardupilot_log_nodes, ardupilot_stream,
+                                         ardupilot_take_off, can_fix, can_node_names, can_sensors, esc_rpm)
 from hil.plans.px4_flights import px4_hold, px4_hover_from_stand, px4_land, px4_prearm_ok, px4_take_off
 from hil.plans.pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
 
@@ -50,6 +56,8 @@ __all__ = [
     "time_s", "period_s", "truth", "pitch_deg",
     "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
     "px4_hover_from_stand", "px4_prearm_ok", "px4_take_off", "px4_hold", "px4_land",
+    "ardupilot_take_off", "ardupilot_hold", "ardupilot_land", "ardupilot_stream", "ardupilot_log_nodes",
+    "can_sensors", "can_fix", "can_node_names", "esc_rpm",
     "settle_time_s", "rms", "hf_rms", "overshoot", "window", "step_response",
 ]
 

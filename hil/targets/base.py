@@ -68,6 +68,7 @@ class FcTarget(ABC):
     firmware: str = "doublebee"   # whose modes and parameters it speaks: plans mark another (pytest.mark.firmware)
     gcs_late: bool = False        # its GCS link comes up in sim time, after the first periods (PX4's UDP MAVLink)
     output_map: Path | None = None  # its own output order ([outputs] file); else the vehicle file's
+    can_node_map: Path | None = None  # the bench's nodes on its CAN bus (devices/node_map.py); else the vehicle file's [can]
     reply_window_s: float = 0.0005  # real time: how long a period waits for its reply (its round trip, measured)
     control_rate_hz: float | None = None  # its HIL sensor rate, where not the vehicle file's control rate
     stall_timeout_s: float = 0.0    # real time: the least silence taken for a stall (else the bench's)

@@ -23,12 +23,18 @@ TARGETS: dict[str, type[FcTarget]] = {
 }
 
 
+def _split(spec: str) -> tuple[str, str]:
+    """`NAME:ARGS` or `NAME,OPTION=V,...` (options straight after the name) -> (NAME, ARGS)."""
+    cut = min((i for i in (spec.find(":"), spec.find(",")) if i >= 0), default=len(spec))
+    return spec[:cut], spec[cut + 1:]
+
+
 def check_target_spec(spec: str) -> type[FcTarget]:
-    """The target class for `loopback` or `NAME:ARGS`, or FcTargetError naming the known targets.
-    A bare device path (`/dev/ttyACM0,921600`) means `serial:`, as in MAVProxy."""
+    """The target class for `loopback`, `NAME:ARGS` or `NAME,OPTIONS`, or FcTargetError naming the
+    known targets. A bare device path (`/dev/ttyACM0,921600`) means `serial:`, as in MAVProxy."""
     if spec.startswith("/"):
         return TARGETS["serial"]
-    name = spec.partition(":")[0]
+    name = _split(spec)[0]
     target = TARGETS.get(name)
     if target is None:
         raise FcTargetError(f"--fc {spec!r}: unknown flight controller target; known: {', '.join(sorted(TARGETS))}")
@@ -36,7 +42,7 @@ def check_target_spec(spec: str) -> type[FcTarget]:
 
 
 def make_target(spec: str, workdir: Path, options: TargetOptions = TargetOptions()) -> FcTarget:
-    args = spec if spec.startswith("/") else spec.partition(":")[2]
+    args = spec if spec.startswith("/") else _split(spec)[1]
     return check_target_spec(spec)(args, workdir, options)
 
 
@@ -45,5 +51,6 @@ def fc_spec(fc: str, options: dict[str, object]) -> str:
     (a campaign variant's parameters, a plan's `fc_options`)."""
     if not options:
         return fc
-    return fc + (":" if ":" not in fc else ",") + ",".join(f"{k}={v if isinstance(v, str) else repr(v)}"
+    sep = "," if fc.startswith("/") or "," in fc or ":" in fc else ":"
+    return fc + sep + ",".join(f"{k}={v if isinstance(v, str) else repr(v)}"
                                                           for k, v in options.items())

@@ -29,6 +29,7 @@ import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 from sim_server.actuators import OutputMap, PlantControls
 import hil_core
@@ -80,7 +81,8 @@ class SitlJsonServer:
     def __init__(self, plant: Plant, servo_map: OutputMap, host: str = "127.0.0.1", port: int = 9002,
                  initial_pitch_rad: float = 0.0, stand: StandConfig | None = None,
                  recorder: McapRecorder | None = None, sock: socket.socket | None = None,
-                 bench_rate_hz: float | None = None) -> None:
+                 bench_rate_hz: float | None = None,
+                 can_controls: Callable[[int, PlantControls], PlantControls] | None = None) -> None:
         self.plant, self.physics, self.servo_map = plant, plant.physics, servo_map
         if sock is None:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -93,6 +95,9 @@ class SitlJsonServer:
         self.stand: Stand | None = None
         self.recorder = recorder
         self.bench_rate_hz = bench_rate_hz
+        # the firmware drives some actuators over CAN (`can=dronecan`): per frame, the CAN side
+        # says what is applied; the servo packet's values are recorded either way
+        self.can_controls = can_controls
         self.peer: tuple[str, int] | None = None  # where SITL sends from: replies go there
         self._last_frame: int | None = None
         self._last_reply = b""
@@ -162,6 +167,8 @@ class SitlJsonServer:
                 self._driven = True
                 self._event("sitl_outputs_ready", frame_count=frame_count)
             controls = self.servo_map.plant_controls(tuple(pwm))
+        if self.can_controls is not None:
+            controls = self.can_controls(t_ns // 1000, controls)
         cmd = self.plant.actuate(controls)
         power = self._advance(1.0 / max(1, frame_rate))
         gt = self.plant.ground_truth_vector()

@@ -155,14 +155,16 @@ class CanNodeFault(Fault):
 @dataclass
 class CanBusFault(Fault):
     """The CAN bus itself: `error_frames` puts `count` error frames on it (everyone sees them);
-    `bus_off` is what a run of errors does to the actuator nodes' side: 32 error frames, then
-    down_s with those nodes off the bus. Needs the loopback hub: a real bus needs a disruptor."""
+    `bus_off` is what a run of errors does to the bench nodes' side: 32 error frames, then
+    down_s with those nodes off the bus. Error frames need the loopback hub (a real bus needs a
+    hardware disruptor; SITL's multicast bus has none): there `bus_off` is the nodes' side alone."""
     target: ClassVar[str] = "can_bus"
     KINDS: ClassVar[tuple[str, ...]] = ("error_frames", "bus_off")
     BUS_OFF_ERRORS: ClassVar[int] = 32  # a transmitter's error counter climbs by 8 per error: past 255 after 32
     kind: str
     count: int = 1
     down_s: float = 0.1
+    on_hub: bool = field(default=True, init=False, repr=False)  # error frames really put on the bus
 
     def validate(self) -> None:
         _one_of("CAN bus fault: kind", self.kind, self.KINDS)
@@ -173,12 +175,13 @@ class CanBusFault(Fault):
         if parts.can.nodes is None:
             raise ValueError(f"CAN bus fault {self.kind}: no CAN bus on {parts.target.describe()}")
         self.validate()
-        if parts.can.hub is None:
-            raise ValueError(f"CAN bus faults need the bench's own CAN hub (loopback); {parts.target.describe()} "
+        if parts.can.hub is None and self.kind == "error_frames":
+            raise ValueError(f"CAN error frames need the bench's own CAN hub (loopback); {parts.target.describe()} "
                              f"has a real bus (error frames on a real bus need a hardware disruptor)")
+        self.on_hub = parts.can.hub is not None
 
     def fields(self) -> dict[str, Any]:  # as recorded: the error frames actually put on the bus
-        return {"kind": self.kind, "error_frames": self.errors,
+        return {"kind": self.kind, "error_frames": self.errors if self.on_hub else 0,
                 "down_s": self.down_s if self.kind == "bus_off" else 0.0}
 
     @property
@@ -186,11 +189,11 @@ class CanBusFault(Fault):
         return self.BUS_OFF_ERRORS if self.kind == "bus_off" else self.count
 
     def start(self, parts: Parts) -> None:
-        assert parts.can.hub is not None
-        try:
-            parts.can.hub.error_frames(self.errors)
-        except (OSError, RuntimeError) as exc:  # the hub was stopped
-            raise FcLinkError(f"CAN bus fault {self.kind!r}: {exc}") from exc
+        if parts.can.hub is not None:
+            try:
+                parts.can.hub.error_frames(self.errors)
+            except (OSError, RuntimeError) as exc:  # the hub was stopped
+                raise FcLinkError(f"CAN bus fault {self.kind!r}: {exc}") from exc
         if self.kind == "bus_off":
             assert parts.can.nodes is not None
             parts.can.nodes.bus_off(parts.clock.now_us, self.down_s)

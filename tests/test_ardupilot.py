@@ -88,7 +88,8 @@ def test_hil_bench_measures_sitl_speed_and_the_benchs_share_of_a_frame():
     assert row["frames"] == 1200                     # 1 s of sim at SIM_RATE_HZ 1200, none lost
     assert 0 < row["bench_us"] < row["frame_us"]     # the bench's handling is part of each frame's wall time
     assert abs(row["achieved"] - 1e6 / (1200 * row["frame_us"])) < 1e-6 * row["achieved"] + 1e-9
-    assert format_sitl_report(r).splitlines()[-1] == f"speedup_100={row['achieved']:.2f}"
+    assert row["variant"] == "json" and len(r["rows"]) == 1  # no can=: over JSON alone, once
+    assert format_sitl_report(r).splitlines()[-1] == f"json_speedup_100={row['achieved']:.2f}"
 
 
 @needs_sitl

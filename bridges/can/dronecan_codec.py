@@ -53,6 +53,12 @@ _COLD_TYPES = {(dtid, kind == CompoundType.KIND_SERVICE): t for (dtid, kind), t 
 _COLD_CRCS = {key: t.base_crc for key, t in _COLD_TYPES.items()}
 
 
+def type_name(data_type_id: int, service: bool = False) -> str:
+    """A data type's DSDL name (uavcan.equipment.esc.RawCommand), or its number if unknown."""
+    t = _COLD_TYPES.get((data_type_id, service))
+    return t.full_name if t is not None else str(data_type_id)
+
+
 # buses that frame and reassemble natively: a cycle's CAN is one call each way
 _NATIVE_DRAIN: dict[type, Callable[[Any, hil_core.Codec], list[Received]]] = {HubClientBus: HubClientBus.drain}
 _NATIVE_SEND: dict[type, Callable[[Any, hil_core.Codec, list[Any]], int]] = {HubClientBus: HubClientBus.send_payloads}

@@ -10,7 +10,8 @@ Figures come from one run on this machine, as ratios, never as a pass/fail test:
 `--realtime` prints the native real-time floor (an empty 400 Hz loop) beside its figures.
 `--fc ardupilot-sitl` measures ArduPilot SITL paced over its JSON backend at SITL speed-ups of
 1, 5, 10 and 100: the speed achieved, and a frame's wall time split into the bench's handling
-and the rest (SITL's own loop, two UDP hops and two wake-ups).
+and the rest (SITL's own loop, two UDP hops and two wake-ups). `--fc ardupilot-sitl,can=dronecan`
+measures it on DroneCAN and over JSON alone, in turn.
 """
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ from hil.campaign.model import load_campaign
 from hil.campaign.runner import run_campaign
 from hil.cli.floor import lockstep_floor, realtime_floor
 from hil.inspect.view import convert
+from hil.targets.registry import fc_spec
 
 FLOOR_PERIODS = 4000
 
@@ -343,32 +345,46 @@ def format_free_start_report(r: dict) -> str:
 
 def run_sitl_benchmark(sim_s: float = 20.0, fc: str = "ardupilot-sitl", speedups: tuple[int, ...] = SITL_SPEEDUPS,
                        vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
-    """ArduCopter SITL on the stand, booting and idling, `sim_s` at each SITL speed-up."""
-    sep = "," if ":" in fc else ":"
+    """ArduCopter SITL on the stand, booting and idling, `sim_s` at each SITL speed-up. A target
+    on DroneCAN (`can=dronecan`) is measured beside the same SITL over JSON alone, in turn at each
+    speed-up, so both see the same minutes of this machine."""
+    name, _, args = fc.replace(",", ":", 1).partition(":")
+    options = [a for a in args.split(",") if a]
+    variants = {"json": ",".join(a for a in options if not a.startswith("can="))}
+    if len(variants["json"]) != len(",".join(options)):
+        variants["dronecan"] = ",".join(options)
     rows = []
     for s in speedups:
-        with tempfile.TemporaryDirectory() as d:
-            b = Bench(BenchConfig(out_dir=Path(d), fc=f"{fc}{sep}speedup={s}", vehicle_path=vehicle_path))
-            with b:
-                b.stand(0.0)
-                b.run_for(2.0)  # past SITL's start-up
-                st = b.pacing.stats
-                f0, h0, t0 = st()["frames"], b.pacing.server.stats.handle_s, time.perf_counter()
-                b.run_for(sim_s)
-                wall = time.perf_counter() - t0
-                frames, handle_s = st()["frames"] - f0, b.pacing.server.stats.handle_s - h0
-        rows.append({"speedup": s, "achieved": sim_s / wall, "frames": frames, "frame_us": wall / frames * 1e6,
-                     "bench_us": handle_s / frames * 1e6})
+        for variant, opts in variants.items():
+            spec = fc_spec(name + (":" + opts if opts else ""), {"speedup": s})
+            rows.append({"speedup": s, "variant": variant, **_sitl_run(spec, sim_s, vehicle_path)})
     return {"sim_s": sim_s, "rows": rows}
 
 
+def _sitl_run(spec: str, sim_s: float, vehicle_path: Path) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        b = Bench(BenchConfig(out_dir=Path(d), fc=spec, vehicle_path=vehicle_path))
+        with b:
+            b.stand(0.0)
+            b.run_for(2.0)  # past SITL's start-up
+            st = b.pacing.stats
+            f0, h0, t0 = st()["frames"], b.pacing.server.stats.handle_s, time.perf_counter()
+            b.run_for(sim_s)
+            wall = time.perf_counter() - t0
+            frames, handle_s = st()["frames"] - f0, b.pacing.server.stats.handle_s - h0
+    return {"achieved": sim_s / wall, "frames": frames, "frame_us": wall / frames * 1e6,
+            "bench_us": handle_s / frames * 1e6}
+
+
 def format_sitl_report(r: dict) -> str:
-    lines = [f"ArduPilot SITL over JSON, lockstep at its frame rate, {r['sim_s']:.0f} s of sim a speed-up, on the stand:"]
+    lines = [f"ArduPilot SITL, lockstep at its frame rate, {r['sim_s']:.0f} s of sim a speed-up, on the stand "
+             f"(json: over JSON alone; dronecan: actuators and sensors on its DroneCAN bus too):"]
     for row in r["rows"]:
-        lines.append(f"  --speedup {row['speedup']:>3}: {row['achieved']:.2f}x real time, {row['frames']} frames, "
-                     f"{row['frame_us']:.0f} us a frame: the bench's handling {row['bench_us']:.0f} us, the rest "
-                     f"{row['frame_us'] - row['bench_us']:.0f} us (SITL's loop, two UDP hops and wake-ups)")
-    lines.append(" ".join(f"speedup_{row['speedup']}={row['achieved']:.2f}" for row in r["rows"]))
+        lines.append(f"  --speedup {row['speedup']:>3} {row['variant']:>8}: {row['achieved']:.2f}x real time, "
+                     f"{row['frames']} frames, {row['frame_us']:.0f} us a frame: the bench's handling "
+                     f"{row['bench_us']:.0f} us, the rest {row['frame_us'] - row['bench_us']:.0f} us "
+                     f"(SITL's loop, two UDP hops and wake-ups)")
+    lines.append(" ".join(f"{row['variant']}_speedup_{row['speedup']}={row['achieved']:.2f}" for row in r["rows"]))
     return "\n".join(lines)
 
 

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.record.runfile import RunData, axle_tilt_deg, mode_names, read_run
+from bridges.can.dronecan_codec import type_name
+
+from hil.record.runfile import RunData, axle_tilt_deg, iter_messages, mode_names, read_run
 
 MODE_COLORS = {0: "#eeeeee", 1: "#d8ecd8", 2: "#d8e4f4", 3: "#f6e6c8", 4: "#f4d8d8"}
 MODE_NAMES = {0: "IDLE", 1: "GROUND", 2: "DECOUPLED", 3: "TRANSITION", 4: "AERIAL"}
@@ -185,9 +187,33 @@ def _section(plan: dict, draw: bool = False) -> str:
                          f"src='data:image/png;base64,{base64.b64encode(png).decode()}'/>")
         except Exception as exc:  # a plot is a convenience; the table above is the record
             parts.append(f"<p class='fail'>no plot: {html.escape(str(exc))}</p>")
+        parts.append(_can_table(Path(mcap)))
         parts.append(f"<p>recording: <code>{html.escape(mcap)}</code> "
                      f"(<code>hil view {html.escape(mcap)}</code>)</p>")
     return "<section>" + "".join(parts) + "</section>"
+
+
+def _can_table(mcap: Path) -> str:
+    """The CAN bus of the run, from its /can/stats (one row a second): bus load, and the mean
+    rate of each bench node's frames and of each transfer type the other nodes (the FC) sent."""
+    stats = [json.loads(d) for _, _, d in iter_messages(mcap, ["/can/stats"])]
+    if not stats:
+        return ""
+    load = [s["bus_load_pct"] for s in stats]
+    rows = [("bus load, mean / max", f"{np.mean(load):.1f} / {max(load):.1f} %")]
+    for key, what in (("node_frames_per_s", "bench node {} frames"), ("rx_transfers_per_s", "from node {}")):
+        names = sorted({k for s in stats for k in s.get(key, {})})
+        rows += [(what.format(_transfer(k) if key == "rx_transfers_per_s" else k),
+                  f"{np.mean([s.get(key, {}).get(k, 0.0) for s in stats]):.1f} /s") for k in names]
+    body = "".join(f"<tr><td>{html.escape(a)}</td><td>{html.escape(b)}</td></tr>" for a, b in rows)
+    return f"<h3>CAN bus ({len(stats)} s of /can/stats)</h3><table>{body}</table>"
+
+
+def _transfer(key: str) -> str:
+    """"10:1030" -> "10: uavcan.equipment.esc.RawCommand" ("s" after the type: a service)."""
+    node, _, dtid = key.partition(":")
+    service = dtid.endswith("s")
+    return f"{node}: {type_name(int(dtid.rstrip('s')), service)}{' (service)' if service else ''}"
 
 
 def _traces(artifacts: dict, mcap: Path, title: str, draw: bool) -> bytes | None:

@@ -64,7 +64,10 @@ FOXGLOVE = {"foxglove.FrameTransforms": FrameTransforms, "foxglove.Log": Log}
 CAN_STATS_SCHEMA = {"type": "object", "description": "CAN bus statistics of the last second, from the bench's nodes",
                     "properties": {k: {"type": "number"} for k in (
                         "time_s", "frames_rx_per_s", "frames_tx_per_s", "bus_load_pct", "lost_transfers",
-                        "bad_transfers", "error_frames")}}
+                        "bad_transfers", "error_frames")}
+                    | {"node_frames_per_s": {"type": "object", "description": "frames/s of each bench node, by name"},
+                       "rx_transfers_per_s": {"type": "object",
+                                              "description": "transfers/s heard from other nodes, by 'node:type'"}}}
 
 FAULT_SCHEMA = {"type": "object", "description": "A fault injected by the bench (docs/faults.md)",
                 "properties": {"time_s": {"type": "number"}, "target": {"type": "string"}}}

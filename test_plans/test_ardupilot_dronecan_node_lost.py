@@ -11,7 +11,8 @@ source says it does (docs/can.md, "Faults on ArduPilot's bus"). Run with `--fc a
    ArduPilot's sensors drop out for less than its timeouts: the hover rides through.
 3. The left tilt servo's node goes quiet for good. ArduPilot has no feedback check on a
    DroneCAN servo in flight (AP_DroneCAN acts on no actuator.Status): the servo holds its last
-   angle and ArduPilot flies on with the other, still in ALT_HOLD. Landed, it even arms again:
+   angle and ArduPilot flies on with the other, still in ALT_HOLD, and lands without its crash
+   check (the landing swings more than on two servos). Landed, it even arms again:
    a node gone quiet fails none of its pre-arm checks.
 4. The right tilt servo's node reports health ERROR in its NodeStatus: that, ArduPilot's
    DroneCAN pre-arm check refuses ("DroneCAN: Node 23 unhealthy!").
@@ -32,6 +33,7 @@ GPS_LOST_S = 10.0
 NO_3D_FIX = 3
 SENSOR_GPS = 0x20               # MAV_SYS_STATUS_SENSOR_GPS in SYS_STATUS's health bits
 STREAMS_HZ = {"GPS_RAW_INT": 10.0, "SYS_STATUS": 5.0}
+CRASH_ANGLE_DEG = 30.0          # landing on one servo: within its crash check's angle (16 deg seen), and no crash
 
 
 def _hold_row(bench, vehicle):
@@ -79,7 +81,7 @@ def test_ardupilot_dronecan_node_lost(bench, vehicle, measure):
     servo_node = next(i for i, n in can_node_names(bench).items() if n == "doublebee.tilt_left")
     measure("servo_lost_reports_in_flight", sum(str(servo_node) in t for t in vehicle.status_texts[texts:]), "count",
             high=0)
-    ardupilot_land(bench, vehicle, measure)
+    ardupilot_land(bench, vehicle, measure, excursion_limit_deg=CRASH_ANGLE_DEG)
     bench.run_for(6.0)  # its DNA server asks each node's GetNodeInfo again every 5 s
     vehicle.set_sticks(throttle=0.0)       # as a pilot arms: throttle down,
     vehicle.set_mode(CopterMode.ALT_HOLD)  # in a mode it arms in (LAND is not)

@@ -26,7 +26,9 @@ pytestmark = [pytest.mark.hil, pytest.mark.firmware("ardupilot"), pytest.mark.fc
 
 STREAMS_HZ = {"GPS_RAW_INT": 5.0, "SCALED_PRESSURE": 10.0, "DISTANCE_SENSOR": 10.0, "ESC_TELEMETRY_1_TO_4": 10.0}
 EARTH_RADIUS_M = 6_378_137.0
-WINDOW_S = 0.5           # how far back a report is matched to what the node sent
+WINDOW_S = 2.0           # how far back a report is matched to what the node sent: ArduPilot's CAN thread
+                         # waits on the wall clock, so under load it reads a fix later in sim time (0.5 s
+                         # was too short beside a second run)
 GPS_MATCH_M = 0.02       # GPS_RAW_INT's 1e-7 deg is 1.1 cm
 BARO_MATCH_HPA = 0.05    # 4 sigma of the barometer's noise (0.012 hPa): ArduPilot averages samples between reads
 RANGE_MATCH_M = 0.03     # DISTANCE_SENSOR is in whole cm (truncated); 1.9 cm seen

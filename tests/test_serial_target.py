@@ -51,3 +51,33 @@ def test_serial_target_runs_real_time_against_a_device_path(tmp_path):
         fc.wait(timeout=5)
         fc_side.close()
         bench_side.close()
+
+
+def test_a_serial_fc_can_bring_its_can_port_through_a_python_can_adapter(tmp_path):
+    """`can=INTERFACE:CHANNEL[@BITRATE]`: the Cube's CAN port, where the bench's nodes go; a port
+    that is not there is refused naming the interface and the channel."""
+    import can
+    import pytest
+    from hil.targets.base import FcTargetError
+    from hil.targets.serial import SerialFc
+
+    bench_side = PtyLink()
+    try:
+        t = SerialFc(f"{bench_side.slave_path},921600,can=virtual:cube-can,can_nodes=fixtures/ardupilot/dronecan.toml",
+                     tmp_path)
+        links = t.open()
+        peer = can.Bus(interface="virtual", channel="cube-can")
+        links.can.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=True))
+        assert peer.recv(1.0).arbitration_id == 0x123 and t.can_node_map.name == "dronecan.toml"
+        assert "CAN virtual:cube-can" in t.describe()
+        t.close()
+        peer.shutdown()
+        gone = SerialFc(f"{bench_side.slave_path},can=slcan:{tmp_path / 'ttyACM9'}@1000000", tmp_path)
+        with pytest.raises(FcTargetError, match=r"its CAN port: CAN bus interface=slcan, channel=.*ttyACM9"):
+            gone.open()
+        with pytest.raises(FcTargetError, match="can=INTERFACE:CHANNEL"):
+            SerialFc(f"{bench_side.slave_path},can=slcan", tmp_path)
+        with pytest.raises(FcTargetError, match="can_nodes= needs can="):
+            SerialFc(f"{bench_side.slave_path},can_nodes=x.toml", tmp_path)
+    finally:
+        bench_side.close()

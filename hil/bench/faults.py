@@ -73,7 +73,8 @@ def _one_of(what: str, value: str, allowed: tuple[str, ...] | list[str]) -> None
 class SensorFault(Fault):
     """`imu`, `mag`, `baro`, `range` or `gps`: `off`, `stuck`, extra `noise` of std `value`, a
     `bias` of `value` (SI units of the sensor; the GPS's in metres); applied in the sim from the
-    next sensor sample (the GPS's from its next fix; `off` sends none: GPS-denied)."""
+    next sensor sample (the GPS's from its next fix; `off` sends none: GPS-denied), on the HIL
+    link and on the CAN sensor nodes alike (devices/sensor_nodes.py)."""
     target: ClassVar[str] = "sensor"
     sensor: str
     kind: str
@@ -85,11 +86,16 @@ class SensorFault(Fault):
         if not math.isfinite(self.value):
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: value must be finite, got {self.value!r}")
 
+    NODE_KINDS: ClassVar[dict[str, str]] = {"mag": "compass", "baro": "baro", "range": "rangefinder", "gps": "gnss"}
+
     def check(self, parts: Parts) -> None:
         self.validate()
-        if parts.fc.endpoint is None:
+        nodes = parts.can.nodes
+        on_can = nodes is not None and any(n.spec.kind == self.NODE_KINDS.get(self.sensor) for n in nodes.nodes)
+        if parts.fc.endpoint is None and not on_can:
             raise ValueError(f"sensor fault {self.sensor} {self.kind}: the sensor models' faults act on the HIL "
-                             f"link's sensors, and {parts.target.describe()} has no HIL link")
+                             f"link's sensors and the CAN sensor nodes, and {parts.target.describe()} has neither "
+                             f"for {self.sensor}")
 
     def start(self, parts: Parts) -> None:
         parts.sensor_faults.set(self.sensor, self.kind, self.value)

@@ -63,14 +63,15 @@ def ardupilot_hold(bench: "Bench", vehicle: "GroundStation", measure: Callable, 
     return [(t, p) for t, (_, _, _, p) in hold]
 
 
-def ardupilot_land(bench: "Bench", vehicle: "GroundStation", measure: Callable) -> None:
+def ardupilot_land(bench: "Bench", vehicle: "GroundStation", measure: Callable,
+                   excursion_limit_deg: float = EXCURSION_LIMIT_DEG) -> None:
     """LAND onto the stand, ended by ArduPilot's land detector disarming it, not its crash check."""
     vehicle.set_mode(CopterMode.LAND)
     t0 = bench.time_s
     with bench.trace(_attitude_deg) as landing:
         bench.run_until(lambda: not vehicle.armed, 40.0, "ArduPilot disarms after landing")
     measure("land_to_disarm_s", bench.time_s - t0, "s", high=30.0)
-    measure("landing_max_attitude_deg", max(a for _, a in landing), "deg", high=EXCURSION_LIMIT_DEG)
+    measure("landing_max_attitude_deg", max(a for _, a in landing), "deg", high=excursion_limit_deg)
     crashes = [t for t in vehicle.status_texts if t.startswith("Crash")]
     measure("crash_check_disarms", len(crashes), "count", high=0)
     measure("on_stand_after_landing", 1.0 if bench.on_stand else 0.0, "1", low=1.0)

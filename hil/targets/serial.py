@@ -5,6 +5,9 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import can
+
+from bridges.can.bus import CanConfigError, open_bus
 from bridges.link import Link, TcpInLink, open_link
 
 from hil.targets.base import FcLinks, FcTarget, FcTargetError, TargetOptions
@@ -26,12 +29,16 @@ class OneLinkFc(FcTarget):
 
 class SerialFc(OneLinkFc):
     """A real flight controller on a serial port (a Cube Orange's USB):
-    `serial:/dev/ttyACM0[,BAUD][,firmware=px4]`, or the bare device path.
+    `serial:/dev/ttyACM0[,BAUD][,firmware=px4][,can=INTERFACE:CHANNEL[@BITRATE]][,can_nodes=MAP]`,
+    or the bare device path.
 
     Real hardware cannot lockstep, so the bench runs in real time. Ground-station traffic
-    shares the port, as on a Cube's USB; CAN is not bridged from here. Its firmware says how it
-    answers: the DoubleBee contract replies to each HIL_SENSOR (docs/firmware-contract.md); PX4
-    in HITL streams its commands at its own rate (hil/bench/streaming.py)."""
+    shares the port, as on a Cube's USB. Its firmware says how it answers: the DoubleBee
+    contract replies to each HIL_SENSOR (docs/firmware-contract.md); PX4 in HITL streams its
+    commands at its own rate (hil/bench/streaming.py). `can=` puts the bench's nodes on the FC's
+    CAN port through a python-can adapter (`can=slcan:/dev/ttyACM1@1000000`, `can=socketcan:can0`,
+    `can=gs_usb:0`): the vehicle file's servo and wheel nodes, or a firmware's node map
+    (`can_nodes=fixtures/ardupilot/dronecan.toml`, devices/node_map.py)."""
 
     lockstep = False
     PACING = {"doublebee": "realtime", "px4": "realtime-stream"}  # how each firmware answers
@@ -40,17 +47,26 @@ class SerialFc(OneLinkFc):
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         device, *items = args.split(",")
         self.baud, self.firmware = self.DEFAULT_BAUD, "doublebee"
+        self.can_spec: dict | None = None
         for item in items:
             key, _, value = item.partition("=")
             if item.isdigit():
                 self.baud = int(item)
             elif key == "firmware" and value in self.PACING:
                 self.firmware = value
+            elif key == "can":
+                self.can_spec = _can_spec(args, value)
+            elif key == "can_nodes" and value:
+                self.can_node_map = Path(value)
             else:
                 raise FcTargetError(f"--fc serial:{args}: unknown option {item!r} (serial:DEVICE[,BAUD]"
-                                    f"[,firmware={'|'.join(self.PACING)}])")
+                                    f"[,firmware={'|'.join(self.PACING)}][,can=INTERFACE:CHANNEL[@BITRATE]]"
+                                    f"[,can_nodes=MAP])")
+        if self.can_node_map is not None and self.can_spec is None:
+            raise FcTargetError(f"--fc serial:{args}: can_nodes= needs can=INTERFACE:CHANNEL, the FC's CAN port")
         self.url = f"{device},{self.baud}"
         self.link: Link | None = None
+        self.can_bus: can.BusABC | None = None
 
     @property
     def pacing(self) -> str:
@@ -58,10 +74,34 @@ class SerialFc(OneLinkFc):
 
     def open(self) -> FcLinks:
         self.link = open_link(self.url)
-        return FcLinks(self.link)
+        if self.can_spec is not None:
+            try:
+                self.can_bus = open_bus(**self.can_spec)
+            except CanConfigError as exc:
+                self.link.close()
+                raise FcTargetError(f"{self.describe()}: its CAN port: {exc}") from None
+        return FcLinks(self.link, can=self.can_bus, can_join=self.can_spec)
+
+    def close(self) -> dict:
+        if self.can_bus is not None:
+            self.can_bus.shutdown()
+            self.can_bus = None
+        return super().close()
 
     def describe(self) -> str:
-        return f"flight controller on serial {self.url}" + (f" ({self.firmware})" if self.firmware != "doublebee" else "")
+        can_port = f", CAN {self.can_spec['interface']}:{self.can_spec['channel']}" if self.can_spec else ""
+        return (f"flight controller on serial {self.url}" + (f" ({self.firmware})" if self.firmware != "doublebee" else "")
+                + can_port)
+
+
+def _can_spec(args: str, value: str) -> dict:
+    """`INTERFACE:CHANNEL[@BITRATE]` -> python-can keywords (bridges/can/bus.py open_bus)."""
+    interface, _, rest = value.partition(":")
+    channel, _, bitrate = rest.partition("@")
+    if not interface or not channel or (bitrate and not bitrate.isdigit()):
+        raise FcTargetError(f"--fc serial:{args}: can={value}: expected can=INTERFACE:CHANNEL[@BITRATE] "
+                            f"(can=slcan:/dev/ttyACM1@1000000, can=socketcan:can0)")
+    return {"interface": interface, "channel": channel, **({"bitrate": int(bitrate)} if bitrate else {})}
 
 
 class TcpHilFc(OneLinkFc):

@@ -26,9 +26,8 @@ pytestmark = [pytest.mark.hil, pytest.mark.firmware("ardupilot"), pytest.mark.fc
 
 STREAMS_HZ = {"GPS_RAW_INT": 5.0, "SCALED_PRESSURE": 10.0, "DISTANCE_SENSOR": 10.0, "ESC_TELEMETRY_1_TO_4": 10.0}
 EARTH_RADIUS_M = 6_378_137.0
-WINDOW_S = 2.0           # how far back a report is matched to what the node sent: ArduPilot's CAN thread
-                         # waits on the wall clock, so under load it reads a fix later in sim time (0.5 s
-                         # was too short beside a second run)
+WINDOW_S = 1.0           # how far back a report is matched to what the node sent: ArduPilot's CAN thread
+                         # waits on the wall clock, so under load it reads a message later in sim time
 GPS_MATCH_M = 0.02       # GPS_RAW_INT's 1e-7 deg is 1.1 cm
 BARO_MATCH_HPA = 0.05    # 4 sigma of the barometer's noise (0.012 hPa): ArduPilot averages samples between reads
 RANGE_MATCH_M = 0.03     # DISTANCE_SENSOR is in whole cm (truncated); 1.9 cm seen
@@ -54,8 +53,10 @@ def _reported(bench, vehicle):
 
 def _off_node(hold, name, reported, diff):
     """Each new report of ArduPilot's `name`: its smallest difference to what the node sent in
-    the WINDOW_S before it was heard (ArduPilot reports at its own rate, a little after)."""
-    sent, out, last = [], [], None
+    the WINDOW_S before it was heard (ArduPilot reports at its own rate, a little after). Reports
+    in the first WINDOW_S of the hold are not held against anything: their message may have been
+    sent before the trace began."""
+    sent, out, last, start = [], [], None, hold[0][0]
     for t, (msgs, nodes) in hold:
         if nodes[name] is not None and (not sent or sent[-1][1] != nodes[name]):
             sent.append((t, nodes[name]))
@@ -63,7 +64,7 @@ def _off_node(hold, name, reported, diff):
         if m is not None and m is not last:
             last = m
             recent = [v for ts, v in sent if t - ts <= WINDOW_S]
-            if recent:
+            if recent and t - start >= WINDOW_S:
                 out.append(min(diff(reported(m), v) for v in recent))
     assert len(out) > 30, f"{name}: {len(out)} reports held against the node's in {len(hold)} samples"
     return out

@@ -17,6 +17,7 @@ the bench's own hub (bridges/can/hub.py) a send returns once every client has it
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from bridges.can.bus import send_frames
 from sim_server.actuators import Output
 from sim_server.plant import Plant
 
+from devices.dna import DTID_ALLOCATION, DnaAllocatee
 from devices.sensor_nodes import SENSOR_KINDS, SensorInstant, SensorSource
 from devices.sensor_nodes import payloads as sensor_payloads
 
@@ -84,6 +86,13 @@ class _Node:
     error: bool = False           # a latched fault (a driver's over-current trip): reports it, drives nothing
     error_count: int = 0          # esc.Status error_count: errors since boot
     last_cmd_us: int = 0          # an ESC: when it last took a RawCommand
+    dna: DnaAllocatee | None = None  # a node with no static id: asking the allocator for one
+
+
+def unique_id(name: str) -> bytes:
+    """A bench node's 16-byte unique id: its own and stable, as a real node's (ArduPilot's node
+    database refuses a node id whose unique id changes), the same in allocation and GetNodeInfo."""
+    return hashlib.sha256(f"doublebee.{name}".encode()).digest()[:16]
 
 
 class CanNodes:
@@ -117,7 +126,8 @@ class CanNodes:
         self.real = {n.node_id: n for n in nodes if n.name in real}
         self.measured_tilt_rad: dict[int, float] = {}   # side (0 left, 1 right) -> angle reported by a real node
         actuator_period_us = round(1e6 / params.can.status_rate_hz)
-        self.nodes = [_Node(n, dc.DroneCanCodec(n.node_id), round(1e6 / n.rate_hz) if n.rate_hz else actuator_period_us)
+        self.nodes = [_Node(n, dc.DroneCanCodec(n.node_id), round(1e6 / n.rate_hz) if n.rate_hz else actuator_period_us,
+                            dna=DnaAllocatee(unique_id(n.name)) if n.node_id == 0 else None)
                       for n in nodes if n.name not in real]
         self.rx = dc.DroneCanCodec(0)          # decoding side, shared by all emulated nodes
         self.command: dict[str, float] = {}    # actuator -> its last command, in its unit range
@@ -204,8 +214,8 @@ class CanNodes:
         return not n.silent and self._now_us >= n.down_until_us
 
     def _talks(self, n: "_Node") -> bool:
-        """On the bus: up, and not bus-off."""
-        return self._up(n) and self._now_us >= self.bus_off_until_us
+        """On the bus with a node id: up, not bus-off, and not waiting for its id."""
+        return self._up(n) and self._now_us >= self.bus_off_until_us and (n.dna is None or n.dna.node_id is not None)
 
     # --- node -> bus ---------------------------------------------------------------------------
     def publish(self, t_us: int) -> None:
@@ -215,6 +225,8 @@ class CanNodes:
         self._queued.clear()
         gt = now = None
         for n in self.nodes:
+            if n.dna is not None and n.dna.node_id is None and self._up(n) and t_us >= self.bus_off_until_us:
+                sent += n.dna.frames(t_us)  # anonymous until the allocator gives it an id
             if not self._talks(n):
                 continue
             if t_us >= n.next_node_status_us:
@@ -275,8 +287,7 @@ class CanNodes:
                 resp.status.uptime_sec = (t_us - n.boot_us) // 1_000_000
                 resp.software_version.major, resp.software_version.minor = 0, 1
                 resp.hardware_version.major = 1
-                # a node's own, stable: ArduPilot's DNA server refuses a node id whose unique id changes
-                resp.hardware_version.unique_id = list(hashlib.sha256(name.encode()).digest()[:16])
+                resp.hardware_version.unique_id = list(unique_id(n.spec.name))
                 self._queued.extend(n.codec.encode_service(resp, r.source_node_id, request=False,
                                                            transfer_id=r.transfer_id))
 
@@ -313,6 +324,9 @@ class CanNodes:
             if r.request and r.data_type_id == dc.DTID_GET_NODE_INFO:
                 self._answer_node_info(r, t_us)
             return
+        if r.data_type_id == DTID_ALLOCATION:  # the FC's node-ID allocator answering a node of ours
+            self._on_allocation(r.payload, t_us)
+            return
         self.last_rx = f"type {r.data_type_id} transfer {r.transfer_id}"
         if r.data_type_id == dc.DTID_ARRAY_COMMAND:
             self.commands_rx += 1
@@ -327,6 +341,13 @@ class CanNodes:
                 if n.spec.kind == "esc" and n.spec.name in live and n.spec.output.index < len(cmd):
                     self.command[n.spec.name] = n.spec.output.unit(cmd[n.spec.output.index])
                     n.last_cmd_us = t_us
+
+    def _on_allocation(self, payload: bytes, t_us: int) -> None:
+        for n in self.nodes:
+            if n.dna is not None and self._up(n) and (node_id := n.dna.on_allocation(payload, t_us)) is not None:
+                n.spec = dataclasses.replace(n.spec, node_id=node_id)
+                n.codec = dc.DroneCanCodec(node_id)
+                n.next_node_status_us = n.next_status_us = t_us
 
     def _watchdog(self, t_us: int) -> None:
         """An ESC that is off drives nothing (bus-off or not, its power stage is what counts);

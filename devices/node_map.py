@@ -3,7 +3,7 @@ commands drives each actuator (fixtures/ardupilot/dronecan.toml). Hardware as da
 
     fc_node = 10                          # the firmware's own node id
     [nodes.tilt_left]                     # an actuator node: the actuator it drives
-    node = 21
+    node = 21                             # 0: no static id, the FC's allocator gives one (devices/dna.py)
     command = "actuator"                  # ArrayCommand (index = actuator_id) or "esc" (RawCommand cmd[index])
     index = 3
     range = [-1.0, 1.0]                   # the command at the two ends of the actuator's unit range
@@ -53,7 +53,7 @@ def load_node_map(path: str | Path) -> NodeMap:
     if not isinstance(fc_node, int) or isinstance(fc_node, bool) or not 1 <= fc_node <= 125:
         raise ConfigError(path, "fc_node", f"expected a node id 1..125, got {fc_node!r}")
     nodes = [_node(path, name, entry) for name, entry in raw.get("nodes", {}).items()]
-    ids = [fc_node, *(n.node_id for n in nodes)]
+    ids = [fc_node, *(n.node_id for n in nodes if n.node_id)]  # 0: none yet, the FC's allocator gives it
     if len(set(ids)) != len(ids):
         raise ConfigError(path, "nodes", f"node ids {ids} (fc_node first) are not distinct")
     for command, kind in COMMANDS.items():  # no two actuators on one actuator id or one RawCommand slot
@@ -71,8 +71,8 @@ def _node(path: Path, name: str, e: object) -> NodeSpec:
     if not isinstance(e, dict):
         raise ConfigError(path, where, f"expected a table, got {e!r}")
     node = e.get("node")
-    if not isinstance(node, int) or isinstance(node, bool) or not 1 <= node <= 125:
-        raise ConfigError(path, f"{where}.node", f"expected a node id 1..125, got {node!r}")
+    if not isinstance(node, int) or isinstance(node, bool) or not 0 <= node <= 125:
+        raise ConfigError(path, f"{where}.node", f"expected a node id 1..125 (0: allocated by the FC), got {node!r}")
     if "sensor" in e:
         kind = e["sensor"]
         extra = set(e) - {"node", "sensor", "rate_hz", "sensor_id"}

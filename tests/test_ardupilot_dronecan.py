@@ -161,3 +161,42 @@ def test_real_ardupilot_in_its_namespace_commands_the_nodes_and_every_frame_is_r
     assert all(stats[-1]["node_frames_per_s"][name] > 0 for name in ids)
     assert sum(1 for _ in iter_messages(b.mcap_path, ["/sitl/servo"])) > 10_000  # SITL's servo packets: recorded too
     assert not math.isnan(stats[-1]["bus_load_pct"])
+
+
+def test_a_node_without_an_id_asks_for_one_in_three_anonymous_parts():
+    """devices/dna.py against the allocator's side written with the dronecan library's DSDL."""
+    from devices.dna import DnaAllocatee
+    uid = bytes(range(100, 116))
+    node = DnaAllocatee(uid)
+    assert node.frames(999_999) == []  # the spec's request period first
+    parts, t = [], 1_000_000
+    for echoed in (6, 12, 16):
+        [frame] = node.frames(t)
+        assert frame.arbitration_id & 0x7F == 0 and (frame.arbitration_id >> 8) & 0x3 == 1  # anonymous, type 1
+        assert frame.data[-1] & 0xC0 == 0xC0  # a single-frame transfer
+        msg = uavcan.protocol.dynamic_node_id.Allocation()
+        msg._unpack(dronecan.transport.bits_from_bytes(bytes(frame.data[:-1])), True)
+        parts.append(bytes(msg.unique_id))
+        answer = uavcan.protocol.dynamic_node_id.Allocation(node_id=125 if echoed == 16 else 0,
+                                                             unique_id=list(uid[:echoed]))
+        got = node.on_allocation(dc.dsdl_bytes(answer), t)
+        t += 20_000
+    assert parts == [uid[:6], uid[6:12], uid[12:]] and got == 125 and node.node_id == 125
+    other = DnaAllocatee(uid)
+    other.frames(1_000_000)
+    assert other.on_allocation(dc.dsdl_bytes(uavcan.protocol.dynamic_node_id.Allocation(unique_id=list(b"another")),
+                                              ), 1_000_000) is None
+    assert other.confirmed == 0 and other.frames(1_100_000) == []  # another node's echo: it waits, then starts over
+
+
+@needs_sitl_on_can
+def test_real_ardupilot_allocates_an_id_to_a_node_without_one(make_bench, tmp_path):
+    nodes = tmp_path / "nodes.toml"
+    nodes.write_text(DRONECAN_NODES.read_text().replace("node = 33", "node = 0"))  # the rangefinder
+    b = make_bench("ardupilot_dna", fc=f"ardupilot-sitl,can=dronecan,can_nodes={nodes}")
+    b.stand(0.0)
+    b.run_until(lambda: any("RangeFinder" in t for t in b.vehicle.status_texts), 20.0, "ArduPilot finding the rangefinder")
+    ids = {n.spec.name: n.spec.node_id for n in b.can.nodes.nodes}
+    assert ids["rangefinder"] == 125  # ArduPilot's DNA server gives the highest free id
+    assert "RangeFinder[0]: added DroneCAN node 125 addr 0" in b.vehicle.status_texts
+    assert b.can.nodes.rx_transfers["10:1"] == 3  # its three echoes: 6, 12 and 16 bytes of the unique id

@@ -76,14 +76,16 @@ class ArduPilotSitlFc(FcTarget):
         items = [a for a in args.split(",") if a]
         opts = dict(a.split("=", 1) for a in items if "=" in a)
         given = next((a for a in items if "=" not in a), "")
-        unknown = {k for k in set(opts) - {"instance", "speedup", "can"} if not k.isupper()}
+        unknown = {k for k in set(opts) - {"instance", "speedup", "can", "can_nodes"} if not k.isupper()}
         if unknown:
-            raise FcTargetError(f"--fc ardupilot-sitl:{args}: unknown option {sorted(unknown)[0]!r} "
-                                f"(known: instance=N, speedup=S, can=dronecan, and ArduPilot parameters NAME=VALUE)")
+            raise FcTargetError(f"--fc ardupilot-sitl:{args}: unknown option {sorted(unknown)[0]!r} (known: instance=N, "
+                                f"speedup=S, can=dronecan, can_nodes=MAP, and ArduPilot parameters NAME=VALUE)")
         if opts.get("can", "dronecan") != "dronecan":
             raise FcTargetError(f"--fc ardupilot-sitl:{args}: can={opts['can']}: the only CAN protocol is dronecan")
-        # on DroneCAN, its servos, ESCs and sensors are the bench's nodes on its own CAN bus
-        self.can_node_map = DRONECAN_NODES if "can" in opts else None
+        if "can_nodes" in opts and "can" not in opts:
+            raise FcTargetError(f"--fc ardupilot-sitl:{args}: can_nodes= needs can=dronecan")
+        # on DroneCAN, its servos, ESCs and sensors are the bench's nodes on its own CAN bus, as its node map says
+        self.can_node_map = Path(opts.get("can_nodes", DRONECAN_NODES)) if "can" in opts else None
         self.params = firmware_params("ardupilot-sitl", {k: v for k, v in opts.items() if k.isupper()})
         try:
             self.instance = int(opts["instance"]) if "instance" in opts else None

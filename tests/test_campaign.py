@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from hil.campaign.model import CampaignError, load_campaign, quantile, wilson
-from hil.campaign.runner import ROOT, run_campaign
+from hil.campaign.runner import ROOT, run_campaign, scratch_root
 from hil.campaign.report import write_results
 
 SMALL = """
@@ -106,6 +106,8 @@ def test_plans_and_seeds_on_the_command_line_narrow_a_campaign(tmp_path):
     assert len(c.runs()) == 1 * 2 * 2
     with pytest.raises(ValueError, match="expected A-B"):
         load_campaign(_file(tmp_path, SMALL), seeds="two")
+    both = load_campaign(_file(tmp_path, SMALL), plans="faults_can_node_lost, mode_switch_rules")  # a comma list
+    assert sorted(Path(p).name for p in both.plans) == ["test_faults_can_node_lost.py", "test_mode_switch_rules.py"]
 
 
 def test_wilson_interval_and_quantiles():
@@ -146,7 +148,8 @@ def _kill_one_bench(out: Path, seed: int, killed: list[int], finished: threading
     """kill -9 of the first bench of this seed to start, mid-run (however long the machine takes
     to get there: no wall-time limit, only the campaign's end)."""
     while not killed and not finished.is_set():
-        ps = subprocess.run(["pgrep", "-f", f"hil.cli run .* --seed {seed} .*{out}"], capture_output=True, text=True)
+        ps = subprocess.run(["pgrep", "-f", f"hil.cli run .* --seed {seed} .*{scratch_root(out)}"], capture_output=True,
+                            text=True)
         pids = [int(p) for p in ps.stdout.split()]
         if pids:
             time.sleep(1.0)  # in its plan by now
@@ -167,10 +170,16 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     finally:
         finished.set()
         killer.join()
-    # the killed run was retried by Ray and ran whole: no run is counted as died
+    # the killed run was run again and ran whole: no run is counted as died, and the summary says which
     assert killed, "no bench of seed 2 was seen to kill"
     records = [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
     assert len(records) == 8 and not any(str(r.get("error") or "").startswith("died") for r in records)
+    [(key, why)] = summary["retried"].items()
+    assert key.endswith("seed-2") and "exited with -9" in why, summary["retried"]
+    # every run's files came over Ray into --out, its report naming them there
+    assert all(Path(r["recording"]).exists() and Path(r["recording"]).is_relative_to(out) for r in records)
+    assert all(r["shipped_bytes"] > 100_000 for r in records)
+    assert not scratch_root(out).exists() or not any(scratch_root(out).rglob("run.mcap"))
     reports = _reports(out)
     assert len(reports) == 2 * 2 * 2 == summary["runs"]
     assert summary["passed"] == 8, [r.get("error") for r in reports.values() if not r["passed"]][:2]
@@ -282,3 +291,16 @@ def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
     from hil.targets.registry import make_target
     t = make_target(fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}), Path("/tmp"))
     assert t.params["EKF2_NOAID_TOUT"] == "2000000"  # PX4's integer, as PX4_PARAM_EKF2_NOAID_TOUT
+
+
+def test_joining_a_cluster_without_its_token_fails_in_one_line_naming_where_ray_looks(tmp_path, ray_head):
+    c = _file(tmp_path, "plans: [ground_recovery]\nseeds: [1]\nvariants: {nominal: {}}\n")
+    home = tmp_path / "another-machine"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")} | {"HOME": str(home)}
+    done = subprocess.run([str(HIL), "campaign", str(c), "--out", str(tmp_path / "out"), "--address", ray_head],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 2, done.stdout[-1000:] + done.stderr[-1000:]
+    [line] = [x for x in done.stderr.splitlines() if x.startswith("hil:")]
+    assert "asks for its token" in line and "ray get-auth-token" in line
+    assert f"{home}/.ray/auth_token (no such file)" in line and "RAY_AUTH_TOKEN_PATH unset" in line

@@ -116,7 +116,8 @@ def vehicle_overrides(base: dict, overrides: dict[str, Any], where: str) -> dict
 
 
 def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None = None) -> Campaign:
-    """Load and check a campaign file; `plans` (a pattern) and `seeds` (`A-B`) narrow it."""
+    """Load and check a campaign file; `plans` (names or patterns, comma-separated) and `seeds`
+    (`A-B`) narrow it."""
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())
@@ -142,8 +143,8 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
         except SystemExit as exc:
             raise CampaignError(path, "plans", str(exc).removeprefix("hil run: ")) from None
     if plans is not None:  # --plans narrows the file's plans, it does not add any
-        try:
-            wanted = {Path(f).resolve() for f in resolve_plans(plans)}
+        try:  # names or patterns, comma-separated, as --seeds takes a range
+            wanted = {Path(f).resolve() for one in plans.split(",") if one.strip() for f in resolve_plans(one.strip())}
         except SystemExit as exc:
             raise CampaignError(path, "--plans", str(exc).removeprefix("hil run: ")) from None
         files = [f for f in files if Path(f).resolve() in wanted]

@@ -26,7 +26,9 @@ def write_results(c: Campaign, records: list[dict], out: Path) -> dict:
                "below_min_pass_rate": [f"{g['plan']}/{g['variant']}" for g in low],
                "seeds": list(c.seeds), "variants": {v.name: {"vehicle": v.vehicle, "params": v.params,
                                                               "faults": list(v.faults)} for v in c.variants},
-               "groups": [{k: v for k, v in g.items()} for g in groups]}
+               "groups": [{k: v for k, v in g.items()} for g in groups],
+               # runs whose first attempt died (its bench, worker or node), run again once: key -> why
+               "retried": {r["key"]: r["retried"] for r in records if r.get("retried")}}
     for g in summary["groups"]:
         g["measurements"] = [{k: v for k, v in m.items() if k != "values"} for m in g["measurements"]]
     if not groups:  # every run skipped: nothing shows the plans pass

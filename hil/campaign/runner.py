@@ -6,8 +6,10 @@ target, such as px4-sitl) and variants: each a set of vehicle-file overrides (do
 names: `vehicle.mass_total_kg`), FC parameters (the emulated FC's PARAM names, or the
 firmware's own) and faults (hil.bench.faults.fault_from_spec, injected in every plan). The
 campaign runs their product. Each run is a Ray task that runs the ordinary bench (`hil run PLAN
---seed S --vehicle V --fc TARGET:PARAM=V,... --fault JSON`) in a process of its own and
-returns its report record; Ray retries a run whose bench died (killed, crashed) once, and a
+--seed S --vehicle V --fc TARGET:PARAM=V,... --fault JSON`) in a process of its own, in the
+worker's own scratch (`$HIL_SCRATCH`, else its temp folder), and returns its record and its
+files as bytes: the head writes them into its `--out`, so no file system is shared. A run whose
+bench, worker or node died is run again once (the summary's `retried` says which and why); a
 run that dies again is still counted, failed. Without an address Ray starts locally, one
 worker a core.
 
@@ -19,11 +21,14 @@ within limits, the worst seed), campaign.csv (a row per run and measurement) and
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,10 +51,34 @@ class RunDied(RuntimeError):
     """The bench process of a run died (killed, crashed, hung): Ray retries the run once."""
 
 
-def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
-    """One plan run, the ordinary bench in a process of its own, into out_dir; its record."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+def scratch_root(out: Path) -> Path:
+    """Where a worker runs a campaign's runs: its own machine's scratch ($HIL_SCRATCH, else the
+    temp folder), one folder a campaign (named after the head's --out, so two never meet)."""
+    tag = hashlib.sha1(str(out.resolve()).encode()).hexdigest()[:12]
+    return Path(os.environ.get("HIL_SCRATCH") or tempfile.gettempdir()) / f"hil-campaign-{tag}"
+
+
+def run_one(spec: RunSpec, variant: Variant, fc: str, out: str) -> dict:
+    """One plan run, the ordinary bench in a process of its own, in this worker's scratch; its
+    record and its files as bytes, for the head to write into its --out (no shared file system)."""
+    scratch = scratch_root(Path(out)) / "runs" / spec.key
+    if scratch.exists():
+        shutil.rmtree(scratch)  # an earlier attempt's (a retry, --resume) is not this one's
+    scratch.mkdir(parents=True)
+    try:
+        record = _run_bench(spec, variant, fc, scratch)
+        files = {str(f.relative_to(scratch)): f.read_bytes() for f in sorted(scratch.rglob("*")) if f.is_file()}
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return {"record": record, "files": files, "scratch": str(scratch), "node": _node_id()}
+
+
+def _node_id() -> str:
+    import ray  # heavy optional: only inside a Ray task
+    return ray.get_runtime_context().get_node_id()
+
+
+def _run_bench(spec: RunSpec, variant: Variant, fc: str, out: Path) -> dict:
     vehicle = out / "vehicle.toml"
     vehicle.write_text(tomli_w.dumps(vehicle_overrides(read_vehicle_table(DEFAULT_VEHICLE), variant.vehicle, "vehicle")))
     cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec(fc, variant.params),
@@ -57,8 +86,6 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
            "--no-traces"]  # the worst runs get theirs at the end
     for fault in variant.faults:
         cmd += ["--fault", json.dumps(fault)]
-    for stale in ("report.json", "record.json"):  # an earlier attempt's (a retry, --resume) is not this one's
-        (out / stale).unlink(missing_ok=True)
     # the bench exits with its worker (a Ray worker is killed with SIGKILL on Ctrl-C): hil.cli sets
     # PR_SET_PDEATHSIG in the new process and turns the SIGTERM into the plan's teardown
     env = dict(os.environ, HIL_EXIT_WITH_PARENT=str(os.getpid()))
@@ -70,16 +97,32 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out_dir: str) -> dict:
             raise RunDied(f"{spec.key}: no result within {RUN_TIMEOUT_S:g} s (wall)") from None
     report = out / "report.json"
     if done.returncode not in (0, 1) or not report.exists():  # 1: a plan failed, reported; else it died
-        raise RunDied(f"{spec.key}: `hil run` exited with {done.returncode} (log: {out / 'run.log'})")
+        tail = (out / "run.log").read_text(errors="replace").strip().splitlines()[-1:] or [""]
+        raise RunDied(f"{spec.key}: `hil run` exited with {done.returncode}; its log ends: {tail[0][:200]}")
     plans = json.loads(report.read_text())["plans"]
     entry = plans[0] if plans else {"passed": False, "measurements": [], "error": "no plan ran"}
     skipped = entry.get("outcome") == "skipped"
-    record = {"key": spec.key, "plan": spec.plan_name, "variant": spec.variant, "seed": spec.seed,
-              "passed": bool(entry.get("passed")) and not skipped, "skipped": skipped, "error": entry.get("error"),
-              "measurements": entry.get("measurements", []), "dir": str(out),
-              "recording": entry.get("artifacts", {}).get("mcap"), "wall_s": round(time.monotonic() - t0, 2)}
-    (out / "record.json").write_text(json.dumps(record, indent=1))
-    return record
+    return {"key": spec.key, "plan": spec.plan_name, "variant": spec.variant, "seed": spec.seed,
+            "passed": bool(entry.get("passed")) and not skipped, "skipped": skipped, "error": entry.get("error"),
+            "measurements": entry.get("measurements", []), "wall_s": round(time.monotonic() - t0, 2)}
+
+
+def keep(result: dict, run_dir: Path) -> dict:
+    """A run's result, as it came over Ray, into the head's folder: its files, its report's paths
+    made the head's, its record (what `--resume` reads)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name, data in result["files"].items():
+        path = run_dir / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if name == "report.json":  # it names the worker's scratch; the head's copy names the head's
+            data = data.decode().replace(json.dumps(result["scratch"])[1:-1], json.dumps(str(run_dir))[1:-1]).encode()
+        path.write_bytes(data)
+    plans = json.loads((run_dir / "report.json").read_text())["plans"] if "report.json" in result["files"] else []
+    rec = dict(result["record"], dir=str(run_dir), node=result["node"],
+               recording=plans[0].get("artifacts", {}).get("mcap") if plans else None,
+               shipped_bytes=sum(len(d) for d in result["files"].values()))
+    (run_dir / "record.json").write_text(json.dumps(rec, indent=1))
+    return rec
 
 
 def died_record(spec: RunSpec, out_dir: Path, why: str) -> dict:
@@ -90,6 +133,24 @@ def died_record(spec: RunSpec, out_dir: Path, why: str) -> dict:
 
 
 # --- the campaign on Ray -------------------------------------------------------------------
+class ClusterError(ValueError):
+    """The Ray cluster could not be joined; one line saying what is missing and where."""
+
+
+def _join(ray, address: str) -> None:
+    """Join a running cluster (each worker has the bench installed: docs/campaigns.md)."""
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except ray.exceptions.AuthenticationError:
+        path = os.environ.get("RAY_AUTH_TOKEN_PATH")
+        where = (f"RAY_AUTH_TOKEN_PATH={path} ({'found' if Path(path).exists() else 'no such file'})" if path else
+                 f"RAY_AUTH_TOKEN_PATH unset, {Path.home() / '.ray' / 'auth_token'} "
+                 f"({'found' if (Path.home() / '.ray' / 'auth_token').exists() else 'no such file'})")
+        raise ClusterError(f"hil campaign --address {address}: the cluster asks for its token, and this machine has "
+                           f"none it accepts ({where}); run `ray get-auth-token` on the head and put it in one of "
+                           f"those (docs/campaigns.md)") from None
+
+
 def _as_ctrl_c(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 @dataclass
@@ -129,27 +190,38 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
         f"{len(c.variants)} variants), {len(records)} done before, {len(todo)} to run")
     prog = Progress(len(specs), done=len(records), passed=sum(r["passed"] for r in records.values()),
                     done_before=len(records))
+    retried: dict[str, str] = {}   # run key -> why its first attempt died
     if todo:
         if address:
-            ray.init(address=address, log_to_driver=False)  # each worker has the bench installed (docs/campaigns.md)
+            _join(ray, address)
         else:
             # "local": a Ray of its own, even where `ray start` left a cluster (ray.init would join it)
             ray.init(address="local", num_cpus=workers or os.cpu_count(), include_dashboard=False,
                      log_to_driver=False)
         # SIGTERM (a batch scheduler, kill) stops it as Ctrl-C does; after ray.init, which sets its own
         signal.signal(signal.SIGTERM, _as_ctrl_c)
-        task = ray.remote(num_cpus=1, max_retries=1, retry_exceptions=[RunDied])(run_one)
-        pending = {task.remote(s, c.variant(s.variant), c.fc, str(out / "runs" / s.key)): s for s in todo}
+        # retried here, not by Ray, so the summary can say which were and why
+        task = ray.remote(num_cpus=1, max_retries=0)(run_one)
+        submit = lambda s: task.remote(s, c.variant(s.variant), c.fc, str(out))
+        pending = {submit(s): s for s in todo}
         try:
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
                 for ref in ready:
                     s = pending.pop(ref)
                     try:
-                        rec = ray.get(ref)
-                    except (RunDied, ray.exceptions.RayError) as exc:  # died again after its retry
-                        rec = died_record(s, out / "runs" / s.key, str(exc).splitlines()[-1][:300])
+                        rec = keep(ray.get(ref), out / "runs" / s.key)
+                    except (RunDied, ray.exceptions.RayError) as exc:  # its bench, its worker or its node died
+                        why = str(exc).strip().splitlines()[-1][:300]
+                        if s.key not in retried:
+                            retried[s.key] = why
+                            pending[submit(s)] = s
+                            continue
+                        rec = died_record(s, out / "runs" / s.key, why)
                         (out / "runs" / s.key).mkdir(parents=True, exist_ok=True)
+                        (out / "runs" / s.key / "record.json").write_text(json.dumps(rec, indent=1))
+                    if s.key in retried:
+                        rec["retried"] = retried[s.key]
                         (out / "runs" / s.key / "record.json").write_text(json.dumps(rec, indent=1))
                     records[s.key] = rec
                     prog.done += 1

@@ -288,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--out", default="runs/campaign", help="results folder (default %(default)s)")
     c.add_argument("--address", help="an existing Ray cluster (ray start --head; default: Ray on this machine)")
     c.add_argument("--workers", type=int, help="local Ray: runs at once (default: one a core)")
-    c.add_argument("--plans", metavar="PATTERN", help="only these plans of the campaign file (a quick look)")
+    c.add_argument("--plans", metavar="PATTERN", help="only these plans of the campaign file (a quick look): "
+                   "names or patterns, comma-separated")
     c.add_argument("--seeds", metavar="A-B", help="only these seeds")
     c.add_argument("--resume", metavar="DIR", help="go on with the campaign in DIR (its --out): skip the runs done")
     c.set_defaults(func=cmd_campaign)

@@ -43,11 +43,12 @@ class SerialFc(OneLinkFc):
     lockstep = False
     PACING = {"doublebee": "realtime", "px4": "realtime-stream"}  # how each firmware answers
     DEFAULT_BAUD = 921600
+    can_spec: dict | None = None          # the FC's CAN port (python-can keywords), if the bench serves it
+    can_bus: can.BusABC | None = None
 
     def __init__(self, args: str, workdir: Path, options: TargetOptions = TargetOptions()) -> None:
         device, *items = args.split(",")
         self.baud, self.firmware = self.DEFAULT_BAUD, "doublebee"
-        self.can_spec: dict | None = None
         for item in items:
             key, _, value = item.partition("=")
             if item.isdigit():
@@ -66,7 +67,6 @@ class SerialFc(OneLinkFc):
             raise FcTargetError(f"--fc serial:{args}: can_nodes= needs can=INTERFACE:CHANNEL, the FC's CAN port")
         self.url = f"{device},{self.baud}"
         self.link: Link | None = None
-        self.can_bus: can.BusABC | None = None
 
     @property
     def pacing(self) -> str:

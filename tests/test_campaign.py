@@ -8,8 +8,10 @@ import pty
 import re
 import select
 import signal
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -304,3 +306,133 @@ def test_joining_a_cluster_without_its_token_fails_in_one_line_naming_where_ray_
     [line] = [x for x in done.stderr.splitlines() if x.startswith("hil:")]
     assert "asks for its token" in line and "ray get-auth-token" in line
     assert f"{home}/.ray/auth_token (no such file)" in line and "RAY_AUTH_TOKEN_PATH unset" in line
+
+
+def _ray(*args: str) -> list[str]:
+    return [str(Path(sys.executable).with_name("ray")), *args]
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _can_unshare_mounts() -> bool:
+    return subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode == 0
+
+
+@pytest.fixture
+def two_nodes(tmp_path):
+    """A head and a second Ray node on this machine, each with its own --temp-dir, the second's
+    run scratch a tmpfs in a mount namespace of its own (the head cannot see it), its runs pinned
+    by a custom resource. Handed out once `ray status` shows both. The cluster's token is made
+    first and given to every process (RAY_AUTH_TOKEN_PATH), as docs/campaigns.md says."""
+    if not _can_unshare_mounts():
+        pytest.skip("`unshare -m` is refused here: no private scratch for the second node")
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")} | {"HOME": str(home)}
+    subprocess.run(_ray("get-auth-token", "--generate"), env=env, check=True, capture_output=True, timeout=60)
+    env["RAY_AUTH_TOKEN_PATH"] = str(home / ".ray" / "auth_token")
+    port = _free_port()
+    address = f"127.0.0.1:{port}"
+    common = ["--disable-usage-stats", "--block"]
+    temps = [Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp")) for _ in range(2)]  # Unix socket paths: <= 107 bytes
+    logs = [open(tmp_path / f"ray_{n}.log", "wb") for n in ("head", "second")]
+    head = subprocess.Popen(_ray("start", "--head", "--port", str(port), "--num-cpus", "1", "--include-dashboard",
+                                 "false", "--temp-dir", str(temps[0]), "--node-ip-address", "127.0.0.1", *common),
+                            env=env, stdout=logs[0], stderr=subprocess.STDOUT)
+    scratch = tmp_path / "second-scratch"
+    scratch.mkdir()
+    procs = [head]
+    try:
+        deadline = time.monotonic() + 120.0
+        while subprocess.run(_ray("status", "--address", address), env=env, capture_output=True).returncode != 0:
+            assert head.poll() is None and time.monotonic() < deadline, (tmp_path / "ray_head.log").read_text()[-2000:]
+            time.sleep(0.5)
+        second = subprocess.Popen(
+            ["unshare", "-m", "sh", "-c", 'mount -t tmpfs tmpfs "$HIL_SCRATCH" && exec "$@"', "second",
+             *_ray("start", "--address", address, "--num-cpus", "2", "--resources", '{"second": 2}',
+                   # an address of its own (loopback is 127/8): a client on 127.0.0.1 is the head's
+                   "--temp-dir", str(temps[1]), "--node-ip-address", "127.0.0.2", *common)],
+            env=env | {"HIL_SCRATCH": str(scratch)}, stdout=logs[1], stderr=subprocess.STDOUT)
+        procs.append(second)
+        while "second" not in subprocess.run(_ray("status", "--address", address), env=env, capture_output=True,
+                                             text=True).stdout:
+            assert second.poll() is None and time.monotonic() < deadline, (tmp_path / "ray_second.log").read_text()[-2000:]
+            time.sleep(0.5)
+        yield {"address": address, "env": env, "scratch": scratch, "temp": temps[1]}
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for t in temps:  # this cluster's processes, no other's
+            subprocess.run(["pkill", "-9", "-f", str(t)], capture_output=True)
+            shutil.rmtree(t, ignore_errors=True)
+        for log in logs:
+            log.close()
+
+
+def _records(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
+
+
+def test_a_campaign_across_two_nodes_needs_no_shared_scratch_and_survives_losing_one(tmp_path, two_nodes):
+    c = _file(tmp_path, """
+name: two_nodes
+plans: [mode_switch_rules, faults_can_node_lost]
+seeds: [1, 2, 3]
+variants:
+  nominal: {}
+  heavy: {vehicle: {vehicle.mass_total_kg: 3.058}}
+""")
+    out = tmp_path / "out"
+    cmd = [str(HIL), "campaign", str(c), "--out", str(out), "--address", two_nodes["address"]]
+    env = two_nodes["env"]
+    log = open(tmp_path / "campaign.log", "w")  # Ray says a lot: a pipe nobody reads would block it
+    campaign = subprocess.Popen([*cmd, "--resources", '{"second": 1}'], cwd=ROOT, env=env, stdout=log,
+                                stderr=subprocess.STDOUT, text=True)
+    # the second node's raylet killed once two of its runs are in; Ctrl-C once six are
+    killed = interrupted = False
+    deadline = time.monotonic() + 600.0
+    while campaign.poll() is None and time.monotonic() < deadline:
+        n = len(_records(out))
+        if n >= 2 and not killed:
+            raylet = subprocess.run(["pgrep", "-f", f"raylet.*{two_nodes['temp']}"], capture_output=True, text=True)
+            for pid in raylet.stdout.split():
+                os.kill(int(pid), signal.SIGKILL)
+            killed = bool(raylet.stdout.split())
+        if n >= 6 and killed and not interrupted:
+            campaign.send_signal(signal.SIGINT)
+            interrupted = True
+        time.sleep(0.2)
+    campaign.wait(timeout=120)
+    log.close()
+    said = (tmp_path / "campaign.log").read_text()
+    assert killed and interrupted and campaign.returncode == 130, said[-3000:]
+    first = {r["key"]: r for r in _records(out)}
+    assert 6 <= len(first) < 12, said[-2000:]
+    done = subprocess.run([*cmd[:3], "--resume", str(out), "--address", two_nodes["address"]], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    records = _records(out)
+    summary = json.loads((out / "campaign.json").read_text())
+    assert len(records) == summary["runs"] == 12 and summary["passed"] == 12, [r.get("error") for r in records]
+    assert all(first[k] == r for r in records if (k := r["key"]) in first)  # kept, not run twice
+    # the runs on the second node were retried on the head, and the summary says why
+    second = {r["node"] for r in first.values() if not r.get("retried")}
+    retried = summary["retried"]
+    assert retried and all(r["node"] not in second for r in records if r["key"] in retried), retried
+    assert all("died" in why or "node" in why.lower() or "worker" in why.lower() for why in retried.values()), retried
+    # every file in the head's folder, shipped over Ray: the second node's scratch was not even visible
+    assert not any(two_nodes["scratch"].iterdir())
+    for r in records:
+        assert Path(r["recording"]).exists() and Path(r["recording"]).is_relative_to(out) and r["shipped_bytes"] > 0
+        assert Path(r["code"]) != ROOT  # the code came with the job (runtime_env working_dir)
+    worst = summary["groups"][0]["worst"]
+    assert "<img" in next(Path(worst["dir"]).rglob("report.html")).read_text()

@@ -21,6 +21,7 @@ within limits, the worst seed), campaign.csv (a row per run and measurement) and
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -44,6 +45,7 @@ from hil.targets.registry import fc_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN_TIMEOUT_S = 1800.0   # wall time for one plan run: a bench that hangs fails its run, not the campaign
+NODE_LOST_TRIES = 3      # attempts a run gets again when its node died (Ray may place one on it before it knows)
 
 
 # --- one run: a Ray task -------------------------------------------------------------------
@@ -70,7 +72,7 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out: str) -> dict:
         files = {str(f.relative_to(scratch)): f.read_bytes() for f in sorted(scratch.rglob("*")) if f.is_file()}
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    return {"record": record, "files": files, "scratch": str(scratch), "node": _node_id()}
+    return {"record": record, "files": files, "scratch": str(scratch), "node": _node_id(), "code": str(ROOT)}
 
 
 def _node_id() -> str:
@@ -118,7 +120,7 @@ def keep(result: dict, run_dir: Path) -> dict:
             data = data.decode().replace(json.dumps(result["scratch"])[1:-1], json.dumps(str(run_dir))[1:-1]).encode()
         path.write_bytes(data)
     plans = json.loads((run_dir / "report.json").read_text())["plans"] if "report.json" in result["files"] else []
-    rec = dict(result["record"], dir=str(run_dir), node=result["node"],
+    rec = dict(result["record"], dir=str(run_dir), node=result["node"], code=result["code"],
                recording=plans[0].get("artifacts", {}).get("mcap") if plans else None,
                shipped_bytes=sum(len(d) for d in result["files"].values()))
     (run_dir / "record.json").write_text(json.dumps(rec, indent=1))
@@ -138,9 +140,11 @@ class ClusterError(ValueError):
 
 
 def _join(ray, address: str) -> None:
-    """Join a running cluster (each worker has the bench installed: docs/campaigns.md)."""
+    """Join a running cluster. The code goes to the workers with the job (runtime_env working_dir:
+    this repository as git sees it); each node has the bench's venv and native core installed
+    (docs/campaigns.md)."""
     try:
-        ray.init(address=address, log_to_driver=False)
+        ray.init(address=address, log_to_driver=False, runtime_env={"working_dir": str(ROOT)})
     except ray.exceptions.AuthenticationError:
         path = os.environ.get("RAY_AUTH_TOKEN_PATH")
         where = (f"RAY_AUTH_TOKEN_PATH={path} ({'found' if Path(path).exists() else 'no such file'})" if path else
@@ -149,6 +153,21 @@ def _join(ray, address: str) -> None:
         raise ClusterError(f"hil campaign --address {address}: the cluster asks for its token, and this machine has "
                            f"none it accepts ({where}); run `ray get-auth-token` on the head and put it in one of "
                            f"those (docs/campaigns.md)") from None
+
+
+def _unpin_if_gone(ray, resources: dict[str, float], pending: dict, retried: dict[str, str], submit: Callable) -> None:
+    """Runs pinned to nodes that are gone wait for ever (Ray keeps an infeasible task queued):
+    once no live node offers the resources, each not yet retried goes anywhere, counted."""
+    alive = ray.cluster_resources()
+    if all(alive.get(k, 0.0) >= v for k, v in resources.items()):
+        return
+    why = f"no live node offers {resources} any more (its node died): run where there is room"
+    for ref, s in list(pending.items()):
+        if s.key not in retried:
+            ray.cancel(ref, force=True)
+            del pending[ref]
+            retried[s.key] = why
+            pending[submit(s)] = s
 
 
 def _as_ctrl_c(signum: int, frame: object) -> None:
@@ -174,8 +193,10 @@ class Progress:
 
 
 def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: int | None = None,
-                 resume: bool = False, say: Callable[[str], None] = print, tty: bool = False) -> dict:
-    """Run every run not done yet on Ray, write the results; the summary (campaign.json's)."""
+                 resume: bool = False, say: Callable[[str], None] = print, tty: bool = False,
+                 resources: dict[str, float] | None = None) -> dict:
+    """Run every run not done yet on Ray, write the results; the summary (campaign.json's).
+    `resources`: Ray custom resources each first attempt asks for (a node that offers them)."""
     import ray  # heavy optional: Ray, loaded by a campaign only
     out = out.resolve()
     specs = c.runs()
@@ -202,10 +223,15 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
         signal.signal(signal.SIGTERM, _as_ctrl_c)
         # retried here, not by Ray, so the summary can say which were and why
         task = ray.remote(num_cpus=1, max_retries=0)(run_one)
-        submit = lambda s: task.remote(s, c.variant(s.variant), c.fc, str(out))
+        # the plan by its path in the repository: a worker elsewhere runs its own copy (runtime_env)
+        rel = lambda s: dataclasses.replace(s, plan=os.path.relpath(Path(s.plan).resolve(), ROOT))
+        submit = lambda s: (task.options(resources=resources) if resources and s.key not in retried else task).remote(
+            rel(s), c.variant(s.variant), c.fc, str(out))
         pending = {submit(s): s for s in todo}
         try:
             while pending:
+                if resources:
+                    _unpin_if_gone(ray, resources, pending, retried, submit)
                 ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
                 for ref in ready:
                     s = pending.pop(ref)
@@ -213,8 +239,11 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
                         rec = keep(ray.get(ref), out / "runs" / s.key)
                     except (RunDied, ray.exceptions.RayError) as exc:  # its bench, its worker or its node died
                         why = str(exc).strip().splitlines()[-1][:300]
-                        if s.key not in retried:
-                            retried[s.key] = why
+                        # a lost node is not the run's doing: tried again until it lands on a live one
+                        node_lost = isinstance(exc, ray.exceptions.NodeDiedError) or "node it was running on is dead" in why
+                        tries = retried.get(s.key, "").count("; ") + 1 if s.key in retried else 0
+                        if s.key not in retried or (node_lost and tries < NODE_LOST_TRIES):
+                            retried[s.key] = f"{retried[s.key]}; {why}" if s.key in retried else why
                             pending[submit(s)] = s
                             continue
                         rec = died_record(s, out / "runs" / s.key, why)

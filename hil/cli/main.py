@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import os
@@ -116,7 +117,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
     out = Path(args.resume or args.out)
     summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=bool(args.resume),
-                           tty=sys.stderr.isatty())
+                           tty=sys.stderr.isatty(), resources=args.resources)
     for g in summary["groups"]:
         lo, hi = g["wilson95"]
         print(f"  {g['plan']:<32} {g['variant']:<16} {g['passed']:>3}/{g['runs']:<3} pass {g['pass_rate']:>5.0%} "
@@ -292,6 +293,9 @@ def main(argv: list[str] | None = None) -> int:
                    "names or patterns, comma-separated")
     c.add_argument("--seeds", metavar="A-B", help="only these seeds")
     c.add_argument("--resume", metavar="DIR", help="go on with the campaign in DIR (its --out): skip the runs done")
+    c.add_argument("--resources", metavar="JSON", type=json.loads, default=None,
+                   help="Ray custom resources each run asks for, to pin runs to the nodes that offer them "
+                        "(ray start --resources): '{\"bench\": 1}'; a run's retry goes anywhere")
     c.set_defaults(func=cmd_campaign)
     args = ap.parse_args(argv)
     # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it

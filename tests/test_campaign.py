@@ -219,26 +219,47 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     assert re.search(r"mode_switch_rules\s+heavy_soft\s+2/2", text)
 
 
-@pytest.fixture
-def ray_head(tmp_path):
-    """A Ray cluster of one machine, as `ray start --head` makes one (docs/campaigns.md): its
-    address. --block: ending that process ends the cluster, and no other test's Ray."""
+def _ray(*args: str) -> list[str]:
+    return [str(Path(sys.executable).with_name("ray")), *args]
+
+
+def _free_port() -> int:
     import socket
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+def _cluster_token(tmp_path: Path) -> dict[str, str]:
+    """The environment of a cluster's processes: a token made first, in a file of its own
+    (RAY_AUTH_TOKEN_PATH), as docs/campaigns.md says. `ray start --head` refuses to start
+    without one on a machine that never ran Ray."""
+    home = tmp_path / "home"
+    home.mkdir(exist_ok=True)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")} | {"HOME": str(home)}
+    subprocess.run(_ray("get-auth-token", "--generate"), env=env, check=True, capture_output=True, timeout=60)
+    return env | {"RAY_AUTH_TOKEN_PATH": str(home / ".ray" / "auth_token")}
+
+
+@pytest.fixture
+def ray_head(tmp_path, monkeypatch):
+    """A Ray cluster of one machine, as `ray start --head` makes one (docs/campaigns.md): its
+    address, once it answers. --block: ending that process ends the cluster, and no other
+    test's Ray. Its token is in this test's environment (subprocesses inherit it)."""
+    env = _cluster_token(tmp_path)
+    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", env["RAY_AUTH_TOKEN_PATH"])
+    port = _free_port()
     log = open(tmp_path / "ray_head.log", "wb")
-    head = subprocess.Popen([str(Path(sys.executable).with_name("ray")), "start", "--head", "--block", "--port",
-                             str(port), "--node-ip-address", "127.0.0.1", "--num-cpus", "2", "--include-dashboard",
-                             "false", "--disable-usage-stats"], stdout=log, stderr=subprocess.STDOUT)
+    head = subprocess.Popen(_ray("start", "--head", "--block", "--port", str(port), "--node-ip-address", "127.0.0.1",
+                                 "--num-cpus", "2", "--include-dashboard", "false", "--disable-usage-stats"),
+                            env=env, stdout=log, stderr=subprocess.STDOUT)
     address = f"127.0.0.1:{port}"
     try:
-        # the address only once the head answers: a client that joins earlier races the head's
-        # first auth token (~/.ray/auth_token on a machine that never ran Ray) and is refused
+        # the address only once the head answers: a client that joins earlier is refused
         deadline = time.monotonic() + 120.0
         started = lambda: "Ray runtime started" in (tmp_path / "ray_head.log").read_text(errors="replace")
-        while not started() or subprocess.run([str(Path(sys.executable).with_name("ray")), "status", "--address",
-                                               address], capture_output=True).returncode != 0:
+        while not started() or subprocess.run(_ray("status", "--address", address), env=env,
+                                              capture_output=True).returncode != 0:
             assert head.poll() is None, (tmp_path / "ray_head.log").read_text(errors="replace")[-2000:]
             assert time.monotonic() < deadline, "ray start --head did not answer `ray status` within 120 s"
             time.sleep(0.5)  # a `ray status` costs a second of CPU: asked only once the head says it started
@@ -308,17 +329,6 @@ def test_joining_a_cluster_without_its_token_fails_in_one_line_naming_where_ray_
     assert f"{home}/.ray/auth_token (no such file)" in line and "RAY_AUTH_TOKEN_PATH unset" in line
 
 
-def _ray(*args: str) -> list[str]:
-    return [str(Path(sys.executable).with_name("ray")), *args]
-
-
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _can_unshare_mounts() -> bool:
     return subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode == 0
 
@@ -331,11 +341,7 @@ def two_nodes(tmp_path):
     first and given to every process (RAY_AUTH_TOKEN_PATH), as docs/campaigns.md says."""
     if not _can_unshare_mounts():
         pytest.skip("`unshare -m` is refused here: no private scratch for the second node")
-    home = tmp_path / "home"
-    home.mkdir()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")} | {"HOME": str(home)}
-    subprocess.run(_ray("get-auth-token", "--generate"), env=env, check=True, capture_output=True, timeout=60)
-    env["RAY_AUTH_TOKEN_PATH"] = str(home / ".ray" / "auth_token")
+    env = _cluster_token(tmp_path)
     port = _free_port()
     address = f"127.0.0.1:{port}"
     common = ["--disable-usage-stats", "--block"]

@@ -442,3 +442,20 @@ variants:
         assert Path(r["code"]) != ROOT  # the code came with the job (runtime_env working_dir)
     worst = summary["groups"][0]["worst"]
     assert "<img" in next(Path(worst["dir"]).rglob("report.html")).read_text()
+
+
+def test_a_campaigns_files_can_go_to_a_store_and_the_worst_run_is_fetched_for_its_report(tmp_path):
+    """`--artifacts URL` (fsspec): the runs' files go there, the head's folder keeps the records
+    and the links, and the worst run's files come back for its report.html."""
+    c = load_campaign(_file(tmp_path, "plans: [mode_switch_rules]\nseeds: [1]\nvariants: {nominal: {}}\n"))
+    out, store = tmp_path / "out", tmp_path / "store"
+    summary = run_campaign(c, out, workers=1, say=lambda s: None, artifacts=str(store))
+    assert summary["passed"] == 1
+    [rec] = _records(out)
+    stored = sorted(str(p.relative_to(store)) for p in store.rglob("*") if p.is_file())
+    assert "runs/nominal/mode_switch_rules/seed-1/mode_switch_rules/run.mcap" in stored
+    assert rec["artifacts"] == f"{store}/runs/nominal/mode_switch_rules/seed-1" and rec["stored_bytes"] > 100_000
+    assert rec["shipped_bytes"] < 20_000  # over Ray: the report only
+    run_dir = Path(rec["dir"])  # the worst (the only) run, fetched back: its report.html has its plot
+    assert (run_dir / "mode_switch_rules" / "run.mcap").exists()
+    assert "<img" in (run_dir / "mode_switch_rules" / "report.html").read_text()

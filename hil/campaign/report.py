@@ -11,6 +11,7 @@ import html
 import json
 import math
 from pathlib import Path
+from typing import Callable
 
 from hil.campaign.model import Campaign, summarise, write_csv
 from hil.inspect.html_report import write_html_report
@@ -18,7 +19,10 @@ from hil.inspect.html_report import write_html_report
 W, H, PAD = 260, 46, 8  # one variant's strip: px
 
 
-def write_results(c: Campaign, records: list[dict], out: Path) -> dict:
+def write_results(c: Campaign, records: list[dict], out: Path,
+                  fetch: Callable[[dict], None] = lambda record: None) -> dict:
+    """campaign.json, .csv and .html; each group's worst run gets its report.html drawn (its files
+    fetched first, where they went to a store: `fetch`)."""
     groups = summarise(records)
     low = [g for g in groups if c.min_pass_rate is not None and g["pass_rate"] < c.min_pass_rate]
     summary = {"campaign": c.name, "source": str(c.source), "runs": len(records),
@@ -34,8 +38,11 @@ def write_results(c: Campaign, records: list[dict], out: Path) -> dict:
     if not groups:  # every run skipped: nothing shows the plans pass
         summary["below_min_pass_rate"] = ["(no run ran: all skipped)"]
     out.mkdir(parents=True, exist_ok=True)
+    by_dir = {r["dir"]: r for r in records}
     for g in groups:  # the runs ran without their plots (--no-traces): the worst of each gets its own
         w = g["worst"]
+        if w is not None and w["dir"] in by_dir:
+            fetch(by_dir[w["dir"]])
         if w is not None and (Path(w["dir"]) / "report.json").exists():
             write_html_report(Path(w["dir"]) / "report.json", draw=True)
     (out / "campaign.json").write_text(json.dumps(_finite(summary), indent=1, allow_nan=False))

@@ -60,9 +60,11 @@ def scratch_root(out: Path) -> Path:
     return Path(os.environ.get("HIL_SCRATCH") or tempfile.gettempdir()) / f"hil-campaign-{tag}"
 
 
-def run_one(spec: RunSpec, variant: Variant, fc: str, out: str) -> dict:
+def run_one(spec: RunSpec, variant: Variant, fc: str, out: str, artifacts: str | None = None) -> dict:
     """One plan run, the ordinary bench in a process of its own, in this worker's scratch; its
-    record and its files as bytes, for the head to write into its --out (no shared file system)."""
+    record and its files as bytes, for the head to write into its --out (no shared file system).
+    With `artifacts` (an fsspec URL: a path, s3://, gs://) the files go there instead, and only
+    the run's report.json comes back."""
     scratch = scratch_root(Path(out)) / "runs" / spec.key
     if scratch.exists():
         shutil.rmtree(scratch)  # an earlier attempt's (a retry, --resume) is not this one's
@@ -72,7 +74,43 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out: str) -> dict:
         files = {str(f.relative_to(scratch)): f.read_bytes() for f in sorted(scratch.rglob("*")) if f.is_file()}
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    return {"record": record, "files": files, "scratch": str(scratch), "node": _node_id(), "code": str(ROOT)}
+    result = {"record": record, "files": files, "scratch": str(scratch), "node": _node_id(), "code": str(ROOT)}
+    if artifacts:
+        base = f"{artifacts.rstrip('/')}/runs/{spec.key}"
+        if "report.json" in files:  # as stored it names the store, not this scratch
+            files["report.json"] = files["report.json"].decode().replace(
+                json.dumps(str(scratch))[1:-1], json.dumps(base)[1:-1]).encode()
+        result["artifacts"] = store(base, files)
+        result["stored_bytes"] = sum(len(d) for d in files.values())
+        result["files"] = {k: v for k, v in files.items() if k == "report.json"}
+    return result
+
+
+def store(base: str, files: dict[str, bytes]) -> str:
+    """A run's files under an fsspec URL; the URL."""
+    import fsspec  # heavy optional: a campaign with --artifacts only
+    fs, root = fsspec.core.url_to_fs(base)
+    for name, data in files.items():
+        fs.makedirs(f"{root}/{name}".rsplit("/", 1)[0], exist_ok=True)
+        with fs.open(f"{root}/{name}", "wb") as f:
+            f.write(data)
+    return base
+
+
+def fetch(rec: dict) -> None:
+    """A run whose files went to --artifacts, back into the head's folder (a worst run, for its
+    report.html), its report.json then naming the head's copies."""
+    import fsspec  # heavy optional: a campaign with --artifacts only
+    base, run_dir = rec.get("artifacts"), Path(rec["dir"])
+    if not base:
+        return
+    fs, root = fsspec.core.url_to_fs(base)
+    for path in fs.find(root):
+        local = run_dir / Path(path).relative_to(root)
+        local.parent.mkdir(parents=True, exist_ok=True)
+        local.write_bytes(fs.cat_file(path))
+    report = run_dir / "report.json"
+    report.write_text(report.read_text().replace(json.dumps(base)[1:-1], json.dumps(str(run_dir))[1:-1]))
 
 
 def _node_id() -> str:
@@ -116,13 +154,15 @@ def keep(result: dict, run_dir: Path) -> dict:
     for name, data in result["files"].items():
         path = run_dir / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        if name == "report.json":  # it names the worker's scratch; the head's copy names the head's
-            data = data.decode().replace(json.dumps(result["scratch"])[1:-1], json.dumps(str(run_dir))[1:-1]).encode()
+        if name == "report.json":  # it names the worker's scratch; the head's copy names the head's (or the store)
+            where = result.get("artifacts") or str(run_dir)
+            data = data.decode().replace(json.dumps(result["scratch"])[1:-1], json.dumps(where)[1:-1]).encode()
         path.write_bytes(data)
     plans = json.loads((run_dir / "report.json").read_text())["plans"] if "report.json" in result["files"] else []
     rec = dict(result["record"], dir=str(run_dir), node=result["node"], code=result["code"],
                recording=plans[0].get("artifacts", {}).get("mcap") if plans else None,
-               shipped_bytes=sum(len(d) for d in result["files"].values()))
+               shipped_bytes=sum(len(d) for d in result["files"].values()),
+               **({"artifacts": result["artifacts"], "stored_bytes": result["stored_bytes"]} if "artifacts" in result else {}))
     (run_dir / "record.json").write_text(json.dumps(rec, indent=1))
     return rec
 
@@ -194,9 +234,10 @@ class Progress:
 
 def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: int | None = None,
                  resume: bool = False, say: Callable[[str], None] = print, tty: bool = False,
-                 resources: dict[str, float] | None = None) -> dict:
+                 resources: dict[str, float] | None = None, artifacts: str | None = None) -> dict:
     """Run every run not done yet on Ray, write the results; the summary (campaign.json's).
-    `resources`: Ray custom resources each first attempt asks for (a node that offers them)."""
+    `resources`: Ray custom resources each first attempt asks for (a node that offers them);
+    `artifacts`: an fsspec URL the runs' files go to instead of the head's folder."""
     import ray  # heavy optional: Ray, loaded by a campaign only
     out = out.resolve()
     specs = c.runs()
@@ -226,7 +267,7 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
         # the plan by its path in the repository: a worker elsewhere runs its own copy (runtime_env)
         rel = lambda s: dataclasses.replace(s, plan=os.path.relpath(Path(s.plan).resolve(), ROOT))
         submit = lambda s: (task.options(resources=resources) if resources and s.key not in retried else task).remote(
-            rel(s), c.variant(s.variant), c.fc, str(out))
+            rel(s), c.variant(s.variant), c.fc, str(out), artifacts)
         pending = {submit(s): s for s in todo}
         try:
             while pending:
@@ -269,6 +310,6 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
             if tty:
                 print(file=sys.stderr)
             ray.shutdown()
-    return write_results(c, [records[s.key] for s in specs], out)
+    return write_results(c, [records[s.key] for s in specs], out, fetch=fetch)
 
 

@@ -117,7 +117,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
     out = Path(args.resume or args.out)
     summary = run_campaign(c, out, address=args.address, workers=args.workers, resume=bool(args.resume),
-                           tty=sys.stderr.isatty(), resources=args.resources)
+                           tty=sys.stderr.isatty(), resources=args.resources,
+                           artifacts=args.artifacts)
     for g in summary["groups"]:
         lo, hi = g["wilson95"]
         print(f"  {g['plan']:<32} {g['variant']:<16} {g['passed']:>3}/{g['runs']:<3} pass {g['pass_rate']:>5.0%} "
@@ -296,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--resources", metavar="JSON", type=json.loads, default=None,
                    help="Ray custom resources each run asks for, to pin runs to the nodes that offer them "
                         "(ray start --resources): '{\"bench\": 1}'; a run's retry goes anywhere")
+    c.add_argument("--artifacts", metavar="URL", help="write each run's files there (an fsspec URL: a path, "
+                   "s3://bucket/prefix, gs://...) instead of into --out, which then holds the records and the links")
     c.set_defaults(func=cmd_campaign)
     args = ap.parse_args(argv)
     # python-can's socketcand backend logs a warning for every TCP read that ends mid-frame; it

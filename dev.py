@@ -80,7 +80,8 @@ def main(argv: list[str]) -> int:
             # pytest-xdist: a worker a core and one more, since the real-time tests wait on the wall
             # clock, not on a core (on 2 cores: 141 s, against 154-163 s with a worker a core)
             workers = str((os.cpu_count() or 1) + 1)
-            sh(BIN / "python", "-m", "pytest", *(rest or ["-n", workers, "tests"]))
+            # worksteal: an idle worker takes tests queued on a busy one (the campaign tests run a minute each)
+            sh(BIN / "python", "-m", "pytest", *(rest or ["-n", workers, "--dist", "worksteal", "tests"]))
         elif cmd == "bench":
             sh(BIN / "hil", "bench", *rest)
     except subprocess.CalledProcessError as exc:

@@ -1,6 +1,8 @@
 """`hil campaign` (hil/campaign/runner.py): campaign files checked in one line, a small campaign through
-local Ray whose aggregates are recomputed here from each run's own report.json, --resume, and a
-run whose bench is killed (kill -9) retried by Ray while the campaign finishes."""
+local Ray whose aggregates are recomputed here from each run's own report.json, --resume, a run
+whose bench is killed (kill -9) run again while the campaign finishes, a cluster joined with its
+token (and refused without), the runs' files to a store, and two Ray nodes on this machine with
+no shared scratch, the second killed mid-campaign."""
 import csv
 import json
 import os
@@ -8,10 +10,8 @@ import pty
 import re
 import select
 import signal
-import shutil
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from hil.campaign.model import CampaignError, load_campaign, quantile, wilson
+from hil.campaign.cluster import LocalCluster, Node, can_unshare_mounts
 from hil.campaign.runner import ROOT, run_campaign, scratch_root
 from hil.campaign.report import write_results
 
@@ -219,55 +220,13 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     assert re.search(r"mode_switch_rules\s+heavy_soft\s+2/2", text)
 
 
-def _ray(*args: str) -> list[str]:
-    return [str(Path(sys.executable).with_name("ray")), *args]
-
-
-def _free_port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _cluster_token(tmp_path: Path) -> dict[str, str]:
-    """The environment of a cluster's processes: a token made first, in a file of its own
-    (RAY_AUTH_TOKEN_PATH), as docs/campaigns.md says. `ray start --head` refuses to start
-    without one on a machine that never ran Ray."""
-    home = tmp_path / "home"
-    home.mkdir(exist_ok=True)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")} | {"HOME": str(home)}
-    subprocess.run(_ray("get-auth-token", "--generate"), env=env, check=True, capture_output=True, timeout=60)
-    return env | {"RAY_AUTH_TOKEN_PATH": str(home / ".ray" / "auth_token")}
-
-
 @pytest.fixture
 def ray_head(tmp_path, monkeypatch):
-    """A Ray cluster of one machine, as `ray start --head` makes one (docs/campaigns.md): its
-    address, once it answers. --block: ending that process ends the cluster, and no other
-    test's Ray. Its token is in this test's environment (subprocesses inherit it)."""
-    env = _cluster_token(tmp_path)
-    monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", env["RAY_AUTH_TOKEN_PATH"])
-    port = _free_port()
-    log = open(tmp_path / "ray_head.log", "wb")
-    head = subprocess.Popen(_ray("start", "--head", "--block", "--port", str(port), "--node-ip-address", "127.0.0.1",
-                                 "--num-cpus", "2", "--include-dashboard", "false", "--disable-usage-stats"),
-                            env=env, stdout=log, stderr=subprocess.STDOUT)
-    address = f"127.0.0.1:{port}"
-    try:
-        # the address only once the head answers: a client that joins earlier is refused
-        deadline = time.monotonic() + 120.0
-        started = lambda: "Ray runtime started" in (tmp_path / "ray_head.log").read_text(errors="replace")
-        while not started() or subprocess.run(_ray("status", "--address", address), env=env,
-                                              capture_output=True).returncode != 0:
-            assert head.poll() is None, (tmp_path / "ray_head.log").read_text(errors="replace")[-2000:]
-            assert time.monotonic() < deadline, "ray start --head did not answer `ray status` within 120 s"
-            time.sleep(0.5)  # a `ray status` costs a second of CPU: asked only once the head says it started
-        yield address
-    finally:
-        head.terminate()
-        head.wait(timeout=60)
-        log.close()
+    """A Ray cluster of one node, as `ray start --head` makes one (docs/campaigns.md): its address,
+    once it answers; its token in this test's environment (subprocesses inherit it)."""
+    with LocalCluster(tmp_path / "cluster", [Node(cpus=2)]) as cluster:
+        monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", cluster.env["RAY_AUTH_TOKEN_PATH"])
+        yield cluster.address
 
 
 def test_a_fault_variant_on_a_ray_cluster_reaches_every_run_and_its_report(tmp_path, ray_head):
@@ -329,59 +288,16 @@ def test_joining_a_cluster_without_its_token_fails_in_one_line_naming_where_ray_
     assert f"{home}/.ray/auth_token (no such file)" in line and "RAY_AUTH_TOKEN_PATH unset" in line
 
 
-def _can_unshare_mounts() -> bool:
-    return subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode == 0
-
-
 @pytest.fixture
 def two_nodes(tmp_path):
-    """A head and a second Ray node on this machine, each with its own --temp-dir, the second's
-    run scratch a tmpfs in a mount namespace of its own (the head cannot see it), its runs pinned
-    by a custom resource. Handed out once `ray status` shows both. The cluster's token is made
-    first and given to every process (RAY_AUTH_TOKEN_PATH), as docs/campaigns.md says."""
-    if not _can_unshare_mounts():
+    """A head (one CPU) and a second node (two, and a custom resource its runs are pinned to),
+    the second's run scratch a tmpfs the head cannot see (hil/campaign/cluster.py)."""
+    if not can_unshare_mounts():
         pytest.skip("`unshare -m` is refused here: no private scratch for the second node")
-    env = _cluster_token(tmp_path)
-    port = _free_port()
-    address = f"127.0.0.1:{port}"
-    common = ["--disable-usage-stats", "--block"]
-    temps = [Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp")) for _ in range(2)]  # Unix socket paths: <= 107 bytes
-    logs = [open(tmp_path / f"ray_{n}.log", "wb") for n in ("head", "second")]
-    head = subprocess.Popen(_ray("start", "--head", "--port", str(port), "--num-cpus", "1", "--include-dashboard",
-                                 "false", "--temp-dir", str(temps[0]), "--node-ip-address", "127.0.0.1", *common),
-                            env=env, stdout=logs[0], stderr=subprocess.STDOUT)
     scratch = tmp_path / "second-scratch"
-    scratch.mkdir()
-    procs = [head]
-    try:
-        deadline = time.monotonic() + 120.0
-        while subprocess.run(_ray("status", "--address", address), env=env, capture_output=True).returncode != 0:
-            assert head.poll() is None and time.monotonic() < deadline, (tmp_path / "ray_head.log").read_text()[-2000:]
-            time.sleep(0.5)
-        second = subprocess.Popen(
-            ["unshare", "-m", "sh", "-c", 'mount -t tmpfs tmpfs "$HIL_SCRATCH" && exec "$@"', "second",
-             *_ray("start", "--address", address, "--num-cpus", "2", "--resources", '{"second": 2}',
-                   # an address of its own (loopback is 127/8): a client on 127.0.0.1 is the head's
-                   "--temp-dir", str(temps[1]), "--node-ip-address", "127.0.0.2", *common)],
-            env=env | {"HIL_SCRATCH": str(scratch)}, stdout=logs[1], stderr=subprocess.STDOUT)
-        procs.append(second)
-        while "second" not in subprocess.run(_ray("status", "--address", address), env=env, capture_output=True,
-                                             text=True).stdout:
-            assert second.poll() is None and time.monotonic() < deadline, (tmp_path / "ray_second.log").read_text()[-2000:]
-            time.sleep(0.5)
-        yield {"address": address, "env": env, "scratch": scratch, "temp": temps[1]}
-    finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for t in temps:  # this cluster's processes, no other's
-            subprocess.run(["pkill", "-9", "-f", str(t)], capture_output=True)
-            shutil.rmtree(t, ignore_errors=True)
-        for log in logs:
-            log.close()
+    with LocalCluster(tmp_path / "cluster", [Node(cpus=1), Node(cpus=2, resources='{"second": 2}',
+                                                                 private_scratch=scratch)]) as cluster:
+        yield {"cluster": cluster, "address": cluster.address, "env": cluster.env, "scratch": scratch}
 
 
 def _records(out: Path) -> list[dict]:
@@ -409,10 +325,7 @@ variants:
     while campaign.poll() is None and time.monotonic() < deadline:
         n = len(_records(out))
         if n >= 2 and not killed:
-            raylet = subprocess.run(["pgrep", "-f", f"raylet.*{two_nodes['temp']}"], capture_output=True, text=True)
-            for pid in raylet.stdout.split():
-                os.kill(int(pid), signal.SIGKILL)
-            killed = bool(raylet.stdout.split())
+            killed = bool(two_nodes["cluster"].kill_node(1))
         if n >= 6 and killed and not interrupted:
             campaign.send_signal(signal.SIGINT)
             interrupted = True

@@ -147,7 +147,7 @@ def _run_bench(spec: RunSpec, variant: Variant, fc: str, out: Path) -> dict:
             "measurements": entry.get("measurements", []), "wall_s": round(time.monotonic() - t0, 2)}
 
 
-def keep(result: dict, run_dir: Path) -> dict:
+def keep(result: dict, run_dir: Path, transfer_s: float = 0.0) -> dict:
     """A run's result, as it came over Ray, into the head's folder: its files, its report's paths
     made the head's, its record (what `--resume` reads)."""
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -161,7 +161,7 @@ def keep(result: dict, run_dir: Path) -> dict:
     plans = json.loads((run_dir / "report.json").read_text())["plans"] if "report.json" in result["files"] else []
     rec = dict(result["record"], dir=str(run_dir), node=result["node"], code=result["code"],
                recording=plans[0].get("artifacts", {}).get("mcap") if plans else None,
-               shipped_bytes=sum(len(d) for d in result["files"].values()),
+               shipped_bytes=sum(len(d) for d in result["files"].values()), transfer_s=round(transfer_s, 4),
                **({"artifacts": result["artifacts"], "stored_bytes": result["stored_bytes"]} if "artifacts" in result else {}))
     (run_dir / "record.json").write_text(json.dumps(rec, indent=1))
     return rec
@@ -277,7 +277,9 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
                 for ref in ready:
                     s = pending.pop(ref)
                     try:
-                        rec = keep(ray.get(ref), out / "runs" / s.key)
+                        t_get = time.perf_counter()
+                        result = ray.get(ref)  # the run's bytes, from its node's object store
+                        rec = keep(result, out / "runs" / s.key, time.perf_counter() - t_get)
                     except (RunDied, ray.exceptions.RayError) as exc:  # its bench, its worker or its node died
                         why = str(exc).strip().splitlines()[-1][:300]
                         # a lost node is not the run's doing: tried again until it lands on a live one

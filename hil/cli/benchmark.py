@@ -16,8 +16,10 @@ measures it on DroneCAN and over JSON alone, in turn.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -36,6 +38,7 @@ from hil.bench.bench import Bench, BenchConfig
 from hil.bench.pacing import FreeRunLockstepPacing
 from hil.bench.realtime import RealtimePacing
 from hil.plans.pilot import stand_up_and_arm
+from hil.campaign.cluster import LocalCluster, Node
 from hil.campaign.model import load_campaign
 from hil.campaign.runner import run_campaign
 from hil.cli.floor import lockstep_floor, realtime_floor
@@ -268,32 +271,50 @@ SITL_SPEEDUPS = (1, 5, 10, 100)
 
 
 def run_campaign_benchmark(campaign: Path, plans: str | None = None, seeds: str = "1-4") -> dict:
-    """The same slice of a campaign (its first plan unless told, seeds 1-4) with one Ray worker
-    and with two, in the same run: runs per minute each, and the ratio (the scaling here)."""
+    """The same slice of a campaign (its first plan unless told, seeds 1-4), in the same run: one
+    Ray worker, two on one node, and one on each of two nodes (a second Ray node on this machine,
+    hil/campaign/cluster.py; its runs' files come over Ray). Runs per minute each, the ratio to
+    one worker (the scaling here), and each run's bytes over Ray and the time to fetch them."""
     c = load_campaign(campaign, plans=plans, seeds=seeds)
     if plans is None:
         c = dataclasses.replace(c, plans=c.plans[:1])
     out = {"plans": [Path(p).stem.removeprefix("test_") for p in c.plans], "seeds": list(c.seeds),
-           "variants": [v.name for v in c.variants], "runs": len(c.runs())}
-    for workers in (1, 2):
+           "variants": [v.name for v in c.variants], "runs": len(c.runs()), "setups": {}}
+    setups = {"1 worker": (1, None), "2 workers, one node": (2, None), "1 worker on each of 2 nodes": (1, 2)}
+    for name, (workers, nodes) in setups.items():
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            summary = run_campaign(c, Path(tmp), workers=workers, say=lambda s: None)
+            if nodes is None:
+                summary = run_campaign(c, Path(tmp) / "out", workers=workers, say=lambda s: None)
+            else:
+                # a campaign of its own, as a user starts one: Ray keeps one token a process, and this
+                # process has used the local Ray's
+                with LocalCluster(Path(tmp) / "cluster", [Node(cpus=1) for _ in range(nodes)]) as cluster:
+                    subprocess.run([sys.executable, "-m", "hil.cli", "campaign", str(c.source), "--out",
+                                    str(Path(tmp) / "out"), "--address", cluster.address, "--plans", ",".join(c.plans),
+                                    "--seeds", f"{c.seeds[0]}-{c.seeds[-1]}"], env=cluster.env, check=True,
+                                   capture_output=True, timeout=3600)
+                summary = json.loads((Path(tmp) / "out" / "campaign.json").read_text())
             wall = time.perf_counter() - t0
-        out[f"runs_per_min_{workers}"] = summary["runs"] / wall * 60.0
-        out[f"wall_s_{workers}"] = wall
-    out["scaling"] = out["runs_per_min_2"] / out["runs_per_min_1"]
+            recs = [json.loads(p.read_text()) for p in (Path(tmp) / "out").glob("runs/*/*/seed-*/record.json")]
+        out["setups"][name] = {"wall_s": wall, "runs_per_min": summary["runs"] / wall * 60.0,
+                               "bytes": statistics.median(r.get("shipped_bytes", 0) for r in recs),
+                               "transfer_s": statistics.median(r.get("transfer_s", 0.0) for r in recs)}
+    base = out["setups"]["1 worker"]["runs_per_min"]
+    for row in out["setups"].values():
+        row["scaling"] = row["runs_per_min"] / base
     return out
 
 
 def format_campaign_report(r: dict) -> str:
-    return "\n".join([
-        f"campaign slice: {', '.join(r['plans'])} x seeds {r['seeds'][0]}-{r['seeds'][-1]} x "
-        f"{len(r['variants'])} variants = {r['runs']} runs, local Ray, Ray's start included",
-        f"  1 worker: {r['wall_s_1']:.1f} s, {r['runs_per_min_1']:.1f} runs/min",
-        f"  2 workers: {r['wall_s_2']:.1f} s, {r['runs_per_min_2']:.1f} runs/min",
-        f"runs_per_min_1={r['runs_per_min_1']:.2f} runs_per_min_2={r['runs_per_min_2']:.2f} scaling={r['scaling']:.2f}",
-    ])
+    lines = [f"campaign slice: {', '.join(r['plans'])} x seeds {r['seeds'][0]}-{r['seeds'][-1]} x "
+             f"{len(r['variants'])} variants = {r['runs']} runs, Ray's start included:"]
+    for name, row in r["setups"].items():
+        lines.append(f"  {name:<28} {row['wall_s']:6.1f} s, {row['runs_per_min']:5.1f} runs/min "
+                     f"(x{row['scaling']:.2f}); a run's files over Ray: {row['bytes'] / 1e6:.2f} MB in "
+                     f"{row['transfer_s'] * 1e3:.0f} ms (median)")
+    lines.append(" ".join(f"{k.replace(' ', '_').replace(',', '')}={v['runs_per_min']:.2f}" for k, v in r["setups"].items()))
+    return "\n".join(lines)
 
 
 CARRY_SWEEP = [(30, 0, 0), (-30, 0, 0), (0, 30, 0), (0, -30, 0), (0, 0, 90), (0, 0, 0)]  # deg: roll, pitch, yaw

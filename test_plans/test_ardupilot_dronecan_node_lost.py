@@ -2,7 +2,7 @@
 source says it does (docs/can.md, "Faults on ArduPilot's bus"). Run with `--fc ardupilot-sitl`
 (the plan adds `can=dronecan`).
 
-1. The GNSS node goes quiet for 10 s. ArduPilot's GPS driver drops the fix after its 4 s
+1. The GNSS node goes quiet for 8 s. ArduPilot's GPS driver drops the fix after its 4 s
    timeout (AP_GPS GPS_TIMEOUT_MS: GPS_RAW_INT fix_type falls to NO_FIX) and SYS_STATUS marks
    the GPS unhealthy; ALT_HOLD needs no position, so it holds its altitude on the CAN
    barometer. When the node is back, the driver finds it again and the fix returns.
@@ -29,7 +29,7 @@ HOVER_M = 1.0
 ALTITUDE_LIMIT_M = 0.2          # the takeoff_hold_land plan's hold limit
 ATTITUDE_LIMIT_DEG = 3.0
 GPS_TIMEOUT_S = 4.0             # AP_GPS GPS_TIMEOUT_MS
-GPS_LOST_S = 10.0
+GPS_LOST_S = 8.0
 NO_3D_FIX = 3
 SENSOR_GPS = 0x20               # MAV_SYS_STATUS_SENSOR_GPS in SYS_STATUS's health bits
 STREAMS_HZ = {"GPS_RAW_INT": 10.0, "SYS_STATUS": 5.0}
@@ -56,15 +56,15 @@ def test_ardupilot_dronecan_node_lost(bench, vehicle, measure):
     bench.run_for(2.0)
     row = lambda b: _hold_row(b, vehicle)
 
-    # --- 1. the GNSS node lost for 10 s --------------------------------------------------------
+    # --- 1. the GNSS node lost for 8 s --------------------------------------------------------
     t0 = time_s(bench)
     bench.inject(CanNodeFault("gnss", "reset", down_s=GPS_LOST_S))
-    lost = bench.run_for(GPS_LOST_S + 5.0, row)
+    lost = bench.run_for(GPS_LOST_S + 4.0, row)
     fixes = [(t, fix) for t, (_, _, fix, *_) in lost if fix is not None]
     lost_at = next((t for t, fix in fixes if fix < NO_3D_FIX), None)
     assert lost_at is not None, "GPS_RAW_INT kept a 3-D fix with the GNSS node quiet"
     back_at = next((t for t, fix in fixes if t > lost_at and fix >= NO_3D_FIX), None)
-    assert back_at is not None, "no 3-D fix within 5 s of the GNSS node's return"
+    assert back_at is not None, "no 3-D fix within 4 s of the GNSS node's return"
     measure("gps_fix_lost_after_s", lost_at - t0, "s", low=GPS_TIMEOUT_S - 0.5, high=GPS_TIMEOUT_S + 1.0)
     measure("gps_fix_back_after_node_s", back_at - (t0 + GPS_LOST_S), "s", low=0.0, high=3.0)
     measure("gps_unhealthy_while_lost", sum(1 for _, (*_, ok, _, _) in lost if ok is False), "periods", low=1)
@@ -72,12 +72,12 @@ def test_ardupilot_dronecan_node_lost(bench, vehicle, measure):
 
     # --- 2. bus-off, shorter than the ESCs' command timeout ----------------------------------
     bench.inject(CanBusFault("bus_off", down_s=0.1))
-    _hover_limits(measure, "bus_off", bench.run_for(5.0, row))
+    _hover_limits(measure, "bus_off", bench.run_for(3.0, row))
 
     # --- 3. the left tilt servo lost in flight ---------------------------------------------------
     bench.inject(CanNodeFault("tilt_left", "silent"))
     texts = len(vehicle.status_texts)
-    _hover_limits(measure, "servo_lost", bench.run_for(10.0, row))
+    _hover_limits(measure, "servo_lost", bench.run_for(6.0, row))
     servo_node = next(i for i, n in can_node_names(bench).items() if n == "doublebee.tilt_left")
     measure("servo_lost_reports_in_flight", sum(str(servo_node) in t for t in vehicle.status_texts[texts:]), "count",
             high=0)

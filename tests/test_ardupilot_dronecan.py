@@ -140,7 +140,7 @@ def test_ardupilots_commands_drive_the_actuators_its_node_map_names(buses):
 
 @needs_sitl_on_can
 def test_real_ardupilot_in_its_namespace_commands_the_nodes_and_every_frame_is_recorded(make_bench):
-    b = make_bench("ardupilot_can", fc="ardupilot-sitl,can=dronecan")
+    b = make_bench("ardupilot_can", fc="ardupilot-sitl,can=dronecan,speedup=100")  # no flight: as fast as it goes
     assert "DroneCAN" in b.target.describe() and "namespace" in b.target.describe()
     b.stand(0.0)
     b.run_for(12.0)  # its outputs are ready after ~7 s of boot: ArrayCommand and RawCommand (zeros) flow
@@ -193,7 +193,7 @@ def test_a_node_without_an_id_asks_for_one_in_three_anonymous_parts():
 def test_real_ardupilot_allocates_an_id_to_a_node_without_one(make_bench, tmp_path):
     nodes = tmp_path / "nodes.toml"
     nodes.write_text(DRONECAN_NODES.read_text().replace("node = 33", "node = 0"))  # the rangefinder
-    b = make_bench("ardupilot_dna", fc=f"ardupilot-sitl,can=dronecan,can_nodes={nodes}")
+    b = make_bench("ardupilot_dna", fc=f"ardupilot-sitl,can=dronecan,can_nodes={nodes},speedup=100")
     b.stand(0.0)
     b.run_until(lambda: any("RangeFinder" in t for t in b.vehicle.status_texts), 20.0, "ArduPilot finding the rangefinder")
     ids = {n.spec.name: n.spec.node_id for n in b.can.nodes.nodes}

@@ -89,8 +89,11 @@ class ArduPilotSitlFc(FcTarget):
         self.params = firmware_params("ardupilot-sitl", {k: v for k, v in opts.items() if k.isupper()})
         try:
             self.instance = int(opts["instance"]) if "instance" in opts else None
-            # as fast as the bench answers, or wall-clock paced when asked for real time (hil serve)
-            self.speedup = float(opts.get("speedup", 1 if options.realtime else 100))
+            # as fast as the bench answers, or wall-clock paced when asked for real time (hil serve) and on
+            # DroneCAN: SITL's CAN thread keeps time by the wall clock, so faster than real time its
+            # servo commands thin out in sim time (under load too few for the tilt loop: docs/can.md)
+            realtime = options.realtime or "can" in opts
+            self.speedup = float(opts.get("speedup", 1 if realtime else 100))
         except ValueError as exc:
             raise FcTargetError(f"--fc ardupilot-sitl:{args}: {exc}") from None
         self.binary, self.looked = find_binary(given)

@@ -68,8 +68,11 @@ def main(argv: list[str]) -> int:
         if cmd == "run":
             sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", "--workers", "auto", *rest)
             if not rest:  # and real ArduPilot and PX4 on the same physics (skipped, saying where it looked, without them)
-                sh(BIN / "hil", "run", "test_plans/ardupilot_*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot",
-                   "--workers", "auto")
+                sh(BIN / "hil", "run", "test_plans/ardupilot_gcs*", "test_plans/ardupilot_stick*",
+                   "test_plans/ardupilot_takeoff*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot", "--workers", "auto")
+                # on DroneCAN in real time (docs/can.md): mostly waiting, so the three at once
+                sh(BIN / "hil", "run", "test_plans/ardupilot_dronecan_*", "--fc", "ardupilot-sitl",
+                   "--out", "runs/ardupilot-dronecan", "--workers", "3")
                 sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4", "--workers", "auto")
                 # PX4 HITL on a serial port, in real time: the four at once (41 s, against 67 s two at a
                 # time); PX4's threads and the bench's period run SCHED_FIFO, so they keep their deadlines

@@ -29,6 +29,7 @@ class BenchConfig:
     realtime: bool = False           # ask the target for wall-clock running even if it could lockstep
     hil_link_faults: LinkFaults | None = None  # faults between the HIL link and the bench (bridges/faults.py)
     gcs_urls: tuple[str, ...] = ()   # the FC's GCS links go to these ports, not to the bench (hil serve)
+    view: str | None = None          # a live Rerun view: spawn[:PORT], grpc:URL, serve[:[HOST:]PORT] (hil/inspect/live.py)
 
 
 @dataclass

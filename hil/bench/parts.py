@@ -50,7 +50,7 @@ class Parts:
     def open(self, run: dict[str, str]) -> None:
         """The recording, the FC and its links, the pacing on them."""
         if self.config.record:
-            self.tap.open(self.config.out_dir, self.params, run)
+            self.tap.open(self.config.out_dir, self.params, run, self.config.view)
         links = self.target.open()
         # lockstep links sign with frame-counting timestamps, so a run replays byte for byte
         signing = self.signing.with_clock(not self.pacing.lockstep) if self.signing else None

@@ -16,6 +16,7 @@ from sim_server.vehicle import VehicleParams
 
 from hil.bench.config import Clock
 from hil.gcs.telemetry import TelemetryDecoder
+from hil.inspect.live import LiveView, attach
 from hil.record.provenance import open_run_recording
 from hil.record.recorder import McapRecorder, RecordingError
 from hil.record.tlog import TlogWriter
@@ -41,12 +42,17 @@ class RecordingTap:
         self._pending: list[tuple[str, int, Any]] = []
         self._decoder = TelemetryDecoder()
         self._tf_div = max(1, round(control_rate_hz / TF_RATE_HZ))
+        self._physics = physics
         self._child_frames = physics.child_frames()
         self._next_link_stats_us = 0
+        self.live: LiveView | None = None   # the run streamed to a Rerun viewer (--view)
 
-    def open(self, out_dir: Path, params: VehicleParams, run: dict[str, str]) -> None:
+    def open(self, out_dir: Path, params: VehicleParams, run: dict[str, str], view: str | None = None) -> None:
         self.recorder = open_run_recording(out_dir / "run.mcap", params, run)
         self.tlog = TlogWriter(out_dir / "gcs.tlog")
+        if view:
+            self.live = attach(view, self.recorder, self._physics.geoms(), self._child_frames,
+                               run.get("firmware", "doublebee"))
 
     @property
     def active(self) -> bool:
@@ -142,7 +148,16 @@ class RecordingTap:
         except RecordingError:
             pass  # already reported by the step that met it
         finally:
-            self.recorder.close()
+            try:
+                self._close_live()
+            finally:
+                self.recorder.close()
+
+    def _close_live(self) -> None:
+        """The live view's last rows sent, and what it sent and dropped, in the recording."""
+        if self.live is not None and self.recorder is not None:
+            self.recorder.tee = None
+            self.event("live_view", **self.live.close())
 
     def close_tlog(self) -> None:
         if self.tlog is not None:

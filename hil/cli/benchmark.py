@@ -185,14 +185,15 @@ def _quantile_ms(xs: list[float], q: float) -> float:
 
 
 def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
-                           vehicle_path: Path = DEFAULT_VEHICLE) -> dict:
+                           vehicle_path: Path = DEFAULT_VEHICLE, view: str | None = None) -> dict:
     """On the wall clock: period error, round trips, and the periods that went on with an older
     command (its reply missed the target's window). The emulated FC runs the ground-recovery
     scenario; another firmware (PX4) boots held upright and is measured from its first reply."""
     with tempfile.TemporaryDirectory() as tmp:
         # a measurement, not a stall test: a hiccup of the machine shows in the figures (max
         # period error, missed deadlines) instead of ending the run at the 100 ms stall limit
-        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0, realtime=True))
+        b = Bench(BenchConfig(out_dir=Path(tmp), fc=fc, vehicle_path=vehicle_path, stall_timeout_s=1.0, realtime=True,
+                              view=view))
         with b:
             pacing = b.pacing
             assert isinstance(pacing, RealtimePacing), f"{fc}: not a real-time target"
@@ -204,6 +205,7 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
             n0, r0 = len(pacing.errors_s), len(pacing.rtt_s)
             missed0, stale0 = pacing.missed_deadlines, pacing.stale_commands
             b.run_for(sim_s)
+        live = b.tap.live
     # after the bench's run, in the same process, for as long
     floor = realtime_floor(1.0 / b.physics.control_period_s, sim_s)
     errors = pacing.errors_s[n0:]
@@ -218,7 +220,8 @@ def run_realtime_benchmark(sim_s: float = 10.0, fc: str = "loopback:realtime",
             "rate_hz": 1.0 / b.physics.control_period_s,
             "floor_periods": floor["periods"], "floor_p50_ms": floor["err_p50_ms"], "floor_p99_ms": floor["err_p99_ms"],
             "floor_max_ms": floor["err_max_ms"], "floor_missed": floor["missed"], "floor_late_1ms": floor["late_1ms"],
-            "floor_policy": floor["policy"], "floor_spin_ms": floor["spin_s"] * 1e3}
+            "floor_policy": floor["policy"], "floor_spin_ms": floor["spin_s"] * 1e3,
+            "live_sent_rows": live.sent_rows if live else 0, "live_dropped_rows": live.dropped if live else 0}
 
 
 def run_realtime_alone(sim_s: float = 10.0, vehicle_path: Path = DEFAULT_VEHICLE) -> dict:

@@ -26,6 +26,8 @@ from hil.campaign.runner import run_campaign
 from hil.cli import benchmark as bm
 from hil.cli.bench_stream import format_stream_report, run_stream_benchmark
 from hil.cli.serve import ServeConfig, serve
+from hil.cli.bench_view import format_view_ab, run_view_ab
+from hil.inspect.live import check_viewer
 from hil.inspect.view import convert
 from hil.plans.files import PLAN_DIR, PROJECT_PLANS, resolve_plans
 from hil.plans.paper_table import main_paper_table
@@ -78,9 +80,36 @@ def cmd_run(args: argparse.Namespace) -> int:
         pytest_args += ["--no-traces"]
     for fault in args.fault:
         pytest_args += ["--fault", fault]
+    view = view_spec(args)
+    if view:
+        check_viewer(view)
+        if view.startswith("serve") and args.workers != "1":
+            raise ValueError("hil run: --view-serve serves one run at a time; with --workers, start one viewer "
+                             "(rerun --serve-web) and give every plan --view-url")
+        pytest_args += ["--live-view", view]
     if args.workers != "1":
         pytest_args += ["-n", args.workers]  # pytest-xdist: each plan's bench, FC and hub are its own
     return int(pytest.main(pytest_args))
+
+
+def add_view_args(p: argparse.ArgumentParser) -> None:
+    """--view, --view-url, --view-serve: watch the run live in Rerun (hil/inspect/live.py)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--view", action="store_true", help="watch it live: spawn the Rerun viewer that rerun-sdk ships")
+    g.add_argument("--view-url", metavar="URL", help="watch it live in a Rerun viewer already running, here or on "
+                   "another machine: rerun+http://HOST:9876/proxy")
+    g.add_argument("--view-serve", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:9876",
+                   help="watch it live from a browser: serve gRPC on PORT and the web viewer on PORT+1 "
+                        "(default 127.0.0.1:9876; name an address to be seen from other machines)")
+
+
+def view_spec(args: argparse.Namespace) -> str | None:
+    """The flags as a live-view spec (hil.inspect.live.viewer_of), or None."""
+    if getattr(args, "view_url", None):
+        return f"grpc:{args.view_url}"
+    if getattr(args, "view_serve", None):
+        return f"serve:{args.view_serve}"
+    return "spawn" if getattr(args, "view", False) else None
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -100,6 +129,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(f"hil bench: --fc {args.fc} runs in real time only (no lockstep); add --realtime", file=sys.stderr)
             return 2
         print(format_stream_report(run_stream_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)))
+        return 0
+    if args.realtime and view_spec(args):  # the live view's cost: A/B rounds
+        fc = args.fc if args.fc != "loopback" else "loopback:realtime"
+        print(format_view_ab(run_view_ab(view_spec(args), sim_s=args.seconds or 20.0, fc=fc, **kw)))
         return 0
     if args.realtime:
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
@@ -174,7 +207,7 @@ def _serve_config(args: argparse.Namespace, fc: str):
                        seconds=args.seconds if args.seconds is not None else math.inf,
                        signing_key=Path(args.signing_key) if getattr(args, "signing_key", None) else None,
                        servo_map=Path(args.servo_map) if args.servo_map else None,
-                       stand=_stand_config(args))
+                       stand=_stand_config(args), view=view_spec(args))
 
 
 def _stand_config(args: argparse.Namespace):
@@ -191,6 +224,8 @@ def _stand_config(args: argparse.Namespace):
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    if view_spec(args):
+        check_viewer(view_spec(args))
     return serve(_serve_config(args, args.fc), say=lambda line: print(line, flush=True))
 
 
@@ -221,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("-n", "--workers", default="1", metavar="N",
                    help="plans run at once (pytest-xdist), a number or 'auto' (one per core); only for targets "
                         "that can run several benches at once, such as loopback (default 1)")
+    add_view_args(r)
     r.set_defaults(func=cmd_run)
     b = sub.add_parser("bench", help="benchmark the bench: real-time factors and a per-period breakdown")
     b.add_argument("--seconds", type=float, help="sim seconds of the run (default 20 lockstep, 60 real time)")
@@ -232,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="runs per minute of a campaign's slice (its first plan, seeds 1-4) with 1 and 2 Ray workers")
     b.add_argument("--no-fc", action="store_true",
                    help="with --realtime: the bench alone, against a peer that only echoes (its own CPU a period)")
+    add_view_args(b)
     b.set_defaults(func=cmd_bench)
     s = sub.add_parser("serve", help="the sim and a flight controller in real time until Ctrl-C, for QGroundControl, "
                                      "MAVProxy or MAVSDK")
@@ -261,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
                        help="with --stand: catch the robot again when it comes down to within M metres of where "
                             "it stood, with thrust under 0.8 of its weight (a landing onto the stand)")
     s.add_argument("--signing-key", help="MAVLink 2 signing on the FC links, with this key file")
+    add_view_args(s)
+    add_view_args(j)
     s.set_defaults(func=cmd_serve)
     j.set_defaults(func=cmd_sitl_json)
     v = sub.add_parser("view", help="a run in Rerun: the 3-D robot, time series, modes, measurements")

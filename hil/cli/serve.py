@@ -30,6 +30,7 @@ from sim_server.stand import StandConfig
 from sim_server.vehicle import DEFAULT_VEHICLE, load_outputs, load_vehicle
 
 from hil.bench.bench import Bench, BenchConfig
+from hil.inspect.live import attach
 from hil.record.provenance import open_run_recording
 from hil.targets.registry import check_target_spec
 from hil.targets.sitl_json import DEFAULT_SERVO_MAP, SitlJsonServer
@@ -48,6 +49,7 @@ class ServeConfig:
     signing_key: Path | None = None
     servo_map: Path | None = None  # sitl-json: SITL output -> actuator (fixtures/sitl/servo_map.toml)
     stand: StandConfig | None = None  # start on a take-off stand (sim_server/stand.py)
+    view: str | None = None      # a live Rerun view (hil/inspect/live.py: spawn, grpc:URL, serve:[HOST:]PORT)
 
 
 class _Stop(Exception):
@@ -79,7 +81,7 @@ def serve(cfg: ServeConfig, say: Callable[[str], None] = print) -> int:
     own = getattr(check_target_spec(cfg.fc), "own_gcs_links", False)
     bench = Bench(BenchConfig(out_dir=cfg.out_dir, fc=cfg.fc, seed=cfg.seed, signing_key=cfg.signing_key,
                               realtime=True, gcs_client="pymavlink" if own else "router", stall_timeout_s=1.0,
-                              gcs_urls=(cfg.gcs_url, cfg.api_url) if own else (), **kw))
+                              gcs_urls=(cfg.gcs_url, cfg.api_url) if own else (), view=cfg.view, **kw))
     if isinstance(bench.vehicle, GcsRouter):
         bench.vehicle.open([cfg.gcs_url, cfg.api_url])
 
@@ -133,6 +135,8 @@ def serve_sitl_json(cfg: ServeConfig, say: Callable[[str], None] = print) -> int
     with contextlib.ExitStack() as stack:
         rec = stack.enter_context(open_run_recording(mcap, params, {
             "vehicle": str(params.source), "seed": str(cfg.seed), "fc": cfg.fc, "plan": "serve", "firmware": "ardupilot"}))
+        if cfg.view:  # closed before the recording (last in, first out)
+            stack.callback(attach(cfg.view, rec, ph.geoms(), ph.child_frames(), "ardupilot").close)
         srv = SitlJsonServer(plant, servo_map, host=host, port=int(port or 9002),
                              initial_pitch_rad=math.radians(-90.0 if cfg.pitch_deg is None else cfg.pitch_deg),
                                  stand=cfg.stand, recorder=rec)

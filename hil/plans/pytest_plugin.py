@@ -48,6 +48,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     g.addoption("--fault", action="append", default=[], metavar="JSON",
                 help='a fault in every plan, as a campaign variant gives it: {"fault": "sensor", "sensor": "gps", '
                      '"kind": "noise", "value": 2.0, "at_s": 5, "for_s": 10} (docs/faults.md); repeatable')
+    g.addoption("--live-view", default=None, metavar="SPEC",
+                help="stream each plan to a Rerun viewer as it flies: spawn, grpc:URL or serve:[HOST:]PORT "
+                     "(hil run --view, --view-url, --view-serve)")
     g.addoption("--no-traces", action="store_true",
                 help="no traces plot in report.html (each costs about a second; a campaign plots its worst runs)")
 
@@ -169,7 +172,7 @@ def bench(request: pytest.FixtureRequest, plan_record: PlanRecord) -> Iterator[B
         pytest.skip(why)
     b = Bench(BenchConfig(out_dir=out_dir, fc=fc, seed=opt("--seed"), vehicle_path=Path(opt("--vehicle")),
                           real_can_nodes=tuple(opt("--real-can-node")), gcs_client=client, plan=plan_record.name,
-                          signing_key=Path(key) if key else None))
+                          signing_key=Path(key) if key else None, view=opt("--live-view")))
     plan_record.artifacts["gcs_client"] = client
     wall0 = time.perf_counter()
     b.start()

@@ -228,6 +228,8 @@ class McapRecorder:
         self._w.add_metadata("run", metadata)
         self._next_flush_ns = FLUSH_EVERY_NS
         self.closed = False
+        # a second reader of every decoded row (the live view, hil/inspect/live.py): take(key, t_ns, value)
+        self.tee: Any = None
 
     def raw(self, key: str, t_ns: int, data: bytes) -> None:
         if self.failed is not None:
@@ -249,6 +251,8 @@ class McapRecorder:
     def proto_flat(self, key: str, t_ns: int, values: list[float]) -> None:
         """The same from the flat doubles in layout order (the cheapest path, per period):
         packed and queued by the native writer in one call."""
+        if self.tee is not None:
+            self.tee.take(key, t_ns, values)
         if self.failed is not None:
             return
         try:
@@ -257,6 +261,8 @@ class McapRecorder:
             self._fail(exc)
 
     def json(self, key: str, t_ns: int, obj: dict) -> None:
+        if self.tee is not None:
+            self.tee.take(key, t_ns, obj)
         self.raw(key, t_ns, json.dumps(obj, separators=(",", ":")).encode())
 
     def frame_transforms(self, t_ns: int, transforms: list[tuple[str, str, tuple, tuple]]) -> None:
@@ -271,6 +277,8 @@ class McapRecorder:
 
     def log(self, t_ns: int, level: str, text: str, name: str) -> None:
         """foxglove.Log: a line for the log panels of Foxglove and Rerun."""
+        if self.tee is not None:
+            self.tee.take("log", t_ns, (level, text, name))
         msg = Log(level=Log.Level.Value(level), message=text, name=name)
         msg.timestamp.FromNanoseconds(t_ns)
         self.raw("log", t_ns, msg.SerializeToString())

@@ -52,7 +52,11 @@ class RunData:
 def mode_names(run: RunData) -> dict[int, str]:
     """HEARTBEAT.custom_mode -> name, in the recorded firmware's own modes (DoubleBee's by
     default; ArduCopter's for a run of `--fc ardupilot-sitl`)."""
-    firmware = run.metadata.get("run", {}).get("firmware", "doublebee")
+    return modes_of(run.metadata.get("run", {}).get("firmware", "doublebee"))
+
+
+def modes_of(firmware: str) -> dict[int, str]:
+    """HEARTBEAT.custom_mode -> name for a firmware (the run's metadata `firmware`)."""
     return {int(m): m.name for m in {"ardupilot": CopterMode, "px4": Px4Mode}.get(firmware, Mode)}
 
 
@@ -61,6 +65,7 @@ def read_run(path: Path | str) -> RunData:
     run = RunData(path)
     classes = proto_classes()
     rows: dict[str, list] = {}
+    can: list[dict] = []
 
     def on_message(topic: str, log_time_ns: int, data: bytes) -> None:
         key, schema_name = _BY_TOPIC.get(topic, (None, None))
@@ -71,6 +76,8 @@ def read_run(path: Path | str) -> RunData:
             run.log.append((log_time_ns * 1e-9, Log.Level.Name(m.level), m.name, m.message))
         elif key == "events":
             run.events.append(json.loads(data))
+        elif key == "can_stats":
+            can.append(json.loads(data))
 
     def wanted(topic: str) -> bool:
         run.counts[topic] = run.counts.get(topic, 0) + 1
@@ -82,7 +89,27 @@ def read_run(path: Path | str) -> RunData:
         layout = PROTO_MESSAGES[TOPICS[key][2].split(".", 1)[1]]
         run.columns[key] = {name: np.array([list(getattr(m, name)) if n > 1 else getattr(m, name) for m in msgs])
                             for name, n in layout}
+    if can:
+        run.columns["can_stats"] = can_columns(can)
     return run
+
+
+def flat_columns(key: str, rows: list[list[float]]) -> dict[str, np.ndarray]:
+    """Rows of one of our protobuf channels as flat doubles in layout order (what the bench
+    hands the recorder) -> the same columns read_run gives: field -> array (rows x width)."""
+    layout = PROTO_MESSAGES[TOPICS[key][2].split(".", 1)[1]]
+    a = np.array(rows, dtype=float).reshape(len(rows), -1)
+    out, i = {}, 0
+    for name, n in layout:
+        out[name] = a[:, i] if n == 1 else a[:, i:i + n]
+        i += n
+    return out
+
+
+def can_columns(stats: list[dict]) -> dict[str, np.ndarray]:
+    """/can/stats rows (a second of the bus each) -> columns of their scalar fields."""
+    keys = [k for k, v in stats[0].items() if isinstance(v, (int, float))]
+    return {k: np.array([s.get(k, np.nan) for s in stats], dtype=float) for k in keys}
 
 
 def iter_messages(path: Path | str, topics: Iterable[str]) -> Iterator[tuple[str, int, bytes]]:
@@ -160,4 +187,4 @@ def roll_yaw_deg(quat_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 _PROTO_KEYS = {key for key, (_, enc, schema) in TOPICS.items() if enc == "protobuf" and schema
                and schema.startswith("doublebee.")}
-_DECODED_KEYS = _PROTO_KEYS | {"log", "events"}
+_DECODED_KEYS = _PROTO_KEYS | {"log", "events", "can_stats"}

@@ -3,8 +3,10 @@ source says it does (docs/can.md, "Faults on ArduPilot's bus"). Run with `--fc a
 (the plan adds `can=dronecan`).
 
 1. The GNSS node goes quiet for 8 s. ArduPilot's GPS driver drops the fix after its 4 s
-   timeout (AP_GPS GPS_TIMEOUT_MS: GPS_RAW_INT fix_type falls to NO_FIX) and SYS_STATUS marks
-   the GPS unhealthy; ALT_HOLD needs no position, so it holds its altitude on the CAN
+   timeout (AP_GPS GPS_TIMEOUT_MS: GPS_RAW_INT fix_type falls to NO_FIX). SYS_STATUS need not
+   mark the GPS unhealthy: its health bit asks only for NO_FIX or better (GCS::min_gps_state),
+   and in one fresh-clone run it stayed set throughout, so the plan judges GPS_RAW_INT alone.
+   ALT_HOLD needs no position, so it holds its altitude on the CAN
    barometer. When the node is back, the driver finds it again and the fix returns.
 2. The nodes' side of the bus goes bus-off for 0.1 s: nobody hears ArduPilot's commands, but the
    ESCs keep their last one for their command timeout (0.2 s, the vehicle file's [can]) and
@@ -31,16 +33,14 @@ ATTITUDE_LIMIT_DEG = 3.0
 GPS_TIMEOUT_S = 4.0             # AP_GPS GPS_TIMEOUT_MS
 GPS_LOST_S = 8.0
 NO_3D_FIX = 3
-SENSOR_GPS = 0x20               # MAV_SYS_STATUS_SENSOR_GPS in SYS_STATUS's health bits
-STREAMS_HZ = {"GPS_RAW_INT": 10.0, "SYS_STATUS": 5.0}
+STREAMS_HZ = {"GPS_RAW_INT": 10.0}
 CRASH_ANGLE_DEG = 30.0          # landing on one servo: within its crash check's angle (16 deg seen), and no crash
 
 
 def _hold_row(bench, vehicle):
-    g, s = vehicle.last.get("GPS_RAW_INT"), vehicle.last.get("SYS_STATUS")
+    g = vehicle.last.get("GPS_RAW_INT")
     return (truth(bench).position_m[2], max(abs(a) for a in roll_pitch_deg(truth(bench))),
-            g.fix_type if g else None, bool(s.onboard_control_sensors_health & SENSOR_GPS) if s else None,
-            vehicle.custom_mode, vehicle.armed)
+            g.fix_type if g else None, vehicle.custom_mode, vehicle.armed)
 
 
 def _hover_limits(measure, name, rows):
@@ -67,7 +67,6 @@ def test_ardupilot_dronecan_node_lost(bench, vehicle, measure):
     assert back_at is not None, "no 3-D fix within 4 s of the GNSS node's return"
     measure("gps_fix_lost_after_s", lost_at - t0, "s", low=GPS_TIMEOUT_S - 0.5, high=GPS_TIMEOUT_S + 1.0)
     measure("gps_fix_back_after_node_s", back_at - (t0 + GPS_LOST_S), "s", low=0.0, high=3.0)
-    measure("gps_unhealthy_while_lost", sum(1 for _, (*_, ok, _, _) in lost if ok is False), "periods", low=1)
     _hover_limits(measure, "gps_lost", lost)
 
     # --- 2. bus-off, shorter than the ESCs' command timeout ----------------------------------

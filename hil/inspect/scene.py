@@ -5,7 +5,7 @@ A batch is a RunData: columns per channel, log lines and events. Everything goes
 (`send_columns`), one call per entity: Rerun takes ~9k single `log` calls a second, far too few
 for a 400 Hz run. The robot is drawn from the vehicle's MJCF geoms, per body, and posed from
 the ground truth: the chassis in the world, the pods and wheels on their hinges. Timeline
-`sim_time` is sim time. Entities (docs/recording.md):
+`sim_time` is sim time. The entities:
 - /world/robot/...         3-D robot (the view's grid is the floor, z = 0)
 - /attitude/{theta,roll,yaw}_deg/{truth,fc,setpoint}, /attitude/axle_tilt_deg/truth (roll that stays
   defined near pitch +-90 deg, where Euler roll and yaw jump)

@@ -175,7 +175,9 @@ def test_hub_counts_malformed_lines_and_a_vanished_hub_is_an_error():
     hub = CanHub().start()
     bus = _bus(hub.port)
     bus._SocketCanDaemonBus__socket.sendall(b"< send zz 2 1 >< bogus >")  # noqa: SLF001 - raw bytes on purpose
-    time.sleep(0.2)
+    deadline = time.monotonic() + 30.0
+    while hub.malformed < 2 and time.monotonic() < deadline:  # the hub's thread reads it when it runs
+        time.sleep(0.01)
     assert hub.malformed == 2
     hub.stop()
     with pytest.raises(can.CanError):

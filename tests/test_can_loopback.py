@@ -102,7 +102,9 @@ def test_real_actuator_mode_feeds_the_measured_servo_angle_into_the_sim(tmp_path
         # hub as it steps, so the player's handshake goes on only while the bench runs)
         deadline = time.monotonic() + 120.0
         while not select.select([player.stdout], [], [], 0)[0] and time.monotonic() < deadline:
+            assert player.poll() is None, f"play_node exited with {player.returncode} before it was on the bus"
             b.run_for(0.01)
+        assert select.select([player.stdout], [], [], 0)[0], "play_node printed nothing in 120 s"
         assert player.stdout.readline().strip() == "on the bus"
         b.run_for(1.0)  # idle: the FC commands 0 tilt; the real servo reports 0 + 0.3 rad
         b.run_until(lambda: 0 in b.can.nodes.measured_tilt_rad, 5.0, "a Status from the real node")

@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -47,11 +48,13 @@ class RerunServer:
         subprocess.run([_rerun_binary(), "analytics", "disable"], env=env, capture_output=True, timeout=60)
         self.proc = subprocess.Popen([_rerun_binary(), "--bind", "127.0.0.1", "--port", str(self.port),
                                       "--save", str(self.rrd)], env=env, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE)
+                                     stderr=open(tmp_path / "rerun.log", "wb"))
         deadline = time.monotonic() + 60
         while not _answers(self.port):  # handed out once it answers
-            assert self.proc.poll() is None, self.proc.stderr.read().decode()[-2000:]
-            assert time.monotonic() < deadline, "rerun did not open its port in 60 s"
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.proc.kill()
+                raise RuntimeError(f"rerun --port {self.port} did not answer in 60 s (exit {self.proc.poll()}): "
+                                   f"{(tmp_path / 'rerun.log').read_text(errors='replace')[-2000:]}")
             time.sleep(0.05)
 
     def stop(self) -> None:
@@ -155,19 +158,25 @@ def test_view_serve_hosts_the_web_viewer_and_grpc_on_loopback(tmp_path):
     env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "xdg"))
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--fc", "loopback", "--seconds", "5",
                           "--out", str(tmp_path / "serve"), "--view-serve", f"127.0.0.1:{port}"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: [lines.append(line) for line in p.stderr], daemon=True)
+    reader.start()
     try:
-        line = p.stderr.readline()
-        while line and "live view:" not in line:
-            line = p.stderr.readline()
+        deadline = time.monotonic() + 120
+        while not any("live view:" in line for line in lines):
+            assert p.poll() is None and time.monotonic() < deadline, "".join(lines)[-2000:]
+            time.sleep(0.05)
+        line = next(line for line in lines if "live view:" in line)
         assert f"http://127.0.0.1:{port + 1}/" in line, line
         page = urllib.request.urlopen(f"http://127.0.0.1:{port + 1}/", timeout=10).read().decode()
         assert "Rerun" in page and _answers(port)
-        stdout, stderr = p.communicate(timeout=180)
+        p.wait(timeout=180)
+        reader.join(30)
     finally:
         if p.poll() is None:
             p.kill()
-    assert p.returncode == 0, stdout[-2000:] + stderr[-2000:]
+    assert p.returncode == 0, "".join(lines)[-2000:]
     assert not _answers(port)  # the server ends with the run
     event = _live_event(tmp_path / "serve" / "run.mcap")
     assert event["sent_rows"] > 0 and not event["ended"], event

@@ -6,6 +6,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -92,11 +93,30 @@ def test_mavproxy_attaches_to_the_gcs_port_and_sees_mode_and_attitude(served):
     mp = subprocess.Popen([sys.executable, mavproxy, f"--master=udpin:127.0.0.1:{gcs}", "--no-state", "--nowait"],
                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                           cwd=out.parent)
-    time.sleep(4)  # MAVProxy's start and its first heartbeats
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in mp.stdout:
+            lines.append(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+
+    def until(marker: str, what: str) -> None:
+        deadline = time.monotonic() + 60.0
+        while not any(marker in line for line in lines):
+            assert mp.poll() is None and time.monotonic() < deadline, f"MAVProxy: no {what} in 60 s: {''.join(lines)[-2000:]}"
+            time.sleep(0.05)
+
+    until("Detected vehicle 1:1", "vehicle detected")  # its start and its first heartbeats
     mp.stdin.write("status HEARTBEAT\nstatus ATTITUDE\n")
     mp.stdin.flush()
-    time.sleep(2)  # its console answers between link reads
-    text, _ = mp.communicate("exit\n", timeout=30)
+    until("ATTITUDE {", "answer to `status ATTITUDE`")  # its console answers between link reads
+    mp.stdin.write("exit\n")
+    mp.stdin.close()  # its console ends at EOF
+    mp.wait(timeout=30)
+    reader.join(10)
+    text = "".join(lines)
     assert "Detected vehicle 1:1" in text, text
     hb = [l for l in text.splitlines() if "HEARTBEAT {" in l]
     att = [l for l in text.splitlines() if "ATTITUDE {" in l]

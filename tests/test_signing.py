@@ -74,10 +74,13 @@ def test_bench_rejects_an_fc_with_another_key(make_bench, tmp_path):
     mine.write_text("mine")
     theirs.write_text("theirs")
     from hil.bench.bench import Bench, BenchConfig
-    b = Bench(BenchConfig(out_dir=tmp_path / "r", signing_key=mine, connect_timeout_s=2.0))
+    # the default 30 s to boot: a loaded machine takes seconds to start the FC; it fails 2 s after
+    # the first frame signing rejects, not at the timeout
+    b = Bench(BenchConfig(out_dir=tmp_path / "r", signing_key=mine))
     b.target.options = TargetOptions(signing_key=theirs)  # the FC was provisioned with another key
     try:
-        with pytest.raises(FcLinkError, match="no HEARTBEAT on the HIL and GCS links.*2 frames rejected by signing"):
+        with pytest.raises(FcLinkError, match="no HEARTBEAT on the HIL and GCS links within 2 s after its first "
+                                              "frame rejected by signing .[1-9][0-9]* frames rejected by signing"):
             b.start()
         assert b.fc.endpoint.stats.badsig_rejected >= 1
     finally:

@@ -6,6 +6,9 @@ FC connects here as the client; a real PX4 is issue 16's next step."""
 import socket
 import subprocess
 import sys
+import threading
+import time
+from pathlib import Path
 
 import pytest
 
@@ -19,12 +22,30 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _listening(port: int) -> bool:
+    """The port is in LISTEN (state 0A) in /proc/net/tcp. A connect to find out would be taken
+    by the bench as the firmware's own connection."""
+    rows = Path("/proc/net/tcp").read_text().splitlines()[1:]
+    return any(r.split()[1].endswith(f":{port:04X}") and r.split()[3] == "0A" for r in rows)
+
+
+def _start_when_listening(port: int, started: list) -> None:
+    deadline = time.monotonic() + 60.0
+    while not _listening(port) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    started.append(subprocess.Popen([sys.executable, "-m", "ci", "--link", f"tcp:127.0.0.1:{port}", "--gcs", "none"]))
+
+
 def test_a_firmware_connecting_over_tcp_is_run_free_until_it_replies_then_in_lockstep(make_bench):
     port = _free_port()
-    # the firmware starts after the bench listens, as PX4 SITL does ("waiting for simulator")
-    fc = subprocess.Popen(["sh", "-c", f"sleep 0.3; exec {sys.executable} -m ci --link tcp:127.0.0.1:{port} --gcs none"])
+    # the firmware starts once the bench listens, as PX4 SITL does ("waiting for simulator")
+    started: list[subprocess.Popen] = []
+    starter = threading.Thread(target=_start_when_listening, args=(port, started), daemon=True)
+    starter.start()
     try:
         bench = make_bench(fc=f"tcpin:127.0.0.1:{port}")
+        starter.join()
+        fc = started[0]
         bench.hold_at_pitch(0.0)
         pacing = bench.pacing
         # how many periods run free (none, if the reply is in by the first read) depends on the
@@ -37,7 +58,9 @@ def test_a_firmware_connecting_over_tcp_is_run_free_until_it_replies_then_in_loc
         bench.close()
         assert fc.wait(timeout=5) == 0  # the bench closed the link: a normal end
     finally:
-        fc.kill()
+        starter.join(60.0)
+        for fc in started:
+            fc.kill()
 
 
 def test_bad_tcpin_specs_are_refused_in_one_line(tmp_path):

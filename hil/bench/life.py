@@ -13,6 +13,9 @@ from hil.bench.fc_link import FcLink
 from hil.bench.gcs_side import GcsSide
 from hil.bench.pacing import Pacing
 from hil.bench.tap import RecordingTap
+
+# frames arrive but none passes signing: an FC says HEARTBEAT once a second, so this is two chances
+REJECTED_GRACE_S = 2.0
 from hil.targets.base import FcTargetError
 
 
@@ -61,6 +64,7 @@ class FcLife:
         assert endpoint is not None
         deadline = time.monotonic() + self.config.connect_timeout_s
         heard_hil = heard_gcs = False
+        rejected_since: float | None = None
         # the FC joins the bench's CAN hub before it says hello: the hub answers only when served
         wait_s = 0.1 if self.can.hub is None else 0.005
         while time.monotonic() < deadline:
@@ -85,12 +89,22 @@ class FcLife:
             reason = self.target.health()
             if reason:
                 raise FcLinkError(f"{self.target.describe()}: {reason} before its first HEARTBEAT")
+            if self._rejected() and rejected_since is None:
+                rejected_since = time.monotonic()
+            if rejected_since is not None and time.monotonic() - rejected_since > REJECTED_GRACE_S:
+                break  # the FC talks, but nothing it says passes signing: no use waiting out the timeout
         silent = [n for n, heard in (("HIL", heard_hil), ("GCS", heard_gcs)) if not heard]
-        rejected = sum(st.unsigned_rejected + st.badsig_rejected
-                       for st in (ep.stats for ep in (endpoint, self.gcs.endpoint) if ep is not None))
+        rejected = self._rejected()
         why = f" ({rejected} frames rejected by signing: another key, or old timestamps?)" if rejected else ""
+        within = (f"{REJECTED_GRACE_S:g} s after its first frame rejected by signing" if rejected_since is not None
+                  else f"{self.config.connect_timeout_s} s")
         raise FcLinkError(f"{self.target.describe()}: no HEARTBEAT on the {' and '.join(silent)} "
-                          f"link{'s' if len(silent) > 1 else ''} within {self.config.connect_timeout_s} s{why}")
+                          f"link{'s' if len(silent) > 1 else ''} within {within}{why}")
+
+    def _rejected(self) -> int:
+        """Frames the HIL and GCS endpoints rejected by signing (unsigned, or a bad signature)."""
+        return sum(st.unsigned_rejected + st.badsig_rejected
+                   for st in (ep.stats for ep in (self.fc.endpoint, self.gcs.endpoint) if ep is not None))
 
     def _restart(self, now_us: int) -> None:
         """With signing the new FC signs from its clock at boot, past every timestamp its

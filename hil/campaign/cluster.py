@@ -85,8 +85,11 @@ class LocalCluster:
     def _await(self, nodes: int) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
-            done = subprocess.run(ray_command("status", "--address", self.address), env=self.env, capture_output=True,
-                                  text=True)
+            try:
+                done = subprocess.run(ray_command("status", "--address", self.address), env=self.env,
+                                      capture_output=True, text=True, timeout=30)
+            except subprocess.TimeoutExpired:
+                done = subprocess.CompletedProcess([], 1, "", "")
             if done.returncode == 0 and done.stdout.count(" node_") >= nodes:
                 return
             dead = [i for i, p in enumerate(self._procs) if p.poll() is not None]

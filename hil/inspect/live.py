@@ -134,10 +134,14 @@ class ServeViewer(Viewer):
                                       "--web-viewer-port", str(self.port + 1)],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 20.0
-        while not _answers(self.host, self.port, 0.2):  # handed out only once it answers
+        # handed out only once both ports answer, and from our server (one already on the port would answer too)
+        while not (_answers(self.host, self.port, 0.2) and _answers(self.host, self.port + 1, 0.2)
+                   and self.proc.poll() is None):
             if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise ViewerGone(f"--view-serve {self.host}:{self.port}: {exe} --serve-web did not start "
-                                 f"(exit {self.proc.poll()}; is the port taken?)")
+                self.close()
+                raise ViewerGone(f"--view-serve {self.host}:{self.port}: {exe} --serve-web did not serve ports "
+                                 f"{self.port} and {self.port + 1} within 20 s (exit {self.proc.poll()}; "
+                                 f"is a port taken?)")
             time.sleep(0.05)
         rec.connect_grpc(f"rerun+http://{self.host}:{self.port}/proxy")
         return (f"http://{self.host}:{self.port + 1}/?url=rerun%2Bhttp%3A%2F%2F{self.host}%3A{self.port}%2Fproxy "

@@ -39,8 +39,10 @@ def setup() -> None:
     pyproject = ROOT / "pyproject.toml"
     if not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime:
         sh(BIN / "python", "-m", "pip", "install", "--upgrade", "pip")
-        sh(BIN / "python", "-m", "pip", "install", "-e", ROOT)
-        sh(BIN / "python", "-m", "pip", "install", "--no-deps", *MAVPROXY)
+        # --no-compile: Python compiles what is imported, when it is; pip compiling all of Ray,
+        # MuJoCo and the rest up front was 20 s of a fresh machine's 45 s install
+        sh(BIN / "python", "-m", "pip", "install", "--no-compile", "-e", ROOT)
+        sh(BIN / "python", "-m", "pip", "install", "--no-compile", "--no-deps", *MAVPROXY)
         STAMP.touch()
     native = native_hash()
     if not NATIVE_STAMP.exists() or NATIVE_STAMP.read_text() != native:

@@ -203,3 +203,7 @@ def test_a_wrong_view_is_one_line_naming_it():
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--view-serve", "--workers", "2", "--out", "/tmp/x"],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "--view-serve serves one run at a time" in r.stderr
+    headless = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "serve", "--seconds", "1", "--view", "--out", "/tmp/x"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT, env=headless)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--view: no display here" in r.stderr, r.stderr

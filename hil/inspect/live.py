@@ -42,6 +42,10 @@ class ViewerGone(ConnectionError):
     """The viewer's port no longer answers."""
 
 
+class ViewError(ValueError):
+    """The live view cannot start: what and where, in one line."""
+
+
 def _answers(host: str, port: int, timeout_s: float = 0.5) -> bool:
     try:
         socket.create_connection((host, port), timeout=timeout_s).close()
@@ -68,6 +72,9 @@ class Viewer:
         """Point the recording stream at the viewer; return where it goes, for the one line."""
         raise NotImplementedError
 
+    def check(self) -> None:
+        """Before a run: raise ViewError, in one line, if this viewer cannot be reached."""
+
     def alive(self) -> bool:
         return True
 
@@ -84,8 +91,13 @@ class GrpcViewer(Viewer):
         super().__init__(arg)
         u = urlsplit(arg)
         if not u.scheme.startswith("rerun") or u.hostname is None:
-            raise ValueError(f"--view-url {arg!r}: expected rerun+http://HOST:PORT/proxy (what a Rerun viewer prints)")
+            raise ViewError(f"--view-url {arg!r}: expected rerun+http://HOST:PORT/proxy (what a Rerun viewer prints)")
         self.host, self.port = u.hostname, u.port or 9876
+
+    def check(self) -> None:
+        if not _answers(self.host, self.port, 2.0):
+            raise ViewError(f"--view-url {self.arg}: nothing answers on {self.host}:{self.port} "
+                            f"(start a viewer there: rerun --port {self.port})")
 
     def connect(self, rr: Any, rec: Any) -> str:
         if not _answers(self.host, self.port, 2.0):
@@ -107,8 +119,13 @@ class SpawnViewer(Viewer):
         super().__init__(arg)
         self.port = int(arg or 9876)
 
+    def check(self) -> None:
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise ViewError("--view: no display here (DISPLAY and WAYLAND_DISPLAY unset); watch from a browser "
+                            "with --view-serve, or from a viewer on another machine with --view-url")
+
     def connect(self, rr: Any, rec: Any) -> str:
-        rec.spawn(port=self.port)
+        rr.spawn(port=self.port, executable_path=str(rerun_binary()), recording=rec)  # the venv bin need not be on PATH
         return f"the Rerun viewer on 127.0.0.1:{self.port}"
 
     def alive(self) -> bool:
@@ -163,11 +180,8 @@ VIEWERS: dict[str, type[Viewer]] = {v.kind: v for v in (GrpcViewer, SpawnViewer,
 
 
 def check_viewer(spec: str) -> None:
-    """Before a run: the spec parses, and a viewer named by URL answers (ValueError, one line, if not)."""
-    viewer = viewer_of(spec)
-    if isinstance(viewer, GrpcViewer) and not _answers(viewer.host, viewer.port, 2.0):
-        raise ValueError(f"--view-url {spec.partition(':')[2]}: nothing answers on {viewer.host}:{viewer.port} "
-                         f"(start a viewer there: rerun --port {viewer.port})")
+    """Before a run: the spec parses and its viewer can be reached (ViewError, one line, if not)."""
+    viewer_of(spec).check()
 
 
 def viewer_of(spec: str) -> Viewer:
@@ -175,7 +189,7 @@ def viewer_of(spec: str) -> Viewer:
     kind, _, arg = spec.partition(":")
     cls = VIEWERS.get(kind)
     if cls is None:
-        raise ValueError(f"live view {spec!r}: no kind {kind!r}; one of {', '.join(VIEWERS)}")
+        raise ViewError(f"live view {spec!r}: no kind {kind!r}; one of {', '.join(VIEWERS)}")
     return cls(arg)
 
 
@@ -204,7 +218,10 @@ class LiveView:
         os.environ.setdefault("RUST_LOG", "warn,re_grpc_client=off,re_sdk::recording_stream=off")
         import rerun as rr  # heavy optional: rerun-sdk, loaded by a view only
         rec = rr.RecordingStream(APP_ID, recording_id=self._rid)
-        self.where = self.viewer.connect(rr, rec)
+        try:
+            self.where = self.viewer.connect(rr, rec)
+        except (OSError, RuntimeError) as exc:
+            raise ViewError(f"live view ({self.viewer.kind} {self.viewer.arg}): {exc}") from exc
         self._scene = Scene(rr, rec, self._geoms, self._frames, modes_of(self._firmware))
         self._scene.static()
         self.say(f"hil: live view: {self.where}")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
 STAMP = VENV / ".installed"
 NATIVE = ROOT / "native"            # the Rust core (hil_core), built with maturin from crates.io
 NATIVE_STAMP = VENV / ".native-hash"
+WHEELS = VENV / "native-wheel"      # the native core's wheel, built here, then installed
 # a test peer, installed without its map/video dependencies (hundreds of MB the console never imports)
 MAVPROXY = ["MAVProxy==1.8.75", "defusedxml>=0.7.1", "pynmeagps"]
 
@@ -37,17 +39,30 @@ def setup() -> None:
             sh(sys.executable, "-m", "pip", "install", "--user", "virtualenv")
             sh(sys.executable, "-m", "virtualenv", VENV)
     pyproject = ROOT / "pyproject.toml"
-    if not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime:
+    deps = not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime
+    if deps:
         sh(BIN / "python", "-m", "pip", "install", "--upgrade", "pip")
-        # --no-compile: Python compiles what is imported, when it is; pip compiling all of Ray,
-        # MuJoCo and the rest up front was 20 s of a fresh machine's 45 s install
-        sh(BIN / "python", "-m", "pip", "install", "--no-compile", "-e", ROOT)
-        sh(BIN / "python", "-m", "pip", "install", "--no-compile", "--no-deps", *MAVPROXY)
-        STAMP.touch()
     native = native_hash()
+    build = None
     if not NATIVE_STAMP.exists() or NATIVE_STAMP.read_text() != native:
-        # pip builds it with maturin (from PyPI) and cargo (crates from crates.io, Cargo.lock)
-        sh(BIN / "python", "-m", "pip", "install", "--force-reinstall", "--no-deps", NATIVE)
+        # pip builds the wheel with maturin (from PyPI) and cargo (crates from crates.io,
+        # Cargo.lock), beside the dependencies' install: cargo wants the cores, pip the network
+        shutil.rmtree(WHEELS, ignore_errors=True)
+        print("+ (beside the install)", BIN / "python", "-m", "pip", "wheel", "--no-deps", "-w", WHEELS, NATIVE, flush=True)
+        build = subprocess.Popen([str(BIN / "python"), "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(WHEELS),
+                                  str(NATIVE)], cwd=ROOT)
+    try:
+        if deps:
+            # compiled here, not skipped (--no-compile): where PYTHONDONTWRITEBYTECODE is set (this
+            # machine's CI), every process then compiled what it imported, 4.5 s against 2.2 s a start
+            sh(BIN / "python", "-m", "pip", "install", "-e", ROOT)
+            sh(BIN / "python", "-m", "pip", "install", "--no-deps", *MAVPROXY)
+            STAMP.touch()
+    finally:
+        if build is not None and build.wait() != 0:
+            raise subprocess.CalledProcessError(build.returncode, "pip wheel native")
+    if build is not None:
+        sh(BIN / "python", "-m", "pip", "install", "--force-reinstall", "--no-deps", *WHEELS.glob("hil_core-*.whl"))
         NATIVE_STAMP.write_text(native)
 
 

@@ -203,6 +203,9 @@ def test_a_wrong_view_is_one_line_naming_it():
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--view-serve", "--workers", "2", "--out", "/tmp/x"],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "--view-serve serves one run at a time" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "--view-url", "rerun+http://127.0.0.1:9/proxy"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "add --realtime" in r.stderr
     headless = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     r = subprocess.run([sys.executable, "-m", "hil.cli", "serve", "--seconds", "1", "--view", "--out", "/tmp/x"],
                        capture_output=True, text=True, timeout=120, cwd=ROOT, env=headless)

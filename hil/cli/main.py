@@ -130,7 +130,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
             return 2
         print(format_stream_report(run_stream_benchmark(sim_s=args.seconds or 20.0, fc=args.fc, **kw)))
         return 0
+    if view_spec(args) and not args.realtime:
+        print("hil bench: the live view's benchmark is its cost on the real-time period; add --realtime",
+              file=sys.stderr)
+        return 2
     if args.realtime and view_spec(args):  # the live view's cost: A/B rounds
+        check_viewer(view_spec(args))
         fc = args.fc if args.fc != "loopback" else "loopback:realtime"
         print(format_view_ab(run_view_ab(view_spec(args), sim_s=args.seconds or 20.0, fc=fc, **kw)))
         return 0

@@ -16,12 +16,11 @@ commands drives each actuator (fixtures/ardupilot/dronecan.toml). Hardware as da
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from sim_server.actuators import ACTUATORS, OutputMap, OutputMapError
-from sim_server.vehicle import ConfigError
+from sim_server.vehicle import ConfigError, read_toml
 
 from devices.can_nodes import NodeSpec
 from devices.sensor_nodes import SENSOR_KINDS
@@ -40,12 +39,7 @@ class NodeMap:
 
 def load_node_map(path: str | Path) -> NodeMap:
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(path, "<file>", "not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<syntax>", str(exc)) from None
+    raw = read_toml(path)
     extra = set(raw) - {"fc_node", "nodes"}
     if extra:
         raise ConfigError(path, sorted(extra)[0], "unknown field (expected fc_node, [nodes.NAME])")

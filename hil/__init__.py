@@ -11,7 +11,7 @@ __all__ = [
     "Mode", "CopterMode", "Px4Mode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
-    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
+    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "attitude_deg", "arm_when_ready",
     "px4_hover_from_stand", "px4_prearm_ok", "px4_take_off", "px4_hold", "px4_land",
     "ardupilot_take_off", "ardupilot_hold", "ardupilot_land", "ardupilot_stream", "ardupilot_log_nodes",
     "can_sensors", "can_fix", "can_node_names", "esc_rpm",
@@ -38,5 +38,5 @@ if TYPE_CHECKING:  # for type checkers and editors: the same names, eagerly
                                 FcRestart, LinkFault, LinkFaults, MavCmd, MavResult, Mode, Px4Mode, SensorFault,
                                 px4_hold, px4_hover_from_stand, px4_land, px4_prearm_ok,
                                 px4_take_off,
-                                StandConfig, arm_when_ready, hf_rms, overshoot, period_s, pitch_deg, rms,
+                                StandConfig, arm_when_ready, attitude_deg, hf_rms, overshoot, period_s, pitch_deg, rms,
                                 roll_pitch_deg, settle_time_s, stand_up_and_arm, step_response, time_s, truth, window)

@@ -345,12 +345,7 @@ def load_outputs(path: str | Path) -> OutputMap:
     """An output map of its own file (its `[outputs]` table): a firmware's output order, such as
     fixtures/px4/*.toml or ArduPilot SITL's servo outputs, fixtures/sitl/servo_map.toml."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(path, "<file>", "not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<syntax>", str(exc)) from None
+    raw = read_toml(path)
     extra = set(raw) - {"outputs"}
     if extra:
         raise ConfigError(path, sorted(extra)[0], "unknown table (expected [outputs])")
@@ -359,8 +354,8 @@ def load_outputs(path: str | Path) -> OutputMap:
     return _output_map(path, "outputs.", raw["outputs"])
 
 
-def read_vehicle_table(path: str | Path = DEFAULT_VEHICLE) -> dict:
-    """A vehicle file's TOML tables, unchecked (to change a field and check the result)."""
+def read_toml(path: str | Path) -> dict:
+    """A TOML file's tables, unchecked; a missing file or bad syntax is a ConfigError naming it."""
     path = Path(path)
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
@@ -368,6 +363,11 @@ def read_vehicle_table(path: str | Path = DEFAULT_VEHICLE) -> dict:
         raise ConfigError(path, "<file>", "not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, "<syntax>", str(exc)) from None
+
+
+def read_vehicle_table(path: str | Path = DEFAULT_VEHICLE) -> dict:
+    """A vehicle file's TOML tables, unchecked (to change a field and check the result)."""
+    return read_toml(path)
 
 
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:

@@ -10,7 +10,7 @@ its esc.Status reaches ArduPilot's ESC telemetry again.
 """
 import pytest
 
-from hil import CanNodeFault, ardupilot_stream, ardupilot_take_off, roll_pitch_deg, time_s, truth
+from hil import CanNodeFault, ardupilot_stream, ardupilot_take_off, attitude_deg, time_s
 
 pytestmark = [pytest.mark.hil, pytest.mark.firmware("ardupilot"), pytest.mark.fc_options(can="dronecan")]
 
@@ -28,7 +28,7 @@ def test_ardupilot_dronecan_esc_reset(bench, vehicle, measure):
     texts = len(vehicle.status_texts)
     t0 = time_s(bench)
     bench.inject(CanNodeFault("thrust_left", "reset", down_s=DOWN_S))
-    trace = bench.run_for(8.0, lambda b: (max(abs(a) for a in roll_pitch_deg(truth(b))), vehicle.armed,
+    trace = bench.run_for(8.0, lambda b: (attitude_deg(b), vehicle.armed,
                                           vehicle.last["ESC_TELEMETRY_1_TO_4"].rpm[0]))
     over = next((t for t, (a, _, _) in trace if a > CRASH_ANGLE_DEG), None)
     assert over is not None, "the vehicle kept its attitude with one propeller stopped"

@@ -23,7 +23,7 @@ source says it does (docs/can.md, "Faults on ArduPilot's bus"). Run with `--fc a
 import pytest
 
 from hil import (CanBusFault, CanNodeFault, CopterMode, MavCmd, MavResult, ardupilot_land, ardupilot_stream,
-                 ardupilot_take_off, can_node_names, roll_pitch_deg, time_s, truth)
+                 ardupilot_take_off, attitude_deg, can_node_names, time_s, truth)
 
 pytestmark = [pytest.mark.hil, pytest.mark.firmware("ardupilot"), pytest.mark.fc_options(can="dronecan")]
 
@@ -39,7 +39,7 @@ CRASH_ANGLE_DEG = 30.0          # landing on one servo: within its crash check's
 
 def _hold_row(bench, vehicle):
     g = vehicle.last.get("GPS_RAW_INT")
-    return (truth(bench).position_m[2], max(abs(a) for a in roll_pitch_deg(truth(bench))),
+    return (truth(bench).position_m[2], attitude_deg(bench),
             g.fix_type if g else None, vehicle.custom_mode, vehicle.armed)
 
 

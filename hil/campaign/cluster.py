@@ -15,6 +15,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hil.targets.base import stop_process
+
 START_TIMEOUT_S = 120.0
 
 
@@ -108,11 +110,7 @@ class LocalCluster:
 
     def close(self) -> None:
         for p in reversed(self._procs):
-            p.terminate()
-            try:
-                p.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            stop_process(p, None, 60.0)
         for t in self.temps:  # this cluster's processes, no other's
             subprocess.run(["pkill", "-9", "-f", str(t)], capture_output=True)
             shutil.rmtree(t, ignore_errors=True)

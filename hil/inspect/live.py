@@ -100,9 +100,7 @@ class GrpcViewer(Viewer):
                             f"(start a viewer there: rerun --port {self.port})")
 
     def connect(self, rr: Any, rec: Any) -> str:
-        if not _answers(self.host, self.port, 2.0):
-            raise ViewerGone(f"--view-url {self.arg}: nothing answers on {self.host}:{self.port} "
-                             f"(start a viewer there: rerun --port {self.port})")
+        self.check()
         rec.connect_grpc(self.arg)
         return self.arg
 

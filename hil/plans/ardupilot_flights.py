@@ -14,7 +14,7 @@ from bridges.mavlink_hil import CopterMode
 from sim_server.sensors import SensorSample
 from sim_server.stand import StandConfig
 
-from hil.plans.pilot import arm_when_ready, roll_pitch_deg
+from hil.plans.pilot import arm_when_ready, attitude_deg, land_on_stand, roll_pitch_deg
 
 if TYPE_CHECKING:
     from sim_server.gps import GpsFix
@@ -39,7 +39,7 @@ def ardupilot_take_off(bench: "Bench", vehicle: "GroundStation", measure: Callab
     measure("armed_after_boot_s", arm_when_ready(bench, vehicle, CopterMode.ALT_HOLD), "s", high=60.0)
     truth = bench.plant.ground_truth
     vehicle.set_sticks(throttle=CLIMB_STICK)
-    with bench.trace(_attitude_deg) as climb:
+    with bench.trace(attitude_deg) as climb:
         bench.run_until(lambda: truth().position_m[2] >= HOVER_M - 0.15, 20.0, "climb to 1 m")  # it brakes after
     assert not bench.on_stand
     measure("takeoff_max_attitude_deg", max(a for _, a in climb), "deg", high=EXCURSION_LIMIT_DEG)
@@ -66,12 +66,9 @@ def ardupilot_hold(bench: "Bench", vehicle: "GroundStation", measure: Callable, 
 def ardupilot_land(bench: "Bench", vehicle: "GroundStation", measure: Callable,
                    excursion_limit_deg: float = EXCURSION_LIMIT_DEG) -> None:
     """LAND onto the stand, ended by ArduPilot's land detector disarming it, not its crash check."""
-    vehicle.set_mode(CopterMode.LAND)
-    t0 = bench.time_s
-    with bench.trace(_attitude_deg) as landing:
-        bench.run_until(lambda: not vehicle.armed, 40.0, "ArduPilot disarms after landing")
-    measure("land_to_disarm_s", bench.time_s - t0, "s", high=30.0)
-    measure("landing_max_attitude_deg", max(a for _, a in landing), "deg", high=excursion_limit_deg)
+    land_s, worst_deg = land_on_stand(bench, vehicle, CopterMode.LAND, "ArduPilot")
+    measure("land_to_disarm_s", land_s, "s", high=30.0)
+    measure("landing_max_attitude_deg", worst_deg, "deg", high=excursion_limit_deg)
     crashes = [t for t in vehicle.status_texts if t.startswith("Crash")]
     measure("crash_check_disarms", len(crashes), "count", high=0)
     measure("on_stand_after_landing", 1.0 if bench.on_stand else 0.0, "1", low=1.0)
@@ -122,7 +119,3 @@ def esc_rpm(bench: "Bench") -> tuple[int, int]:
     nodes = bench.can.nodes
     assert nodes is not None, f"{bench.target.describe()}: no CAN nodes"
     return nodes.esc_rpm(0), nodes.esc_rpm(1)
-
-
-def _attitude_deg(bench: "Bench") -> float:
-    return max(abs(a) for a in roll_pitch_deg(bench.plant.ground_truth()))

@@ -96,3 +96,18 @@ def roll_pitch_deg(truth: GroundTruth) -> tuple[float, float]:
     r21 = 2 * (y * z + w * x)
     r22 = w * w - x * x - y * y + z * z
     return math.degrees(math.atan2(r21, r22)), math.degrees(math.asin(max(-1.0, min(1.0, -r20))))
+
+
+def attitude_deg(bench: "Bench") -> float:
+    """The larger of the true roll and pitch, in degrees: how far from level the robot is."""
+    return max(abs(a) for a in roll_pitch_deg(bench.plant.ground_truth()))
+
+
+def land_on_stand(bench: "Bench", vehicle: GroundStation, mode: int, who: str) -> tuple[float, float]:
+    """Switch to the firmware's land mode and wait for its land detector to disarm it (40 s at
+    most); the time that took and the largest attitude on the way, degrees."""
+    vehicle.set_mode(mode)
+    t0 = bench.time_s
+    with bench.trace(attitude_deg) as landing:
+        bench.run_until(lambda: not vehicle.armed, 40.0, f"{who} disarms after landing")
+    return bench.time_s - t0, max(a for _, a in landing)

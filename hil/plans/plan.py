@@ -15,7 +15,7 @@ the same whatever is behind the bench, and this module is the one place to chang
   (hil/bench/faults.py): `SensorFault`, `ActuatorFault`, `CanNodeFault`, `CanBusFault`,
   `FcRestart`, `LinkFault` (with `LinkFaults`, what a link fault applies);
 - the bench's clock and the world's truth: `time_s`, `period_s`, `truth`, `pitch_deg`;
-- the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`,
+- the pilot: `stand_up_and_arm`, `GYRO_CAL_S`, `AltitudePilot`, `roll_pitch_deg`, `attitude_deg`,
   `arm_when_ready` (another firmware's pre-arm checks);
 - ArduCopter's flights and its DroneCAN bus as it reports it: `ardupilot_take_off`,
   `ardupilot_hold`, `ardupilot_land`, `ardupilot_stream` (its telemetry rates),
@@ -43,7 +43,7 @@ from hil.bench.faults import ActuatorFault, CanBusFault, CanNodeFault, FcRestart
 from hil.plans.ardupilot_flights import (ardupilot_hold, ardupilot_land, ardupilot_log_nodes, ardupilot_stream,
                                          ardupilot_take_off, can_fix, can_node_names, can_sensors, esc_rpm)
 from hil.plans.px4_flights import px4_hold, px4_hover_from_stand, px4_land, px4_prearm_ok, px4_take_off
-from hil.plans.pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, roll_pitch_deg, stand_up_and_arm
+from hil.plans.pilot import GYRO_CAL_S, AltitudePilot, arm_when_ready, attitude_deg, roll_pitch_deg, stand_up_and_arm
 
 if TYPE_CHECKING:
     from sim_server.physics import GroundTruth
@@ -54,7 +54,7 @@ __all__ = [
     "Mode", "CopterMode", "Px4Mode", "MavResult", "MavCmd", "LinkFaults", "StandConfig",
     "SensorFault", "ActuatorFault", "CanNodeFault", "CanBusFault", "FcRestart", "LinkFault",
     "time_s", "period_s", "truth", "pitch_deg",
-    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "arm_when_ready",
+    "stand_up_and_arm", "GYRO_CAL_S", "AltitudePilot", "roll_pitch_deg", "attitude_deg", "arm_when_ready",
     "px4_hover_from_stand", "px4_prearm_ok", "px4_take_off", "px4_hold", "px4_land",
     "ardupilot_take_off", "ardupilot_hold", "ardupilot_land", "ardupilot_stream", "ardupilot_log_nodes",
     "can_sensors", "can_fix", "can_node_names", "esc_rpm",

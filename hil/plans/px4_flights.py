@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Callable
 from bridges.mavlink_hil import Px4Mode
 from sim_server.stand import StandConfig
 
-from hil.plans.pilot import arm_when_ready, roll_pitch_deg
+from hil.plans.pilot import arm_when_ready, attitude_deg, land_on_stand, roll_pitch_deg
 
 if TYPE_CHECKING:
     from hil.bench.bench import Bench
@@ -41,7 +41,7 @@ def px4_take_off(bench: "Bench", vehicle: "GroundStation", measure: Callable) ->
     bench.run_until(lambda: vehicle.armed, 3.0, "armed (HEARTBEAT)")
     x0, y0, _ = truth().position_m
     vehicle.set_sticks(throttle=CLIMB_STICK)
-    with bench.trace(_attitude_deg) as climb:
+    with bench.trace(attitude_deg) as climb:
         bench.run_until(lambda: truth().position_m[2] >= HOVER_M, 20.0, "climb to 1 m")
     assert not bench.on_stand
     measure("takeoff_max_attitude_deg", max(a for _, a in climb), "deg", high=EXCURSION_LIMIT_DEG)
@@ -67,12 +67,9 @@ def px4_hold(bench: "Bench", vehicle: "GroundStation", measure: Callable, x0: fl
 def px4_land(bench: "Bench", vehicle: "GroundStation", measure: Callable,
              excursion_limit_deg: float = EXCURSION_LIMIT_DEG) -> None:
     """PX4's LAND onto the stand, disarmed by its land detector."""
-    vehicle.set_mode(Px4Mode.AUTO_LAND)
-    t0 = bench.time_s
-    with bench.trace(_attitude_deg) as landing:
-        bench.run_until(lambda: not vehicle.armed, 40.0, "PX4 disarms after landing")
-    measure("land_to_disarm_s", bench.time_s - t0, "s", high=30.0)
-    measure("landing_max_attitude_deg", max(a for _, a in landing), "deg", high=excursion_limit_deg)
+    land_s, worst_deg = land_on_stand(bench, vehicle, Px4Mode.AUTO_LAND, "PX4")
+    measure("land_to_disarm_s", land_s, "s", high=30.0)
+    measure("landing_max_attitude_deg", worst_deg, "deg", high=excursion_limit_deg)
     measure("on_stand_after_landing", 1.0 if bench.on_stand else 0.0, "1", low=1.0)
 
 
@@ -85,7 +82,3 @@ def px4_hover_from_stand(bench: "Bench", vehicle: "GroundStation", measure: Call
     x0, y0 = px4_take_off(bench, vehicle, measure)
     px4_hold(bench, vehicle, measure, x0, y0, hold_s, altitude_limit_m, attitude_limit_deg)
     px4_land(bench, vehicle, measure, excursion_limit_deg)
-
-
-def _attitude_deg(bench: "Bench") -> float:
-    return max(abs(a) for a in roll_pitch_deg(bench.plant.ground_truth()))

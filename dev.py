@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
-"""Set up .venv/ and run the bench's main job or its tests. Needs only python3 and pip.
+"""Set up .venv/ and run the bench's main job or its tests. Needs only python3 (its venv and pip, which
+install uv; uv installs the rest).
 
-    python3 dev.py run    # the default loopback suite (every plan), then the ArduPilot and PX4 SITL and PX4 HITL plans; under runs/
-    python3 dev.py test   # the unit and integration tests (tests/); pytest arguments pass through
+    python3 dev.py run       # the main job: the default loopback suite (every plan), under runs/loopback
+    python3 dev.py test      # the unit and integration tests (tests/); pytest arguments pass through
+    python3 dev.py firmware  # the plans on real firmware: ArduPilot SITL (JSON, DroneCAN), PX4 SITL, PX4 HITL
     python3 dev.py bench  # hil bench: real-time factors and the per-period breakdown
 """
 from __future__ import annotations
@@ -23,11 +25,26 @@ NATIVE_STAMP = VENV / ".native-hash"
 WHEELS = VENV / "native-wheel"      # the native core's wheel, built here, then installed
 # a test peer, installed without its map/video dependencies (hundreds of MB the console never imports)
 MAVPROXY = ["MAVProxy==1.8.75", "defusedxml>=0.7.1", "pynmeagps"]
+PYCACHE = VENV / "pycache"          # every process's bytecode, ours and site-packages' (PYTHONPYCACHEPREFIX)
 
 
 def sh(*cmd: str | Path) -> None:
     print("+", " ".join(str(c) for c in cmd), flush=True)
     subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+
+
+def uv(*args: str | Path) -> list[str]:
+    """uv, pip's drop-in from PyPI: it fetches the wheels in parallel (7 s for what pip took 42-65 s)."""
+    return [str(BIN / "uv"), *map(str, args)]
+
+
+def bytecode_in_venv() -> None:
+    """Bytecode for everything dev.py starts goes to .venv/pycache, compiled once on first import.
+    The installs then skip compiling every module of every package (23 s of pip's 65 s here),
+    and a machine that sets PYTHONDONTWRITEBYTECODE (this one's CI does) no longer compiles our
+    own code again in each of the few hundred processes a test run starts."""
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+    os.environ["PYTHONPYCACHEPREFIX"] = str(PYCACHE)
 
 
 def setup() -> None:
@@ -38,31 +55,30 @@ def setup() -> None:
             # Debian's python3 without python3-venv: virtualenv from pip does the same job
             sh(sys.executable, "-m", "pip", "install", "--user", "virtualenv")
             sh(sys.executable, "-m", "virtualenv", VENV)
+    if not (BIN / "uv").exists():
+        sh(BIN / "python", "-m", "pip", "install", "-q", "uv>=0.5")
     pyproject = ROOT / "pyproject.toml"
     deps = not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime
-    if deps:
-        sh(BIN / "python", "-m", "pip", "install", "--upgrade", "pip")
     native = native_hash()
     build = None
     if not NATIVE_STAMP.exists() or NATIVE_STAMP.read_text() != native:
-        # pip builds the wheel with maturin (from PyPI) and cargo (crates from crates.io,
-        # Cargo.lock), beside the dependencies' install: cargo wants the cores, pip the network
+        # the wheel, built with maturin (from PyPI) and cargo (crates from crates.io, Cargo.lock),
+        # beside the dependencies' install: cargo wants the cores, the install the network
         shutil.rmtree(WHEELS, ignore_errors=True)
-        print("+ (beside the install)", BIN / "python", "-m", "pip", "wheel", "--no-deps", "-w", WHEELS, NATIVE, flush=True)
-        build = subprocess.Popen([str(BIN / "python"), "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(WHEELS),
-                                  str(NATIVE)], cwd=ROOT)
+        cmd = uv("build", "-q", "--wheel", "--out-dir", WHEELS, NATIVE)
+        print("+ (beside the install)", " ".join(cmd), flush=True)
+        build = subprocess.Popen(cmd, cwd=ROOT)
     try:
         if deps:
-            # compiled here, not skipped (--no-compile): where PYTHONDONTWRITEBYTECODE is set (this
-            # machine's CI), every process then compiled what it imported, 4.5 s against 2.2 s a start
-            sh(BIN / "python", "-m", "pip", "install", "-e", ROOT)
-            sh(BIN / "python", "-m", "pip", "install", "--no-deps", *MAVPROXY)
+            sh(*uv("pip", "install", "-q", "--python", BIN / "python", "-e", ROOT))
+            sh(*uv("pip", "install", "-q", "--python", BIN / "python", "--no-deps", *MAVPROXY))
             STAMP.touch()
     finally:
         if build is not None and build.wait() != 0:
-            raise subprocess.CalledProcessError(build.returncode, "pip wheel native")
+            raise subprocess.CalledProcessError(build.returncode, "uv build native")
     if build is not None:
-        sh(BIN / "python", "-m", "pip", "install", "--force-reinstall", "--no-deps", *WHEELS.glob("hil_core-*.whl"))
+        sh(*uv("pip", "install", "-q", "--python", BIN / "python", "--reinstall", "--no-deps",
+               *WHEELS.glob("hil_core-*.whl")))
         NATIVE_STAMP.write_text(native)
 
 
@@ -76,25 +92,26 @@ def native_hash() -> str:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("run", "test", "bench", "setup"):
+    if not argv or argv[0] not in ("run", "firmware", "test", "bench", "setup"):
         print(__doc__.strip())
         return 2
+    bytecode_in_venv()
     setup()
     cmd, rest = argv[0], argv[1:]
     try:
         if cmd == "run":
             sh(BIN / "hil", "run", "--fc", "loopback", "--out", "runs/loopback", "--workers", "auto", *rest)
-            if not rest:  # and real ArduPilot and PX4 on the same physics (skipped, saying where it looked, without them)
-                sh(BIN / "hil", "run", "test_plans/ardupilot_gcs*", "test_plans/ardupilot_stick*",
-                   "test_plans/ardupilot_takeoff*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot", "--workers", "auto")
-                # on DroneCAN in real time (docs/can.md): mostly waiting, so the three at once
-                sh(BIN / "hil", "run", "test_plans/ardupilot_dronecan_*", "--fc", "ardupilot-sitl",
-                   "--out", "runs/ardupilot-dronecan", "--workers", "3")
-                sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4", "--workers", "auto")
-                # PX4 HITL on a serial port, in real time: the four at once (41 s, against 67 s two at a
-                # time); PX4's threads and the bench's period run SCHED_FIFO, so they keep their deadlines
-                sh(BIN / "hil", "run", "test_plans/px4_hitl_*", "--fc", "px4-hitl", "--out", "runs/px4-hitl",
-                   "--workers", "4")
+        elif cmd == "firmware":  # each skips in one line, saying where it looked, without its firmware
+            sh(BIN / "hil", "run", "test_plans/ardupilot_gcs*", "test_plans/ardupilot_stick*",
+               "test_plans/ardupilot_takeoff*", "--fc", "ardupilot-sitl", "--out", "runs/ardupilot", "--workers", "auto")
+            # on DroneCAN in real time (docs/can.md): mostly waiting, so the three at once
+            sh(BIN / "hil", "run", "test_plans/ardupilot_dronecan_*", "--fc", "ardupilot-sitl",
+               "--out", "runs/ardupilot-dronecan", "--workers", "3")
+            sh(BIN / "hil", "run", "test_plans/px4_*", "--fc", "px4-sitl", "--out", "runs/px4", "--workers", "auto")
+            # PX4 HITL on a serial port, in real time: the four at once (41 s, against 67 s two at a
+            # time); PX4's threads and the bench's period run SCHED_FIFO, so they keep their deadlines
+            sh(BIN / "hil", "run", "test_plans/px4_hitl_*", "--fc", "px4-hitl", "--out", "runs/px4-hitl",
+               "--workers", "4")
         elif cmd == "test":
             # the plans are the main job (`run`): here the tests, unless told what to run
             # pytest-xdist: a worker a core and one more, since the real-time tests wait on the wall

@@ -23,11 +23,12 @@ from hil.campaign.model import CampaignError, load_campaign, quantile, wilson
 from hil.campaign.cluster import LocalCluster, Node, can_unshare_mounts
 from hil.campaign.runner import ROOT, run_campaign, scratch_root
 from hil.campaign.report import write_results
+from hil.record.runfile import read_run
 
 SMALL = """
 name: small
 plans: [mode_switch_rules, faults_can_node_lost]
-seeds: {from: 1, to: 2}  # 8 runs: the suite's longest test, on 2 cores beside the others
+seeds: {from: 1, to: 2}  # 8 runs; the campaign test below narrows it to its first plan (4 runs)
 variants:
   nominal: {}
   heavy_soft:
@@ -162,7 +163,7 @@ def _kill_one_bench(out: Path, seed: int, killed: list[int], finished: threading
 
 
 def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_kill_and_resumes(tmp_path):
-    c = load_campaign(_file(tmp_path, SMALL))
+    c = load_campaign(_file(tmp_path, SMALL), plans="mode_switch_rules")
     out = tmp_path / "out"
     killed: list[int] = []
     finished = threading.Event()
@@ -176,7 +177,7 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     # the killed run was run again and ran whole: no run is counted as died, and the summary says which
     assert killed, "no bench of seed 2 was seen to kill"
     records = [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
-    assert len(records) == 8 and not any(str(r.get("error") or "").startswith("died") for r in records)
+    assert len(records) == 4 and not any(str(r.get("error") or "").startswith("died") for r in records)
     [(key, why)] = summary["retried"].items()
     assert key.endswith("seed-2") and "exited with -9" in why, summary["retried"]
     # every run's files came over Ray into --out, its report naming them there
@@ -184,8 +185,8 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     assert all(r["shipped_bytes"] > 100_000 for r in records)
     assert not scratch_root(out).exists() or not any(scratch_root(out).rglob("run.mcap"))
     reports = _reports(out)
-    assert len(reports) == 2 * 2 * 2 == summary["runs"]
-    assert summary["passed"] == 8, [r.get("error") for r in reports.values() if not r["passed"]][:2]
+    assert len(reports) == 1 * 2 * 2 == summary["runs"]
+    assert summary["passed"] == 4, [r.get("error") for r in reports.values() if not r["passed"]][:2]
     for g in summary["groups"]:
         mine = {k: r for k, r in reports.items() if k.startswith(f"{g['variant']}/{g['plan']}/")}
         assert g["runs"] == len(mine) == 2 and g["passed"] == sum(r["passed"] for r in mine.values())
@@ -213,52 +214,12 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     assert "0 to run" in said[0] and (out / "campaign.json").read_text() == first  # from the records kept
     (run / "record.json").unlink()
     # and from the command line on a terminal (a pty): the progress bar, then the table
-    text = _on_a_terminal([str(HIL), "campaign", str(c.source), "--resume", str(out), "--workers", "2"])
-    assert "7 done before, 1 to run" in text and (run / "record.json").exists()
-    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/8 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
-    assert bars and bars[-1][:4] == ("#" * 24, "8", "0", "100"), text[-2000:]
+    text = _on_a_terminal([str(HIL), "campaign", str(c.source), "--plans", "mode_switch_rules", "--resume", str(out),
+                           "--workers", "2"])
+    assert "3 done before, 1 to run" in text and (run / "record.json").exists()
+    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/4 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
+    assert bars and bars[-1][:4] == ("#" * 24, "4", "0", "100"), text[-2000:]
     assert re.search(r"mode_switch_rules\s+heavy_soft\s+2/2", text)
-
-
-@pytest.fixture
-def ray_head(tmp_path, monkeypatch):
-    """A Ray cluster of one node, as `ray start --head` makes one (docs/campaigns.md): its address,
-    once it answers; its token in this test's environment (subprocesses inherit it)."""
-    with LocalCluster(tmp_path / "cluster", [Node(cpus=2)]) as cluster:
-        monkeypatch.setenv("RAY_AUTH_TOKEN_PATH", cluster.env["RAY_AUTH_TOKEN_PATH"])
-        yield cluster.address
-
-
-def test_a_fault_variant_on_a_ray_cluster_reaches_every_run_and_its_report(tmp_path, ray_head):
-    """Joined to a running cluster (`--address`), a variant's faults go to each of its runs (`hil run
-    --fault`), are recorded, and move the measurement they should: extra gyro noise makes the
-    balancing wheels buzz past their limit."""
-    c = load_campaign(_file(tmp_path, """
-plans: [ground_recovery]
-seeds: [1]
-variants:
-  nominal: {}
-  noisy_gyro:
-    faults: [{fault: sensor, sensor: imu, kind: noise, value: 0.05, at_s: 3}]
-"""))
-    out = tmp_path / "out"
-    done = subprocess.run([str(HIL), "campaign", str(c.source), "--out", str(out), "--address", ray_head], cwd=ROOT,
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    port = ray_head.rpartition(":")[2]  # not a Ray of its own (Ray names the node by its own address)
-    assert re.search(rf"Connecting to existing Ray cluster at address: [\d.]+:{port}\b", done.stderr), done.stderr
-    summary = json.loads((out / "campaign.json").read_text())
-    by = {g["variant"]: {m["name"]: m for m in g["measurements"]} for g in summary["groups"]}
-    buzz = "wheel_torque_buzz_rms_nm"
-    assert by["nominal"][buzz]["within"] == 1.0 and by["noisy_gyro"][buzz]["within"] == 0.0
-    assert by["noisy_gyro"][buzz]["p50"] > 3 * by["nominal"][buzz]["p50"]
-    report = json.loads((out / "runs" / "noisy_gyro" / "ground_recovery" / "seed-1" / "report.json").read_text())
-    assert report["meta"]["faults"] == [{"fault": "sensor", "sensor": "imu", "kind": "noise", "value": 0.05, "at_s": 3}]
-    from hil.record.runfile import read_run
-    run = read_run(report["plans"][0]["artifacts"]["mcap"])
-    started = [e for e in run.events if e.get("event") == "fault" and e.get("phase") == "start"]
-    assert [(e["sensor"], e["kind"], round(e["time_s"], 3)) for e in started] == [("imu", "noise", 3.0)]
-    assert "fault {" in (out / "campaign.html").read_text()
 
 
 def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
@@ -273,19 +234,6 @@ def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
     from hil.targets.registry import make_target
     t = make_target(fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}), Path("/tmp"))
     assert t.params["EKF2_NOAID_TOUT"] == "2000000"  # PX4's integer, as PX4_PARAM_EKF2_NOAID_TOUT
-
-
-def test_joining_a_cluster_without_its_token_fails_in_one_line_naming_where_ray_looks(tmp_path, ray_head):
-    c = _file(tmp_path, "plans: [ground_recovery]\nseeds: [1]\nvariants: {nominal: {}}\n")
-    home = tmp_path / "another-machine"
-    home.mkdir()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")} | {"HOME": str(home)}
-    done = subprocess.run([str(HIL), "campaign", str(c), "--out", str(tmp_path / "out"), "--address", ray_head],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
-    assert done.returncode == 2, done.stdout[-1000:] + done.stderr[-1000:]
-    [line] = [x for x in done.stderr.splitlines() if x.startswith("hil:")]
-    assert "asks for its token" in line and "ray get-auth-token" in line
-    assert f"{home}/.ray/auth_token (no such file)" in line and "RAY_AUTH_TOKEN_PATH unset" in line
 
 
 @pytest.fixture
@@ -304,7 +252,55 @@ def _records(out: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
 
 
+def _a_client_without_the_token_is_refused_in_one_line(tmp_path: Path, address: str) -> None:
+    c = _file(tmp_path, "plans: [ground_recovery]\nseeds: [1]\nvariants: {nominal: {}}\n", "no-token.yaml")
+    home = tmp_path / "another-machine"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")} | {"HOME": str(home)}
+    done = subprocess.run([str(HIL), "campaign", str(c), "--out", str(tmp_path / "no-token"), "--address", address],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 2, done.stdout[-1000:] + done.stderr[-1000:]
+    [line] = [x for x in done.stderr.splitlines() if x.startswith("hil:")]
+    assert "asks for its token" in line and "ray get-auth-token" in line
+    assert f"{home}/.ray/auth_token (no such file)" in line and "RAY_AUTH_TOKEN_PATH unset" in line
+
+
+def _a_fault_variant_reaches_every_run_and_its_report(tmp_path: Path, address: str, env: dict[str, str]) -> None:
+    """Joined to a running cluster (`--address`), a variant's faults go to each of its runs (`hil run
+    --fault`), are recorded, and move the measurement they should: extra gyro noise makes the
+    balancing wheels buzz past their limit."""
+    c = load_campaign(_file(tmp_path, """
+plans: [ground_recovery]
+seeds: [1]
+variants:
+  nominal: {}
+  noisy_gyro:
+    faults: [{fault: sensor, sensor: imu, kind: noise, value: 0.05, at_s: 3}]
+""", "faults.yaml"))
+    out = tmp_path / "faults"
+    done = subprocess.run([str(HIL), "campaign", str(c.source), "--out", str(out), "--address", address], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    port = address.rpartition(":")[2]  # not a Ray of its own (Ray names the node by its own address)
+    assert re.search(rf"Connecting to existing Ray cluster at address: [\d.]+:{port}\b", done.stderr), done.stderr
+    summary = json.loads((out / "campaign.json").read_text())
+    by = {g["variant"]: {m["name"]: m for m in g["measurements"]} for g in summary["groups"]}
+    buzz = "wheel_torque_buzz_rms_nm"
+    assert by["nominal"][buzz]["within"] == 1.0 and by["noisy_gyro"][buzz]["within"] == 0.0
+    assert by["noisy_gyro"][buzz]["p50"] > 3 * by["nominal"][buzz]["p50"]
+    report = json.loads((out / "runs" / "noisy_gyro" / "ground_recovery" / "seed-1" / "report.json").read_text())
+    assert report["meta"]["faults"] == [{"fault": "sensor", "sensor": "imu", "kind": "noise", "value": 0.05, "at_s": 3}]
+    run = read_run(report["plans"][0]["artifacts"]["mcap"])
+    started = [e for e in run.events if e.get("event") == "fault" and e.get("phase") == "start"]
+    assert [(e["sensor"], e["kind"], round(e["time_s"], 3)) for e in started] == [("imu", "noise", 3.0)]
+    assert "fault {" in (out / "campaign.html").read_text()
+
+
 def test_a_campaign_across_two_nodes_needs_no_shared_scratch_and_survives_losing_one(tmp_path, two_nodes):
+    """One cluster for three things, since a Ray cluster takes about 10 s to start: a client without
+    its token is refused; a fault variant reaches its runs; then the two-node campaign."""
+    _a_client_without_the_token_is_refused_in_one_line(tmp_path, two_nodes["address"])
+    _a_fault_variant_reaches_every_run_and_its_report(tmp_path, two_nodes["address"], two_nodes["env"])
     c = _file(tmp_path, """
 name: two_nodes
 plans: [mode_switch_rules, faults_can_node_lost]

@@ -17,8 +17,9 @@ from mcap.reader import make_reader
 from pymavlink.dialects.v20 import common as mavlink
 
 from hil.bench.bench import FcLinkError
+from hil.bench.config import BenchConfig
 
-from conftest import ground_scenario
+from conftest import LENIENT_STALL_S, ground_scenario
 
 
 def _mavlink_types(mcap_path, topic):
@@ -143,10 +144,12 @@ def test_a_stalled_fc_in_real_time_is_detected_within_100_ms_of_sim_time(make_be
     """SIGSTOP the emulated FC mid-run on the wall clock: the bench fails within its stall
     limit, naming the link and the last frame, and the recording closes. A machine pause just
     before (pause_s) changes nothing: the bench does not catch up with a burst of periods."""
-    b = make_bench(f"stall{pause_s}", fc="loopback:realtime")
+    # lenient while standing up: an FC starved for 0.1 s by a loaded machine is no stall to find here
+    b = make_bench(f"stall{pause_s}", fc="loopback:realtime", stall_timeout_s=LENIENT_STALL_S)
     ground_scenario(b, 0.5)
     if pause_s:
         _machine_pause(b, pause_s)
+    b.config.stall_timeout_s = BenchConfig.stall_timeout_s  # the bench's own limit, from the stop on
     t_stop = b.physics.time_s
     os.kill(b.target.proc.pid, signal.SIGSTOP)
     try:
@@ -165,7 +168,6 @@ def test_a_machine_pause_longer_than_the_stall_limit_is_not_a_stall(make_bench):
     so that an FC starved by a loaded machine is not taken for a stalled one; its own HIL-lost
     failsafe is set past the pause): the FC answered everything the bench wrote, so the run
     goes on, and the deadlines the pause passed by are counted as missed."""
-    from conftest import LENIENT_STALL_S
     b = make_bench("pause", fc="loopback:realtime,FS_HIL_TIMEOUT=5", stall_timeout_s=LENIENT_STALL_S)
     ground_scenario(b, 0.5)
     missed = b.pacing.missed_deadlines

@@ -25,7 +25,7 @@ NATIVE_STAMP = VENV / ".native-hash"
 WHEELS = VENV / "native-wheel"      # the native core's wheel, built here, then installed
 # a test peer, installed without its map/video dependencies (hundreds of MB the console never imports)
 MAVPROXY = ["MAVProxy==1.8.75", "defusedxml>=0.7.1", "pynmeagps"]
-PYCACHE = VENV / "pycache"          # every process's bytecode, ours and site-packages' (PYTHONPYCACHEPREFIX)
+PYCACHE = VENV / "pycache"          # every process's bytecode, ours and site-packages' (sys.pycache_prefix)
 
 
 def sh(*cmd: str | Path) -> None:
@@ -39,12 +39,17 @@ def uv(*args: str | Path) -> list[str]:
 
 
 def bytecode_in_venv() -> None:
-    """Bytecode for everything dev.py starts goes to .venv/pycache, compiled once on first import.
-    The installs then skip compiling every module of every package (23 s of pip's 65 s here),
-    and a machine that sets PYTHONDONTWRITEBYTECODE (this one's CI does) no longer compiles our
-    own code again in each of the few hundred processes a test run starts."""
-    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
-    os.environ["PYTHONPYCACHEPREFIX"] = str(PYCACHE)
+    """Every process of the venv keeps its bytecode in .venv/pycache, compiled once on first import,
+    through a .pth file that site.py runs at each start (so `hil`, the tests and Ray's workers
+    alike). The install then compiles nothing (23 s of pip's 65 s here), and a machine that sets
+    PYTHONDONTWRITEBYTECODE (this one's CI does) no longer compiles our code again in each of the
+    few hundred processes a test run starts."""
+    purelib = subprocess.run([str(BIN / "python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                             capture_output=True, text=True, check=True).stdout.strip()
+    line = f"import sys; sys.pycache_prefix = {str(PYCACHE)!r}; sys.dont_write_bytecode = False\n"
+    pth = Path(purelib) / "_venv_bytecode.pth"
+    if not pth.exists() or pth.read_text() != line:
+        pth.write_text(line)
 
 
 def setup() -> None:
@@ -55,6 +60,7 @@ def setup() -> None:
             # Debian's python3 without python3-venv: virtualenv from pip does the same job
             sh(sys.executable, "-m", "pip", "install", "--user", "virtualenv")
             sh(sys.executable, "-m", "virtualenv", VENV)
+    bytecode_in_venv()
     if not (BIN / "uv").exists():
         sh(BIN / "python", "-m", "pip", "install", "-q", "uv>=0.5")
     pyproject = ROOT / "pyproject.toml"
@@ -95,7 +101,6 @@ def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("run", "firmware", "test", "bench", "setup"):
         print(__doc__.strip())
         return 2
-    bytecode_in_venv()
     setup()
     cmd, rest = argv[0], argv[1:]
     try:

@@ -1,6 +1,7 @@
 """The emulated FC's failsafes, on its own (no bench): a silent GCS and a critical battery."""
 import math
 
+import hil_core
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -85,17 +86,14 @@ def test_real_time_fc_disarms_when_its_sensor_stream_stops(make_bench):
     t0 = b.physics.time_s
     b.inject(LinkFault("hil", LinkFaults(blackout_from_s=t0, blackout_until_s=t0 + 1.5, directions=("tx",))))
     n = len(b.vehicle.status_texts)
-    passed = b.pacing.passed_deadlines
+    written_ns = b.pacing.last_written_ns  # the latest HIL_SENSOR the FC can have had (or one more, queued)
     took = b.run_until(lambda: not b.vehicle.armed, 1.5, "the FC disarming")
+    wall_s = (hil_core.monotonic_ns() - written_ns) * 1e-9
     assert any("HIL sensors lost" in t for t in b.vehicle.status_texts[n:])
     timeout = PARAM_DEFS["FS_HIL_TIMEOUT"][0]  # wall time
-    # in real time sim time follows the wall clock, but for the deadlines the pacing passed by
-    # after a pause of the machine: add them back to compare with the FC's wall-time timer
-    period = b.physics.control_period_s
-    wall_s = took + (b.pacing.passed_deadlines - passed) * period
-    # the FC's timer runs from the last HIL_SENSOR it got, written a period before the blackout,
-    # and the bench prepares each period up to a period ahead of its deadline
-    assert timeout - 2 * period <= wall_s and took <= timeout + 0.2, (took, wall_s)
+    # the FC's timer runs on its wall clock from the last HIL_SENSOR it read, which was written no
+    # earlier than that: measured on the same clock, whatever the bench's sim time lagged under load
+    assert timeout <= wall_s and took <= timeout + 0.2, (took, wall_s)
 
 
 def test_a_stuck_or_silent_imu_disarms_and_other_sensors_are_reported():

@@ -95,6 +95,7 @@ class RealtimePacing(Pacing):
         self.replies = 0                  # HIL_ACTUATOR_CONTROLS taken
         self.free_periods = 0             # periods before the FC's first reply, while `booting`
         self._sent_ns: dict[int, int] = {}  # time_usec -> when its frames were written
+        self.last_written_ns = 0
         # stall detection: since when the FC has left frames unanswered. It starts at the first
         # write after the last reply, so a pause of the bench itself (nothing written) is no stall
         self._unanswered_since: float | None = None
@@ -171,6 +172,7 @@ class RealtimePacing(Pacing):
         if not fc_up:
             return list(NO_CONTROLS)
         self._sent_ns[t_us] = written_ns
+        self.last_written_ns = written_ns  # hil_core.monotonic_ns of the latest HIL frame written
         if self._unanswered_since is None:
             self._unanswered_since = written_ns * 1e-9
         return self._latest(t_us)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+
 def add_view_args(p: argparse.ArgumentParser) -> None:
     """--view, --view-url, --view-serve: watch the run live in Rerun (hil/inspect/live.py)."""
     g = p.add_mutually_exclusive_group()

@@ -13,6 +13,7 @@ from hil.cli.bench_view import format_view_ab, run_view_ab
 from hil.inspect.live import check_viewer
 from hil.targets.registry import make_target
 
+
 def cmd_bench(args: argparse.Namespace) -> int:
     kw = {"vehicle_path": Path(args.vehicle)} if args.vehicle else {}
     if args.campaign:

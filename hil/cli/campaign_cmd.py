@@ -8,6 +8,7 @@ from pathlib import Path
 from hil.campaign.model import load_campaign
 from hil.campaign.runner import run_campaign
 
+
 def cmd_campaign(args: argparse.Namespace) -> int:
     c = load_campaign(args.campaign, plans=args.plans, seeds=args.seeds)
     out = Path(args.resume or args.out)

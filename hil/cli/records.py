@@ -12,6 +12,7 @@ from hil.plans.paper_table import main_paper_table
 from hil.record.tlog import scenario_from_tlog
 from hil.scenario.replay import replay_recording, replay_scenario
 
+
 def cmd_view(args: argparse.Namespace) -> int:
     if not Path(args.mcap).is_file():
         print(f"hil view: {args.mcap}: no such file", file=sys.stderr)

@@ -13,6 +13,7 @@ from hil.cli.args import view_spec
 from hil.inspect.live import check_viewer
 from hil.plans.files import PLAN_DIR, PROJECT_PLANS, resolve_plans
 
+
 def _exit_with_parent() -> None:
     """A campaign's run (hil/campaign/runner.py): SIGTERM when the worker that started it dies, checked
     against a parent that died before the request, and SIGTERM as Ctrl-C, so the plan's teardown

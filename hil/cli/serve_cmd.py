@@ -11,6 +11,7 @@ from hil.cli.args import view_spec
 from hil.cli.serve import ServeConfig, serve
 from hil.inspect.live import check_viewer
 
+
 def _serve_config(args: argparse.Namespace, fc: str):
     return ServeConfig(fc=fc, out_dir=Path(args.out), gcs_url=getattr(args, "gcs", ServeConfig.gcs_url),
                        api_url=getattr(args, "api", ServeConfig.api_url), seed=args.seed,

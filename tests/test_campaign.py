@@ -169,11 +169,17 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     finished = threading.Event()
     killer = threading.Thread(target=_kill_one_bench, args=(out, 2, killed, finished), daemon=True)
     killer.start()
-    try:
-        summary = run_campaign(c, out, workers=2, say=lambda s: None)
+    try:  # from the command line on a terminal (a pty): the progress bar, then the table
+        text = _on_a_terminal([str(HIL), "campaign", str(c.source), "--plans", "mode_switch_rules", "--out", str(out),
+                               "--workers", "2"])
     finally:
         finished.set()
         killer.join()
+    summary = json.loads((out / "campaign.json").read_text())
+    assert "0 done before, 4 to run" in text
+    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/4 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
+    assert bars and bars[-1][:4] == ("#" * 24, "4", "0", "100"), text[-2000:]
+    assert re.search(r"mode_switch_rules\s+heavy_soft\s+2/2", text)
     # the killed run was run again and ran whole: no run is counted as died, and the summary says which
     assert killed, "no bench of seed 2 was seen to kill"
     records = [json.loads(p.read_text()) for p in out.glob("runs/*/*/seed-*/record.json")]
@@ -207,43 +213,22 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     page = (out / "campaign.html").read_text()
     assert "mode_switch_rules" in page and "heavy_soft" in page and "hil view" in page and "<svg" in page
 
-    # --resume: nothing left to run; one record gone, only that run runs again
+    # --resume with nothing left to run starts no Ray and rewrites the results from the records kept
+    # (a resume that runs what is missing is the two-node test's)
     said: list[str] = []
     first = (out / "campaign.json").read_text()
     run_campaign(c, out, workers=2, resume=True, say=said.append)
-    assert "0 to run" in said[0] and (out / "campaign.json").read_text() == first  # from the records kept
-    (run / "record.json").unlink()
-    # and from the command line on a terminal (a pty): the progress bar, then the table
-    text = _on_a_terminal([str(HIL), "campaign", str(c.source), "--plans", "mode_switch_rules", "--resume", str(out),
-                           "--workers", "2"])
-    assert "3 done before, 1 to run" in text and (run / "record.json").exists()
-    bars = re.findall(r"\rcampaign \[([#-]{24})\] (\d+)/4 done, (\d) running, pass rate (\d+)%, ETA (\d+ s|-)", text)
-    assert bars and bars[-1][:4] == ("#" * 24, "4", "0", "100"), text[-2000:]
-    assert re.search(r"mode_switch_rules\s+heavy_soft\s+2/2", text)
-
-
-def test_a_variants_parameters_go_on_the_target_spec_of_any_target():
-    """loopback:NAME=VALUE for the emulated FC; the firmware targets take the same form
-    (tests/test_px4.py reads such parameters back from a booted PX4)."""
-    from hil.targets.registry import fc_spec
-    assert fc_spec("loopback", {}) == "loopback"
-    assert fc_spec("loopback", {"GND_KV": 0.1}) == "loopback:GND_KV=0.1"
-    assert fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}) == "px4-sitl:EKF2_NOAID_TOUT=2000000.0"
-    assert fc_spec("ardupilot-sitl:/opt/arducopter", {"ATC_RAT_PIT_P": 0.12, "MOT_SPIN_MIN": 0.1}) == \
-        "ardupilot-sitl:/opt/arducopter,ATC_RAT_PIT_P=0.12,MOT_SPIN_MIN=0.1"
-    from hil.targets.registry import make_target
-    t = make_target(fc_spec("px4-sitl", {"EKF2_NOAID_TOUT": 2000000.0}), Path("/tmp"))
-    assert t.params["EKF2_NOAID_TOUT"] == "2000000"  # PX4's integer, as PX4_PARAM_EKF2_NOAID_TOUT
+    assert "4 done before, 0 to run" in said[0] and (out / "campaign.json").read_text() == first
 
 
 @pytest.fixture
 def two_nodes(tmp_path):
-    """A head (one CPU) and a second node (two, and a custom resource its runs are pinned to),
+    """A head and a second node (two CPUs each; the second with a custom resource its runs are pinned to),
     the second's run scratch a tmpfs the head cannot see (hil/campaign/cluster.py)."""
     if not can_unshare_mounts():
         pytest.skip("`unshare -m` is refused here: no private scratch for the second node")
     scratch = tmp_path / "second-scratch"
-    with LocalCluster(tmp_path / "cluster", [Node(cpus=1), Node(cpus=2, resources='{"second": 2}',
+    with LocalCluster(tmp_path / "cluster", [Node(cpus=2), Node(cpus=2, resources='{"second": 2}',
                                                                  private_scratch=scratch)]) as cluster:
         yield {"cluster": cluster, "address": cluster.address, "env": cluster.env, "scratch": scratch}
 

@@ -5,7 +5,8 @@ install uv; uv installs the rest).
     python3 dev.py run       # the main job: the default loopback suite (every plan), under runs/loopback
     python3 dev.py test      # the unit and integration tests (tests/); pytest arguments pass through
     python3 dev.py firmware  # the plans on real firmware: ArduPilot SITL (JSON, DroneCAN), PX4 SITL, PX4 HITL
-    python3 dev.py bench  # hil bench: real-time factors and the per-period breakdown
+    python3 dev.py bench     # hil bench: real-time factors and the per-period breakdown
+    python3 dev.py setup     # the set-up alone, which each command above does first (and skips when done)
 """
 from __future__ import annotations
 

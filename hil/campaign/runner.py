@@ -129,6 +129,14 @@ def _run_bench(spec: RunSpec, variant: Variant, fc: str, out: Path) -> dict:
     # the bench exits with its worker (a Ray worker is killed with SIGKILL on Ctrl-C): hil.cli sets
     # PR_SET_PDEATHSIG in the new process and turns the SIGTERM into the plan's teardown
     env = dict(os.environ, HIL_EXIT_WITH_PARENT=str(os.getpid()))
+    # Ray runs its workers at nice 15, and a bench and its FC at nice 15 crawl behind anything
+    # else on the machine (50x slower beside two busy loops, its imports too): the worker goes
+    # back to the usual priority before it starts the run, where the machine allows it (root,
+    # CAP_SYS_NICE, RLIMIT_NICE), so the run starts there
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, 0)
+    except PermissionError:
+        pass
     t0 = time.monotonic()
     with open(out / "run.log", "wb") as log:
         try:

@@ -24,14 +24,6 @@ def _exit_with_parent() -> None:
     ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     if os.getppid() != int(parent):
         raise SystemExit(130)
-    # Ray runs its workers at nice 15, and a lockstep bench and its FC at nice 15 crawl behind
-    # anything else on the machine (50x slower beside two busy loops): back to the usual
-    # priority, where the machine allows it (root, CAP_SYS_NICE, RLIMIT_NICE)
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, 0)
-    except PermissionError:
-        pass
-
     def as_ctrl_c(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 

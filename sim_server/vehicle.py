@@ -365,14 +365,9 @@ def read_toml(path: str | Path) -> dict:
         raise ConfigError(path, "<syntax>", str(exc)) from None
 
 
-def read_vehicle_table(path: str | Path = DEFAULT_VEHICLE) -> dict:
-    """A vehicle file's TOML tables, unchecked (to change a field and check the result)."""
-    return read_toml(path)
-
-
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
     """Load and check a vehicle file."""
-    return vehicle_from_table(read_vehicle_table(path), Path(path))
+    return vehicle_from_table(read_toml(path), Path(path))
 
 
 def vehicle_from_table(raw: dict, path: Path) -> VehicleParams:

@@ -16,7 +16,7 @@ from typing import Any, Iterable
 import yaml
 
 from ci.params import PARAM_DEFS
-from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, read_vehicle_table, vehicle_from_table
+from sim_server.vehicle import DEFAULT_VEHICLE, ConfigError, read_toml, vehicle_from_table
 
 from hil.bench.faults import fault_from_spec
 from hil.plans.files import resolve_plans
@@ -164,7 +164,7 @@ def load_campaign(path: str | Path, plans: str | None = None, seeds: str | None 
         raise CampaignError(path, "fc", f"{fc!r} runs on the wall clock: a campaign's runs must be repeatable "
                                         f"(lockstep targets: loopback, ardupilot-sitl, px4-sitl)")
     emulated = isinstance(target, LoopbackFc)  # its parameters are known here (ci/params.py)
-    base = read_vehicle_table(DEFAULT_VEHICLE)
+    base = read_toml(DEFAULT_VEHICLE)
     variants = []
     for name, body in raw["variants"].items():
         where = f"variants.{name}"

@@ -37,7 +37,7 @@ from typing import Callable, ClassVar
 
 import tomli_w
 
-from sim_server.vehicle import DEFAULT_VEHICLE, read_vehicle_table
+from sim_server.vehicle import DEFAULT_VEHICLE, read_toml
 
 from hil.campaign.model import Campaign, RunSpec, Variant, vehicle_overrides
 from hil.campaign.report import write_results
@@ -120,7 +120,7 @@ def _node_id() -> str:
 
 def _run_bench(spec: RunSpec, variant: Variant, fc: str, out: Path) -> dict:
     vehicle = out / "vehicle.toml"
-    vehicle.write_text(tomli_w.dumps(vehicle_overrides(read_vehicle_table(DEFAULT_VEHICLE), variant.vehicle, "vehicle")))
+    vehicle.write_text(tomli_w.dumps(vehicle_overrides(read_toml(DEFAULT_VEHICLE), variant.vehicle, "vehicle")))
     cmd = [sys.executable, "-m", "hil.cli", "run", spec.plan, "--fc", fc_spec(fc, variant.params),
            "--seed", str(spec.seed), "--vehicle", str(vehicle), "--out", str(out),
            "--no-traces"]  # the worst runs get theirs at the end

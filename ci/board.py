@@ -158,9 +158,9 @@ def run(link_url: str, gcs_urls: list[str], params: ParamStore, stats_path: Path
                     _gcs_send(g, out, lockstep)  # before the HIL reply: the bench reads it after that reply
             tc = time.perf_counter()
             if can_bus is not None:
-                send_frames(can_bus, [f for node in fc.can.take_info_requests()  # GetNodeInfo to each new node
-                                      for f in can_codec.encode_service(dc.uavcan.protocol.GetNodeInfo.Request(), node,
-                                                                        request=True)])
+                send_frames(can_bus, [f for node in fc.can.take_info_requests()  # GetNodeInfo (empty) to each new node
+                                      for f in can_codec.encode_service_bytes(dc.DTID_GET_NODE_INFO, b"", node,
+                                                                              request=True)])
                 can_codec.send(can_bus, can_out)  # before the HIL reply: the bench reads CAN after that reply
             can_s += time.perf_counter() - tc
             t1 = time.perf_counter()

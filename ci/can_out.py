@@ -69,8 +69,10 @@ class CanActuatorOutput:
         """Track nodes; returns a line to report when a node has told its name."""
         if r.service:
             if not r.request and r.data_type_id == dc.DTID_GET_NODE_INFO and r.dest_node_id == int(self.p.CAN_NODE):
-                name = r.payload.name
-                name = name if isinstance(name, str) else bytes(name).decode(errors="replace")
+                try:
+                    name = dc.node_info_name(r.payload)
+                except ValueError as exc:
+                    return f"CAN node {r.source_node_id}: {exc}"
                 self.names[r.source_node_id] = name
                 return f"CAN node {r.source_node_id}: {name}"
             return None

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import can
 
 from bridges.can import dronecan_codec as dc
+from bridges.can.dsdl_codec import DsdlCodec, uavcan
 from bridges.can.bus import send_frames
 
 from sim_server.actuators import Output
@@ -76,7 +77,7 @@ class CanTimeout(RuntimeError):
 @dataclass
 class _Node:
     spec: NodeSpec
-    codec: dc.DroneCanCodec
+    codec: DsdlCodec
     status_period_us: int         # its status (actuator.Status, esc.Status) or sensor messages
     silent: bool = False
     next_status_us: int = 0
@@ -126,7 +127,7 @@ class CanNodes:
         self.real = {n.node_id: n for n in nodes if n.name in real}
         self.measured_tilt_rad: dict[int, float] = {}   # side (0 left, 1 right) -> angle reported by a real node
         actuator_period_us = round(1e6 / params.can.status_rate_hz)
-        self.nodes = [_Node(n, dc.DroneCanCodec(n.node_id), round(1e6 / n.rate_hz) if n.rate_hz else actuator_period_us,
+        self.nodes = [_Node(n, DsdlCodec(n.node_id), round(1e6 / n.rate_hz) if n.rate_hz else actuator_period_us,
                             dna=DnaAllocatee(unique_id(n.name)) if n.node_id == 0 else None)
                       for n in nodes if n.name not in real]
         self.rx = dc.DroneCanCodec(0)          # decoding side, shared by all emulated nodes
@@ -281,7 +282,7 @@ class CanNodes:
     def _answer_node_info(self, r: dc.Received, t_us: int) -> None:
         for n in self.nodes:
             if n.spec.node_id == r.dest_node_id and self._talks(n):
-                resp = dc.uavcan.protocol.GetNodeInfo.Response()
+                resp = uavcan.protocol.GetNodeInfo.Response()
                 name = f"doublebee.{n.spec.name}"
                 resp.name = name
                 resp.status.uptime_sec = (t_us - n.boot_us) // 1_000_000
@@ -346,7 +347,7 @@ class CanNodes:
         for n in self.nodes:
             if n.dna is not None and self._up(n) and (node_id := n.dna.on_allocation(payload, t_us)) is not None:
                 n.spec = dataclasses.replace(n.spec, node_id=node_id)
-                n.codec = dc.DroneCanCodec(node_id)
+                n.codec = DsdlCodec(node_id)
                 n.next_node_status_us = n.next_status_us = t_us
 
     def _watchdog(self, t_us: int) -> None:

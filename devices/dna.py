@@ -17,7 +17,7 @@ import can
 import dronecan
 from dronecan.transport import bits_from_bytes
 
-from bridges.can.dronecan_codec import dsdl_bytes
+from bridges.can.dsdl_codec import dsdl_bytes
 
 Allocation = dronecan.uavcan.protocol.dynamic_node_id.Allocation
 DTID_ALLOCATION = 1

@@ -11,6 +11,7 @@ import pytest
 from dronecan.transport import Frame, Transfer
 
 from bridges.can import dronecan_codec as dc
+from bridges.can.dsdl_codec import dsdl_bytes
 from devices.can_nodes import CanNodes
 from devices.node_map import load_node_map
 from devices.sensor_nodes import UTC_EPOCH_US, SensorSource
@@ -179,12 +180,12 @@ def test_a_node_without_an_id_asks_for_one_in_three_anonymous_parts():
         parts.append(bytes(msg.unique_id))
         answer = uavcan.protocol.dynamic_node_id.Allocation(node_id=125 if echoed == 16 else 0,
                                                              unique_id=list(uid[:echoed]))
-        got = node.on_allocation(dc.dsdl_bytes(answer), t)
+        got = node.on_allocation(dsdl_bytes(answer), t)
         t += 20_000
     assert parts == [uid[:6], uid[6:12], uid[12:]] and got == 125 and node.node_id == 125
     other = DnaAllocatee(uid)
     other.frames(1_000_000)
-    assert other.on_allocation(dc.dsdl_bytes(uavcan.protocol.dynamic_node_id.Allocation(unique_id=list(b"another")),
+    assert other.on_allocation(dsdl_bytes(uavcan.protocol.dynamic_node_id.Allocation(unique_id=list(b"another")),
                                               ), 1_000_000) is None
     assert other.confirmed == 0 and other.frames(1_100_000) == []  # another node's echo: it waits, then starts over
 

@@ -11,7 +11,8 @@ import pytest
 from dronecan.transport import Frame, Transfer, TransferError, f16_from_f32, f32_from_f16
 from hypothesis import given, settings, strategies as st
 
-from bridges.can import dronecan_codec as dc
+from bridges.can import dronecan_codec as dc, dsdl_table
+from bridges.can.dsdl_codec import DsdlCodec, dsdl_bytes
 
 uavcan = dronecan.uavcan
 f16 = st.floats(width=32, allow_nan=False) | st.sampled_from([0.0, -0.0, 1e-8, 6.1e-5, 65504.0, 65520.0, 1e9, -1e9,
@@ -177,14 +178,42 @@ def test_get_node_info_service_frames_match_dronecan():
     resp = uavcan.protocol.GetNodeInfo.Response()
     resp.name = "doublebee.tilt_left"
     resp.status.uptime_sec = 12
-    ours = dc.DroneCanCodec(11).encode_service(resp, 10, request=False, transfer_id=5)
+    ours = DsdlCodec(11).encode_service(resp, 10, request=False, transfer_id=5)
     t = Transfer(transfer_id=5, source_node_id=11, dest_node_id=10, payload=resp, transfer_priority=16,
                  service_not_message=True, request_not_response=False)
     assert [(m.arbitration_id, bytes(m.data)) for m in ours] == [(f.message_id, bytes(f.bytes)) for f in t.to_frames()]
-    dec = dc.DroneCanCodec(10)
+    dec, raw_dec = DsdlCodec(10), dc.DroneCanCodec(10)
     got = [dec.feed(m) for m in ours][-1]
     assert got.service and not got.request and got.dest_node_id == 10 and got.source_node_id == 11
     assert bytes(got.payload.name).decode() == "doublebee.tilt_left" and got.payload.status.uptime_sec == 12
+    # without dronecan (the emulated FC's codec): the same transfer, its DSDL bytes, and the name in them
+    raw = [raw_dec.feed(m) for m in ours][-1]
+    assert raw.payload == dsdl_bytes(resp) and dc.node_info_name(raw.payload) == "doublebee.tilt_left"
+    request = dc.DroneCanCodec(10).encode_service_bytes(dc.DTID_GET_NODE_INFO, b"", 11, request=True)
+    t = Transfer(transfer_id=0, source_node_id=10, dest_node_id=11, payload=uavcan.protocol.GetNodeInfo.Request(),
+                 transfer_priority=16, service_not_message=True, request_not_response=True)
+    assert [(m.arbitration_id, bytes(m.data)) for m in request] == [(f.message_id, bytes(f.bytes)) for f in t.to_frames()]
+
+
+@settings(max_examples=60, deadline=None)
+@given(name=st.text(st.characters(codec="ascii"), max_size=80), cert=st.binary(max_size=255),
+       uid=st.binary(min_size=16, max_size=16), commit=st.integers(0, 2**32 - 1), uptime=st.integers(0, 2**32 - 1))
+def test_the_node_name_read_without_dronecan_is_the_one_dronecan_packed(name, cert, uid, commit, uptime):
+    resp = uavcan.protocol.GetNodeInfo.Response()
+    resp.name, resp.status.uptime_sec, resp.software_version.vcs_commit = name, uptime, commit
+    resp.hardware_version.unique_id, resp.hardware_version.certificate_of_authenticity = list(uid), list(cert)
+    payload = dsdl_bytes(resp)
+    assert dc.node_info_name(payload) == name
+    with pytest.raises(ValueError, match="ends before its name"):
+        dc.node_info_name(payload[:40 + len(cert)])
+
+
+def test_the_dsdl_table_is_the_installed_dronecans():
+    """bridges/can/dsdl_table.py stands in for `import dronecan` where only names and CRCs are
+    wanted; `python -m bridges.can.dsdl_table` writes it again if this fails after an upgrade."""
+    assert dsdl_table.TYPES == dsdl_table.from_dronecan()
+    assert dc.type_name(1030) == "uavcan.equipment.esc.RawCommand" and dc.type_name(1, service=True) == \
+        "uavcan.protocol.GetNodeInfo" and dc.type_name(30000) == "30000"
 
 
 def test_an_unknown_type_and_an_error_frame_are_counted():

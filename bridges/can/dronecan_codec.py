@@ -4,11 +4,13 @@ The period's hot transfers (NodeStatus, actuator.ArrayCommand, actuator.Status,
 esc.RawCommand, esc.Status) are encoded and reassembled by `hil_core` (native/src/dronecan.rs):
 framing, transfer IDs, the multi-frame CRC, bad frames and CRC failures counted and skipped,
 lost transfers from transfer-ID gaps. Their payloads are the native classes re-exported here.
-Other types (the GetNodeInfo service) are framed natively too, with their DSDL packed and
-unpacked by the `dronecan` package, which is also the reference the native codec is tested
-against (tests/test_native_dronecan.py). python-can stays the transport, for its breadth of
-real adapters; `dronecan`'s own python-can driver is not used (it calls `flush_tx_buffer`,
-which most python-can buses lack, and passes a timeout in ms where python-can wants s).
+Every other type `dronecan` knows is framed natively too, its base CRC from `dsdl_table`; this
+codec hands its payload over as DSDL bytes. `dsdl_codec.DsdlCodec` packs and unpacks them with
+the `dronecan` package, which is also the reference the native codec is tested against
+(tests/test_native_dronecan.py). This module does not import `dronecan`, whose DSDL parse is
+most of an emulated FC's start. python-can stays the transport, for its breadth of real
+adapters; `dronecan`'s own python-can driver is not used (it calls `flush_tx_buffer`, which
+most python-can buses lack, and passes a timeout in ms where python-can wants s).
 """
 from __future__ import annotations
 
@@ -16,16 +18,12 @@ import time
 from typing import Any, Callable
 
 import can
-import dronecan
 import hil_core
-from dronecan.dsdl import CompoundType
-from dronecan.transport import bits_from_bytes, bytes_from_bits
 
 from .bus import send_frames
+from .dsdl_table import TYPES
 from .hub import HubBus
 from .hub_client import HubClientBus
-
-uavcan = dronecan.uavcan
 
 # the hot payloads (native)
 NodeStatus = hil_core.NodeStatus
@@ -45,18 +43,29 @@ DTID_RAW_COMMAND = hil_core.DTID_RAW_COMMAND
 DTID_ESC_STATUS = hil_core.DTID_ESC_STATUS
 DTID_GET_NODE_INFO = 1     # service
 
-# every other type dronecan knows is framed natively with its DSDL packed by the dronecan
-# package: (dtid, service) -> type. A real firmware's bus carries many (ArduPilot's arming
-# status, indications, node-ID allocation): their transfers reassemble and count as good.
-_COLD_TYPES = {(dtid, kind == CompoundType.KIND_SERVICE): t for (dtid, kind), t in dronecan.DATATYPES.items()
-               if isinstance(dtid, int)}
-_COLD_CRCS = {key: t.base_crc for key, t in _COLD_TYPES.items()}
+# the cold types' base CRCs, so that their multi-frame transfers reassemble and count as good:
+# a real firmware's bus carries many (ArduPilot's arming status, indications, node-ID allocation)
+_COLD_CRCS = {key: crc for key, (_, crc) in TYPES.items()}
 
 
 def type_name(data_type_id: int, service: bool = False) -> str:
     """A data type's DSDL name (uavcan.equipment.esc.RawCommand), or its number if unknown."""
-    t = _COLD_TYPES.get((data_type_id, service))
-    return t.full_name if t is not None else str(data_type_id)
+    t = TYPES.get((data_type_id, service))
+    return t[0] if t is not None else str(data_type_id)
+
+
+def node_info_name(payload: bytes) -> str:
+    """The node name in a GetNodeInfo response's DSDL bytes. Every field before it is whole
+    bytes: status (7), software_version (15), hardware_version's major, minor and unique_id
+    (18), then its certificate (a length byte and that many); the name is the rest (the tail
+    array takes no length on classic CAN). Checked against dronecan in tests."""
+    cert_len_at = 7 + 15 + 18
+    if len(payload) <= cert_len_at or len(payload) < cert_len_at + 1 + payload[cert_len_at]:
+        raise ValueError(f"a GetNodeInfo response of {len(payload)} bytes ends before its name")
+    name = payload[cert_len_at + 1 + payload[cert_len_at]:]
+    if len(name) > 80:
+        raise ValueError(f"a GetNodeInfo response's name of {len(name)} bytes is over 80")
+    return name.decode(errors="replace")
 
 
 # buses that frame and reassemble natively: a cycle's CAN is one call each way
@@ -74,11 +83,6 @@ def _frames(raw: list[tuple[int, bytes]]) -> list[can.Message]:
     return [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in raw]
 
 
-def dsdl_bytes(payload: Any) -> bytes:
-    """A dronecan CompoundValue's DSDL bytes (tail array optimisation on, as on classic CAN)."""
-    return bytes(bytes_from_bits(payload._pack(tao=True)))
-
-
 class DroneCanCodec:
     """Encode transfers from one node and reassemble transfers from any, counting problems."""
 
@@ -94,17 +98,15 @@ class DroneCanCodec:
         """One broadcast of a native payload -> python-can frames, transfer ID advanced."""
         return _frames(self._native.encode(payload))
 
-    def encode_dsdl(self, payload: Any) -> list[can.Message]:
-        """One broadcast of a dronecan CompoundValue (a sensor's message), transfer ID advanced."""
-        dt = dronecan.get_dronecan_data_type(payload)
-        return _frames(self._native.encode_raw(dt.default_dtid, dt.base_crc, dsdl_bytes(payload)))
+    def encode_bytes(self, data_type_id: int, payload: bytes) -> list[can.Message]:
+        """One broadcast of a type's DSDL bytes (any type in `dsdl_table`), transfer ID advanced."""
+        return _frames(self._native.encode_raw(data_type_id, self._crc(data_type_id, False), payload))
 
-    def encode_service(self, payload: Any, dest_node_id: int, request: bool,
-                       transfer_id: int | None = None) -> list[can.Message]:
+    def encode_service_bytes(self, data_type_id: int, payload: bytes, dest_node_id: int, request: bool,
+                             transfer_id: int | None = None) -> list[can.Message]:
         """A service request (transfer ID advanced) or response (echoing the request's ID) of a
-        dronecan CompoundValue (GetNodeInfo.Request(), .Response())."""
-        dt = dronecan.get_dronecan_data_type(payload)
-        return _frames(self._native.encode_service(dt.default_dtid, dt.base_crc, dsdl_bytes(payload),
+        service's DSDL bytes (GetNodeInfo's request is empty)."""
+        return _frames(self._native.encode_service(data_type_id, self._crc(data_type_id, True), payload,
                                                    dest_node_id, request, transfer_id))
 
     def feed(self, msg: can.Message) -> Received | None:
@@ -154,6 +156,13 @@ class DroneCanCodec:
         elif payloads:
             native(bus, self._native, payloads)
 
+    def _crc(self, data_type_id: int, service: bool) -> int:
+        crc = _COLD_CRCS.get((data_type_id, service))
+        if crc is None:
+            raise ValueError(f"no DroneCAN {'service' if service else 'message'} type {data_type_id} "
+                             "in bridges/can/dsdl_table.py")
+        return crc
+
     def _services(self, done: list[Received]) -> list[Received]:
         """Transfers reassembled natively, their service payloads decoded (the rare case)."""
         if not any(r.service for r in done):
@@ -161,18 +170,8 @@ class DroneCanCodec:
         return [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
 
     def _service(self, r: Received) -> Received | None:
-        """A service transfer's DSDL decoded by dronecan; None (counted) if it does not decode."""
-        value = _COLD_TYPES[(r.data_type_id, True)](_mode="request" if r.request else "response")
-        try:
-            value._unpack(bits_from_bytes(r.payload), True)
-        except (ValueError, IndexError) as exc:
-            self._native_error(f"service {r.data_type_id} from node {r.source_node_id}: {exc}")
-            return None
-        r.payload = value
+        """A service transfer as it came: its payload DSDL bytes (DsdlCodec decodes them)."""
         return r
-
-    def _native_error(self, text: str) -> None:
-        self._native.count_bad_transfer(text)
 
 
 # --- message builders -------------------------------------------------------------------

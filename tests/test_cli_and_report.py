@@ -1,8 +1,9 @@
-"""`hil run` end to end in a subprocess: exit codes, report.json, JUnit XML, MCAP per plan."""
+"""`hil run` end to end in a subprocess: exit codes, report.json and report.html, JUnit XML, MCAP per plan."""
 import json
 import subprocess
 import sys
 import textwrap
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -13,7 +14,7 @@ def _hil(*args, cwd=REPO):
                           timeout=300)
 
 
-def test_hil_run_ground_recovery_writes_report_and_mcap(tmp_path):
+def test_hil_run_ground_recovery_writes_report_junit_html_and_mcap(tmp_path):
     r = _hil("run", "test_plans/ground_recovery", "--fc", "loopback", "--out", str(tmp_path))
     assert r.returncode == 0, r.stdout + r.stderr
     report = json.loads((tmp_path / "report.json").read_text())
@@ -27,6 +28,16 @@ def test_hil_run_ground_recovery_writes_report_and_mcap(tmp_path):
     assert (tmp_path / "ground_recovery" / "run.mcap").stat().st_size > 10_000
     junit = (tmp_path / "junit.xml").read_text()
     assert "settle_time_s" in junit and 'failures="0"' in junit
+    # the run's report.html and the plan's, and the plan's own JUnit with each measurement a property
+    run = tmp_path / "ground_recovery"
+    for page in (tmp_path / "report.html", run / "report.html"):
+        text = page.read_text()
+        assert text.count("data:image/png;base64,") == 1 and "settle_time_s" in text and "PASS" in text
+        assert "http" not in text.replace("http-equiv", "")  # self-contained: nothing fetched
+    suite = ET.parse(run / "junit.xml").getroot()
+    assert suite.get("tests") == "1" and suite.get("failures") == "0"
+    props = {p.get("name"): json.loads(p.get("value")) for p in suite.iter("property")}
+    assert props["settle_time_s"]["passed"] and props["settle_time_s"]["unit"] == "s"
 
 
 def test_a_measurement_out_of_limits_fails_the_plan_and_the_exit_code(tmp_path):

@@ -1,12 +1,11 @@
 """Inspecting a run: the decoded and Foxglove channels of run.mcap, its metadata, `rerun mcap
-convert` of it, `hil view` to an .rrd read back, and the HTML report."""
-import json
+convert` of it, `hil view` to an .rrd read back, and the HTML report's plot (the page itself:
+tests/test_cli_and_report.py)."""
 import math
 import os
 import re
 import subprocess
 import sys
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -156,22 +155,6 @@ def test_hil_view_writes_a_verified_rrd_whose_rows_match_the_mcap(recorded, tmp_
     assert rows["/log/all"] == run.counts["/hil/log"]
     assert rows["/log/measurements"] == 1 and rows["/log/modes"] == 2  # IDLE, then GROUND
     assert {"/world/robot/chassis", "/world/robot/wheel_left/wheel_left"} <= static  # drawn from the MJCF
-
-
-def test_report_html_and_junit_per_plan(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "test_plans/ground_recovery", "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parent.parent)
-    assert r.returncode == 0, r.stdout[-2000:]
-    plan = tmp_path / "ground_recovery"
-    for page in (tmp_path / "report.html", plan / "report.html"):
-        text = page.read_text()
-        assert text.count("data:image/png;base64,") == 1 and "settle_time_s" in text and "PASS" in text
-        assert "http" not in text.replace("http-equiv", "")  # self-contained: nothing fetched
-    suite = ET.parse(plan / "junit.xml").getroot()
-    assert suite.get("tests") == "1" and suite.get("failures") == "0"
-    props = {p.get("name"): json.loads(p.get("value")) for p in suite.iter("property")}
-    assert props["settle_time_s"]["passed"] and props["settle_time_s"]["unit"] == "s"
-    assert (plan / "run.mcap").exists() and (tmp_path / "junit.xml").exists()
 
 
 def test_the_axle_tilt_is_roll_when_upright_and_stays_defined_lying_down():

@@ -119,5 +119,12 @@ def test_a_broken_scenario_names_file_field_and_reason(tmp_path, text, field):
     with pytest.raises(ConfigError) as e:
         load_scenario(p)
     assert str(p) in str(e.value) and field in str(e.value)
+
+
+def test_hil_replay_of_a_broken_scenario_is_one_line(tmp_path):
+    """The command line's side of the above: any ConfigError becomes one line and exit code 2."""
+    p = tmp_path / "bad.yaml"
+    p.write_text("name: x\nphases: [{name: a, duration_s: 1, sticks: {throttl: 0.5}}]\n")
     r = _hil("replay", p, "--out", tmp_path / "o")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and field in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "phases[0].sticks.throttl" in r.stderr
+    assert str(p) in r.stderr and "Traceback" not in r.stderr

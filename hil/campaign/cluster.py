@@ -86,19 +86,24 @@ class LocalCluster:
 
     def _await(self, nodes: int) -> None:
         deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            try:
-                done = subprocess.run(ray_command("status", "--address", self.address), env=self.env,
-                                      capture_output=True, text=True, timeout=30)
-            except subprocess.TimeoutExpired:
-                done = subprocess.CompletedProcess([], 1, "", "")
-            if done.returncode == 0 and done.stdout.count(" node_") >= nodes:
-                return
+        raylet = self.temps[nodes - 1] / "session_latest" / "sockets" / "raylet"
+        # `ray status` costs most of a second of CPU, and lists a node seconds after its raylet
+        # listens: asked only from then on, every 1.5 s
+        while not (raylet.exists() and self._status().count(" node_") >= nodes):
             dead = [i for i, p in enumerate(self._procs) if p.poll() is not None]
             if dead or time.monotonic() > deadline:
                 log = (self.folder / f"ray_node{(dead or [nodes - 1])[0]}.log").read_text(errors="replace")[-1500:]
                 raise RuntimeError(f"Ray node {(dead or [nodes - 1])[0]} did not come up: {log}")
-            time.sleep(0.5)
+            time.sleep(1.5 if raylet.exists() else 0.2)
+
+    def _status(self) -> str:
+        """What `ray status` says of the cluster ('' while it cannot say)."""
+        try:
+            done = subprocess.run(ray_command("status", "--address", self.address), env=self.env,
+                                  capture_output=True, text=True, timeout=30)
+        except subprocess.TimeoutExpired:
+            return ""
+        return done.stdout if done.returncode == 0 else ""
 
     def kill_node(self, i: int) -> list[int]:
         """SIGKILL node i's raylet, as a machine that dies; the pids killed."""

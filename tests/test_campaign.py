@@ -223,12 +223,13 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
 
 @pytest.fixture
 def two_nodes(tmp_path):
-    """A head and a second node (two CPUs each; the second with a custom resource its runs are pinned to),
-    the second's run scratch a tmpfs the head cannot see (hil/campaign/cluster.py)."""
+    """A head and a second node (one CPU each: one Ray worker a job on each, each worker a second
+    of CPU to start), the second with a custom resource its runs are pinned to and its run scratch
+    a tmpfs the head cannot see (hil/campaign/cluster.py)."""
     if not can_unshare_mounts():
         pytest.skip("`unshare -m` is refused here: no private scratch for the second node")
     scratch = tmp_path / "second-scratch"
-    with LocalCluster(tmp_path / "cluster", [Node(cpus=2), Node(cpus=2, resources='{"second": 2}',
+    with LocalCluster(tmp_path / "cluster", [Node(cpus=1), Node(cpus=1, resources='{"second": 1}',
                                                                  private_scratch=scratch)]) as cluster:
         yield {"cluster": cluster, "address": cluster.address, "env": cluster.env, "scratch": scratch}
 

@@ -68,20 +68,33 @@ def test_replaying_the_recording_reproduces_each_phase_and_shows_a_change(missio
     # the same parameters, and a worn pack (four times the internal resistance) with the same sticks
     worn = tmp_path / "worn.toml"
     worn.write_text(DEFAULT_VEHICLE.read_text().replace("internal_resistance_ohm = 0.025", "internal_resistance_ohm = 0.1"))
+    # the worn pack only up to the hover, where its sag shows (`--until`)
     same, changed = _hil_both(("replay", out / "run.mcap", "--out", tmp_path / "same"),
-                              ("replay", out / "run.mcap", "--out", tmp_path / "worn", "--vehicle", worn))
+                              ("replay", out / "run.mcap", "--out", tmp_path / "worn", "--vehicle", worn, "--until", "III"))
     assert same.returncode == 0, same.stdout[-3000:] + same.stderr[-2000:]
     doc = json.loads((tmp_path / "same" / "paper_mission" / "power.json").read_text())
     original = {o["name"]: o for o in doc["original"]}
     for p in doc["phases"]:
         o = original[p["name"]]
         assert p["energy_wh"] == pytest.approx(o["energy_wh"], rel=0.01), p["name"]  # within 1 %
+    mission_modes = [p["mode"] for p in json.loads((out / "power.json").read_text())["phases"]]
+    assert [p["mode"] for p in doc["phases"]] == mission_modes  # each phase's mode at its end, as the mission had it
     assert changed.returncode == 0, changed.stdout[-3000:]
     doc2 = json.loads((tmp_path / "worn" / "paper_mission" / "power.json").read_text())
     by2 = {p["name"]: p for p in doc2["phases"]}
+    assert list(by2) == ["I", "II", "III"] and [o["name"] for o in doc2["original"]] == ["I", "II", "III"]
+    assert by2["III"]["duration_s"] == pytest.approx(original["III"]["duration_s"], abs=0.01)  # the whole of III
+    assert doc2["original"][2] == original["III"]  # the original's III, as the whole replay has it
     assert by2["III"]["min_voltage_v"] < original["III"]["min_voltage_v"] - 1.0  # the sag shows
     assert abs(by2["III"]["energy_wh"] / original["III"]["energy_wh"] - 1) > 0.01  # and the table shows it
     assert "original Wh" in changed.stdout and "%" in changed.stdout
+
+
+def test_replaying_until_a_phase_the_recording_lacks_is_one_line(mission, tmp_path):
+    _, out = mission
+    r = _hil("replay", out / "run.mcap", "--until", "VII", "--out", tmp_path / "o")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+    assert "--until" in r.stderr and "no phase 'VII'" in r.stderr and "I, II, III" in r.stderr
 
 
 def test_a_bench_tlog_becomes_a_scenario_that_runs(tmp_path):

@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     rp.add_argument("--start-pitch-deg", type=float, default=0.0,
                     help="a .tlog does not say how the robot stood at the start: this does (default 0, upright)")
     rp.add_argument("--start-held", action="store_true", help="a .tlog: held by a hand until armed")
+    rp.add_argument("--until", metavar="PHASE", help="a run.mcap: replay only up to the end of this phase")
     rp.set_defaults(command="hil.cli.records:cmd_replay")
     t = sub.add_parser("paper-table", help="the paper's results beside a run's measurements, as Markdown")
     t.add_argument("report", help="report.json of a run of the suite")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import yaml
 
+from sim_server.vehicle import ConfigError
+
 from hil.inspect.view import convert
 from hil.plans.paper_table import main_paper_table
 from hil.record.tlog import scenario_from_tlog
@@ -38,7 +40,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         src = sc_path
     if src.suffix == ".mcap":
         r = replay_recording(src, fc=args.fc, out=out, vehicle=Path(args.vehicle) if args.vehicle else None,
-                             params=args.param, say=say)
+                             params=args.param, say=say, until=args.until)
+    elif args.until:
+        raise ConfigError(src, "--until", "only a recorded run (.mcap) is replayed up to a phase")
     else:
         r = replay_scenario(src, fc=args.fc, out=out, seed=args.seed,
                             vehicle=Path(args.vehicle) if args.vehicle else None, params=args.param, say=say)

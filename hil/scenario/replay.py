@@ -10,6 +10,7 @@ and the table shows each phase beside the original.
 from __future__ import annotations
 
 import base64
+import bisect
 import csv
 import html
 import io
@@ -22,6 +23,7 @@ from typing import Callable
 from bridges.mavlink_hil import Mode
 from sim_server.power import usable_energy_wh
 from sim_server.stand import StandConfig
+from sim_server.vehicle import ConfigError
 
 from hil.bench.bench import Bench, BenchConfig
 from hil.record.runfile import iter_messages, read_run
@@ -181,9 +183,10 @@ def phase_stats(t: list[float], power_w: list[float], volt_v: list[float], energ
 
 
 def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/replay"), vehicle: Path | None = None,
-                     params: list[str] = (), say: Callable[[str], None] = print) -> ReplayResult:
+                     params: list[str] = (), say: Callable[[str], None] = print, until: str | None = None) -> ReplayResult:
     """Re-drive a recorded run: the ground station's frames, byte for byte, on the sim periods
-    they were sent in, and the world events (place, hold, release) at theirs."""
+    they were sent in, and the world events (place, hold, release) at theirs; with `until`, only
+    up to the end of that phase."""
     rec = read_run(path)
     meta = rec.metadata.get("run", {})
     schedule = _gcs_schedule(path)
@@ -192,6 +195,8 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
     if not phases:
         phases = [(0.0, "run", "the whole recording")]
     t_end = float(rec.series("ground_truth", "time_s")[-1]) if len(rec.series("ground_truth", "time_s")) else 0.0
+    if until is not None:
+        phases, t_end = _until(path, phases, t_end, until)
     kw = {"vehicle_path": vehicle} if vehicle else {}
     name = Path(path).parent.name or "replay"
     bench = Bench(BenchConfig(out_dir=out / name, fc=_with_params(fc, params), seed=int(meta.get("seed", 1)),
@@ -212,20 +217,31 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
             truth = bench.plant.ground_truth()
             trace.append((ts, s.total_w, truth.position_m[2], math.degrees(truth.pitch_rad), s.voltage_v))
     dt = bench.physics.control_period_s
-    mode_at = lambda ti: (modes[min(len(modes) - 1, int(round(ti / dt)))] or Mode.IDLE).name if modes else "?"
+    # the mode after the period that starts at ti (the replay may not start at time 0)
+    mode_at = lambda ti: (modes[max(0, bisect.bisect_right(t, ti + 1e-9) - 1)] or Mode.IDLE).name if modes else "?"
     results = phase_stats(t, pw, vv, ee, qq, phases, mode_at, dt)
     p = rec.columns.get("power", {})
+    n = sum(1 for ti in p.get("time_s", []) if ti < t_end - 1e-9)  # the original up to where this replay stopped
     fc_modes = rec.columns.get("fc_state", {})
     orig_mode = lambda ti: _mode_name_at(fc_modes, ti)
-    original = [r.row() for r in phase_stats(list(p.get("time_s", [])), list(p.get("total_w", [])),
-                                             list(p.get("voltage_v", [])), list(p.get("energy_wh", [])),
-                                             list(p.get("consumed_mah", [])), phases, orig_mode, dt)]
+    original = [r.row() for r in phase_stats(*(list(p.get(k, []))[:n] for k in (
+        "time_s", "total_w", "voltage_v", "energy_wh", "consumed_mah")), phases, orig_mode, dt)]
     usable = usable_energy_wh(bench.params)
     endurance = endurance_by_mode(results, usable)
     write_outputs(out / name, f"replay of {path}", results, trace, [], endurance, usable, original)
     _print_table(results, [], endurance, usable, say, original)
     say(f"outputs: {out / name}/power.csv, power.json, report.html, run.mcap")
     return ReplayResult(results, [], out / name, endurance, usable, original)
+
+
+def _until(path: Path, phases: list[tuple[float, str, str]], t_end: float,
+           until: str) -> tuple[list[tuple[float, str, str]], float]:
+    """The phases up to and including `until`, and the time it ends (the next one's start)."""
+    names = [name for _, name, _ in phases]
+    if until not in names:
+        raise ConfigError(path, "--until", f"no phase {until!r} in the recording (it has {', '.join(names)})")
+    k = names.index(until)
+    return phases[:k + 1], (phases[k + 1][0] if k + 1 < len(phases) else t_end)
 
 
 def _mode_name_at(fc_state: dict, t: float) -> str:

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Set up .venv/ and run the bench's main job or its tests. Needs only python3 (its venv and pip, which
-install uv; uv installs the rest).
+"""Set up .venv/ and run the bench's main job or its tests. Needs only python3 (its venv, and its pip,
+which installs uv; uv installs the rest).
 
     python3 dev.py run       # the main job: the default loopback suite (every plan), under runs/loopback
     python3 dev.py test      # the unit and integration tests (tests/); pytest arguments pass through
@@ -27,6 +27,7 @@ WHEELS = VENV / "native-wheel"      # the native core's wheel, built here, then 
 # a test peer, installed without its map/video dependencies (hundreds of MB the console never imports)
 MAVPROXY = ["MAVProxy==1.8.75", "defusedxml>=0.7.1", "pynmeagps"]
 PYCACHE = VENV / "pycache"          # every process's bytecode, ours and site-packages' (sys.pycache_prefix)
+UV = VENV / "uv" / "bin" / "uv"     # uv from PyPI, put there by python3's own pip: the venv has none
 
 
 def sh(*cmd: str | Path) -> None:
@@ -36,7 +37,29 @@ def sh(*cmd: str | Path) -> None:
 
 def uv(*args: str | Path) -> list[str]:
     """uv, pip's drop-in from PyPI: it fetches the wheels in parallel (7 s for what pip took 42-65 s)."""
-    return [str(BIN / "uv"), *map(str, args)]
+    return [str(UV), *map(str, args)]
+
+
+def make_venv() -> None:
+    """A venv without pip: uv installs into it, and pip's own install into a venv (ensurepip) is
+    6 s of a 66 s set-up."""
+    try:
+        sh(sys.executable, "-m", "venv", "--without-pip", VENV)
+    except subprocess.CalledProcessError:
+        # Debian's python3 without python3-venv: virtualenv from pip does the same job
+        sh(sys.executable, "-m", "pip", "install", "--user", "virtualenv")
+        sh(sys.executable, "-m", "virtualenv", "--no-pip", "--no-setuptools", "--no-wheel", VENV)
+
+
+def install_uv() -> None:
+    target = UV.parent.parent
+    os.environ.setdefault("PIP_ROOT_USER_ACTION", "ignore")  # pip's warning for root, where CI runs
+    try:
+        sh(sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check", "--target", target, "uv>=0.5")
+    except subprocess.CalledProcessError:
+        # a python3 with no pip of its own: the venv's, from the copy Python ships (ensurepip)
+        sh(BIN / "python", "-m", "ensurepip", "-q")
+        sh(BIN / "python", "-m", "pip", "install", "-q", "--target", target, "uv>=0.5")
 
 
 def bytecode_in_venv() -> None:
@@ -55,15 +78,10 @@ def bytecode_in_venv() -> None:
 
 def setup() -> None:
     if not (BIN / "python").exists():
-        try:
-            sh(sys.executable, "-m", "venv", VENV)
-        except subprocess.CalledProcessError:
-            # Debian's python3 without python3-venv: virtualenv from pip does the same job
-            sh(sys.executable, "-m", "pip", "install", "--user", "virtualenv")
-            sh(sys.executable, "-m", "virtualenv", VENV)
+        make_venv()
     bytecode_in_venv()
-    if not (BIN / "uv").exists():
-        sh(BIN / "python", "-m", "pip", "install", "-q", "uv>=0.5")
+    if not UV.exists():
+        install_uv()
     pyproject = ROOT / "pyproject.toml"
     deps = not STAMP.exists() or STAMP.stat().st_mtime < pyproject.stat().st_mtime
     native = native_hash()

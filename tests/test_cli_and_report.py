@@ -54,7 +54,7 @@ def test_a_measurement_out_of_limits_fails_the_plan_and_the_exit_code(tmp_path):
             measure("sim_time_s", bench.physics.time_s, "s", low=0.05)
     """))
     out = tmp_path / "out"
-    r = _hil("run", str(plan), "--out", str(out))
+    r = _hil("run", str(plan), "--out", str(out), "--no-traces")  # the plot: the ground_recovery test's
     assert r.returncode == 1, r.stdout + r.stderr
     assert "held_pitch_deg" in r.stdout and "FAIL" in r.stdout
     (rec,) = json.loads((out / "report.json").read_text())["plans"]
@@ -123,7 +123,7 @@ def test_plans_run_in_parallel_workers_reach_one_report(tmp_path):
         """))
     out = tmp_path / "out"
     r = _hil("run", str(tmp_path / "test_held.py"), str(tmp_path / "test_too_strict.py"), "--out", str(out),
-             "--workers", "2")
+             "--workers", "2", "--no-traces")
     assert r.returncode == 1, r.stdout + r.stderr
     pids = {(tmp_path / f"test_{n}.pid").read_text() for n in ("held", "too_strict")}
     assert len(pids) == 2  # two xdist workers, not one process

@@ -99,7 +99,8 @@ def _live_event(mcap: Path) -> dict:
 def test_a_plan_streamed_live_has_hil_views_entities_the_pose_and_the_mode_timeline(rerun_server, tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "hil.cli", "run", "test_plans/ground_recovery", "--out", str(out),
-                        "--view-url", rerun_server.url], capture_output=True, text=True, timeout=600, cwd=ROOT)
+                        "--view-url", rerun_server.url, "--no-traces"], capture_output=True, text=True, timeout=600,
+                       cwd=ROOT)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     rerun_server.stop()
     mcap = out / "ground_recovery" / "run.mcap"

@@ -21,19 +21,20 @@ import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
 
 import can
 
 from bridges.can import dronecan_codec as dc
-from bridges.can.dsdl_codec import DsdlCodec, uavcan
 from bridges.can.bus import send_frames
 
 from sim_server.actuators import Output
 from sim_server.plant import Plant
 
-from devices.dna import DTID_ALLOCATION, DnaAllocatee
-from devices.sensor_nodes import SENSOR_KINDS, SensorInstant, SensorSource
-from devices.sensor_nodes import payloads as sensor_payloads
+from devices.sensor_source import SENSOR_KINDS, SensorInstant, SensorSource
+
+if TYPE_CHECKING:
+    from devices.dna import DnaAllocatee
 
 SIDES = {"left": 0, "right": 1}
 ACTUATOR_KINDS = ("servo", "esc")
@@ -77,7 +78,7 @@ class CanTimeout(RuntimeError):
 @dataclass
 class _Node:
     spec: NodeSpec
-    codec: DsdlCodec
+    codec: dc.DroneCanCodec
     status_period_us: int         # its status (actuator.Status, esc.Status) or sensor messages
     silent: bool = False
     next_status_us: int = 0
@@ -94,6 +95,19 @@ def unique_id(name: str) -> bytes:
     """A bench node's 16-byte unique id: its own and stable, as a real node's (ArduPilot's node
     database refuses a node id whose unique id changes), the same in allocation and GetNodeInfo."""
     return hashlib.sha256(f"doublebee.{name}".encode()).digest()[:16]
+
+
+def _allocatee(spec: NodeSpec) -> DnaAllocatee | None:
+    """A node with no static id asks the FC's allocator for one (devices/dna.py)."""
+    if spec.node_id != 0:
+        return None
+    from devices.dna import DnaAllocatee  # heavy optional: dronecan's DSDL, for a node without an id only
+    return DnaAllocatee(unique_id(spec.name))
+
+
+def _sensor_frames() -> Callable[..., list[can.Message]]:
+    from devices.sensor_nodes import frames  # heavy optional: dronecan's DSDL, for sensor nodes only
+    return frames
 
 
 class CanNodes:
@@ -127,9 +141,10 @@ class CanNodes:
         self.real = {n.node_id: n for n in nodes if n.name in real}
         self.measured_tilt_rad: dict[int, float] = {}   # side (0 left, 1 right) -> angle reported by a real node
         actuator_period_us = round(1e6 / params.can.status_rate_hz)
-        self.nodes = [_Node(n, DsdlCodec(n.node_id), round(1e6 / n.rate_hz) if n.rate_hz else actuator_period_us,
-                            dna=DnaAllocatee(unique_id(n.name)) if n.node_id == 0 else None)
+        self.nodes = [_Node(n, dc.DroneCanCodec(n.node_id), round(1e6 / n.rate_hz) if n.rate_hz else actuator_period_us,
+                            dna=_allocatee(n))
                       for n in nodes if n.name not in real]
+        self._sensor_frames = _sensor_frames() if any(n.spec.kind in SENSOR_KINDS for n in self.nodes) else None
         self.rx = dc.DroneCanCodec(0)          # decoding side, shared by all emulated nodes
         self.command: dict[str, float] = {}    # actuator -> its last command, in its unit range
         # every frame read and sent, as recorded (dc.frame_record), taken by the bench
@@ -242,11 +257,10 @@ class CanNodes:
                         n.error_count += 1
                     sent += n.codec.encode(self._status(n, gt))
                 else:
-                    assert self.sensors is not None
+                    assert self.sensors is not None and self._sensor_frames is not None
                     now = now or self.sensors.instant(t_us)
                     self.last_sensors = now
-                    for p in sensor_payloads(n.spec.kind, n.spec.sensor_id, self.sensors, now):
-                        sent += n.codec.encode_dsdl(p)
+                    sent += self._sensor_frames(n.codec, n.spec.kind, n.spec.sensor_id, self.sensors, now)
         send_frames(self.bus, sent)
         self.frames_tx += [dc.frame_record(m) for m in sent]
 
@@ -282,15 +296,10 @@ class CanNodes:
     def _answer_node_info(self, r: dc.Received, t_us: int) -> None:
         for n in self.nodes:
             if n.spec.node_id == r.dest_node_id and self._talks(n):
-                resp = uavcan.protocol.GetNodeInfo.Response()
-                name = f"doublebee.{n.spec.name}"
-                resp.name = name
-                resp.status.uptime_sec = (t_us - n.boot_us) // 1_000_000
-                resp.software_version.major, resp.software_version.minor = 0, 1
-                resp.hardware_version.major = 1
-                resp.hardware_version.unique_id = list(unique_id(n.spec.name))
-                self._queued.extend(n.codec.encode_service(resp, r.source_node_id, request=False,
-                                                           transfer_id=r.transfer_id))
+                resp = dc.node_info_response(f"doublebee.{n.spec.name}", (t_us - n.boot_us) // 1_000_000,
+                                             unique_id(n.spec.name))
+                self._queued.extend(n.codec.encode_service_bytes(dc.DTID_GET_NODE_INFO, resp, r.source_node_id,
+                                                                 request=False, transfer_id=r.transfer_id))
 
     # --- bus -> nodes ------------------------------------------------------------------------
     def take_commands(self, t_us: int, block: bool = True) -> None:
@@ -325,7 +334,7 @@ class CanNodes:
             if r.request and r.data_type_id == dc.DTID_GET_NODE_INFO:
                 self._answer_node_info(r, t_us)
             return
-        if r.data_type_id == DTID_ALLOCATION:  # the FC's node-ID allocator answering a node of ours
+        if r.data_type_id == dc.DTID_ALLOCATION:  # the FC's node-ID allocator answering a node of ours
             self._on_allocation(r.payload, t_us)
             return
         self.last_rx = f"type {r.data_type_id} transfer {r.transfer_id}"
@@ -347,7 +356,7 @@ class CanNodes:
         for n in self.nodes:
             if n.dna is not None and self._up(n) and (node_id := n.dna.on_allocation(payload, t_us)) is not None:
                 n.spec = dataclasses.replace(n.spec, node_id=node_id)
-                n.codec = DsdlCodec(node_id)
+                n.codec = dc.DroneCanCodec(node_id)
                 n.next_node_status_us = n.next_status_us = t_us
 
     def _watchdog(self, t_us: int) -> None:

@@ -14,13 +14,11 @@ import binascii
 from dataclasses import dataclass
 
 import can
-import dronecan
-from dronecan.transport import bits_from_bytes
 
-from bridges.can.dsdl_codec import dsdl_bytes
+from bridges.can.dronecan_codec import DTID_ALLOCATION
+from bridges.can.dsdl import dsdl_bytes, from_bytes, uavcan
 
-Allocation = dronecan.uavcan.protocol.dynamic_node_id.Allocation
-DTID_ALLOCATION = 1
+Allocation = uavcan.protocol.dynamic_node_id.Allocation
 PART_BYTES = 6                      # unique-id bytes in one anonymous frame (1 byte node id, 1 tail)
 PRIORITY = 30                       # the spec's: allocation requests go at low priority
 REQUEST_PERIOD_US = 1_000_000       # the spec's 600-1000 ms; the upper end, deterministic
@@ -55,8 +53,7 @@ class DnaAllocatee:
         """The allocator's Allocation message: the node id once the whole unique id is echoed."""
         if self.node_id is not None:
             return None
-        msg = Allocation()
-        msg._unpack(bits_from_bytes(payload), True)
+        msg = from_bytes(Allocation, payload)
         echoed = bytes(msg.unique_id)
         if not echoed or self.unique_id[:len(echoed)] != echoed:
             self.confirmed, self.next_send_us = 0, t_us + REQUEST_PERIOD_US  # another node's: wait

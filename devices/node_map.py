@@ -23,7 +23,7 @@ from sim_server.actuators import ACTUATORS, OutputMap, OutputMapError
 from sim_server.vehicle import ConfigError, read_toml
 
 from devices.can_nodes import NodeSpec
-from devices.sensor_nodes import SENSOR_KINDS
+from devices.sensor_source import SENSOR_KINDS
 
 COMMANDS = {"actuator": "servo", "esc": "esc"}  # the command a node takes -> its kind
 

@@ -14,18 +14,16 @@ A sensor a fault turns `off` says nothing; a GNSS without a fix (GPS-denied) say
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
-import dronecan
+import can
 
-from sim_server.faults import SensorFaults
-from sim_server.gps import GpsFix, GpsModel
-from sim_server.plant import Plant
+from bridges.can.dronecan_codec import DroneCanCodec
+from bridges.can.dsdl import data_type_id, dsdl_bytes, uavcan
 from sim_server.sensors import Row
 
-uavcan = dronecan.uavcan
-SENSOR_KINDS = ("gnss", "compass", "baro", "rangefinder")
+from devices.sensor_source import SensorInstant, SensorSource
+
 # The GNSS's UTC: a fixed epoch plus sim time, so a run's messages do not depend on the wall clock
 UTC_EPOCH_US = 1_798_761_600_000_000   # 2027-01-01T00:00:00Z
 LEAP_SECONDS = 18
@@ -36,37 +34,14 @@ LIDAR, VALID_RANGE, TOO_FAR = 2, 1, 3  # range_sensor.Measurement sensor_type, r
 RANGE_FOV_RAD = math.radians(2.0)      # estimate: TFmini-S class beam
 
 
-@dataclass
-class SensorInstant:
-    """The sensors at one instant, drawn once for every node due then: the plant's row as the
-    faults leave it, which of its measurements are fresh, and whether a range reading goes out."""
-    t_us: int
-    row: list[float]
-    fresh: frozenset[str]
-    send_range: bool
-
-
-class SensorSource:
-    """Draws the sensors for the nodes: the plant's models, the sensor faults, the GPS model."""
-
-    def __init__(self, plant: Plant, faults: SensorFaults, gps: GpsModel) -> None:
-        self.plant, self.faults, self.gps = plant, faults, gps
-        self.vel_noise_m_s = plant.params.sensors.gps.vel_noise_m_s
-        self.last_fix: GpsFix | None = None  # the fix last sent (None while the receiver is off)
-
-    def instant(self, t_us: int) -> SensorInstant:
-        row, fresh, send_range = self.faults.apply(self.plant.sense(t_us))
-        return SensorInstant(t_us, row, fresh, send_range)
-
-    def fix(self) -> GpsFix | None:
-        """The next fix (once per GNSS period), None when the receiver is off."""
-        self.last_fix = self.faults.apply_gps(self.gps.fix(self.plant.ground_truth()))
-        return self.last_fix
-
-
 def payloads(kind: str, sensor_id: int, source: SensorSource, now: SensorInstant) -> list[Any]:
     """The messages one sensor node sends when due (none for a sensor that is off)."""
     return _BUILDERS[kind](sensor_id, source, now)
+
+
+def frames(codec: DroneCanCodec, kind: str, sensor_id: int, source: SensorSource, now: SensorInstant) -> list[can.Message]:
+    """Those messages as the node's broadcasts (their DSDL packed by dronecan, framed natively)."""
+    return [f for m in payloads(kind, sensor_id, source, now) for f in codec.encode_bytes(data_type_id(m), dsdl_bytes(m))]
 
 
 def _stamped(msg: Any, t_us: int) -> Any:

@@ -11,10 +11,11 @@ import pytest
 from dronecan.transport import Frame, Transfer
 
 from bridges.can import dronecan_codec as dc
-from bridges.can.dsdl_codec import dsdl_bytes
+from bridges.can.dsdl import dsdl_bytes
 from devices.can_nodes import CanNodes
 from devices.node_map import load_node_map
-from devices.sensor_nodes import UTC_EPOCH_US, SensorSource
+from devices.sensor_nodes import UTC_EPOCH_US
+from devices.sensor_source import SensorSource
 from hil.record.runfile import iter_messages
 from hil.targets import netns
 from hil.targets.ardupilot import DRONECAN_NODES, find_binary

@@ -12,7 +12,7 @@ from dronecan.transport import Frame, Transfer, TransferError, f16_from_f32, f32
 from hypothesis import given, settings, strategies as st
 
 from bridges.can import dronecan_codec as dc, dsdl_table
-from bridges.can.dsdl_codec import DsdlCodec, dsdl_bytes
+from bridges.can.dsdl import dsdl_bytes, from_bytes
 
 uavcan = dronecan.uavcan
 f16 = st.floats(width=32, allow_nan=False) | st.sampled_from([0.0, -0.0, 1e-8, 6.1e-5, 65504.0, 65520.0, 1e9, -1e9,
@@ -178,17 +178,17 @@ def test_get_node_info_service_frames_match_dronecan():
     resp = uavcan.protocol.GetNodeInfo.Response()
     resp.name = "doublebee.tilt_left"
     resp.status.uptime_sec = 12
-    ours = DsdlCodec(11).encode_service(resp, 10, request=False, transfer_id=5)
+    ours = dc.DroneCanCodec(11).encode_service_bytes(dc.DTID_GET_NODE_INFO, dsdl_bytes(resp), 10, request=False,
+                                                     transfer_id=5)
     t = Transfer(transfer_id=5, source_node_id=11, dest_node_id=10, payload=resp, transfer_priority=16,
                  service_not_message=True, request_not_response=False)
     assert [(m.arbitration_id, bytes(m.data)) for m in ours] == [(f.message_id, bytes(f.bytes)) for f in t.to_frames()]
-    dec, raw_dec = DsdlCodec(10), dc.DroneCanCodec(10)
+    dec = dc.DroneCanCodec(10)
     got = [dec.feed(m) for m in ours][-1]
     assert got.service and not got.request and got.dest_node_id == 10 and got.source_node_id == 11
-    assert bytes(got.payload.name).decode() == "doublebee.tilt_left" and got.payload.status.uptime_sec == 12
-    # without dronecan (the emulated FC's codec): the same transfer, its DSDL bytes, and the name in them
-    raw = [raw_dec.feed(m) for m in ours][-1]
-    assert raw.payload == dsdl_bytes(resp) and dc.node_info_name(raw.payload) == "doublebee.tilt_left"
+    value = from_bytes(uavcan.protocol.GetNodeInfo, got.payload, mode="response")
+    assert bytes(value.name).decode() == "doublebee.tilt_left" and value.status.uptime_sec == 12
+    assert dc.node_info_name(got.payload) == "doublebee.tilt_left"  # the emulated FC's reading, without dronecan
     request = dc.DroneCanCodec(10).encode_service_bytes(dc.DTID_GET_NODE_INFO, b"", 11, request=True)
     t = Transfer(transfer_id=0, source_node_id=10, dest_node_id=11, payload=uavcan.protocol.GetNodeInfo.Request(),
                  transfer_priority=16, service_not_message=True, request_not_response=True)
@@ -206,6 +206,20 @@ def test_the_node_name_read_without_dronecan_is_the_one_dronecan_packed(name, ce
     assert dc.node_info_name(payload) == name
     with pytest.raises(ValueError, match="ends before its name"):
         dc.node_info_name(payload[:40 + len(cert)])
+
+
+@settings(max_examples=60, deadline=None)
+@given(name=st.text(st.characters(codec="ascii"), max_size=80), uid=st.binary(min_size=16, max_size=16),
+       uptime=st.integers(0, 2**32 - 1), major=st.integers(0, 255), minor=st.integers(0, 255),
+       hw=st.integers(0, 255))
+def test_the_node_info_packed_without_dronecan_is_dronecans(name, uid, uptime, major, minor, hw):
+    """What the bench's nodes answer a GetNodeInfo request with, against dronecan's packing."""
+    resp = uavcan.protocol.GetNodeInfo.Response()
+    resp.name, resp.status.uptime_sec, resp.hardware_version.unique_id = name, uptime, list(uid)
+    resp.software_version.major, resp.software_version.minor, resp.hardware_version.major = major, minor, hw
+    assert dc.node_info_response(name, uptime, uid, software=(major, minor), hardware_major=hw) == dsdl_bytes(resp)
+    with pytest.raises(ValueError, match="16-byte unique id"):
+        dc.node_info_response(name, uptime, uid[:15])
 
 
 def test_the_dsdl_table_is_the_installed_dronecans():

@@ -4,11 +4,11 @@ The period's hot transfers (NodeStatus, actuator.ArrayCommand, actuator.Status,
 esc.RawCommand, esc.Status) are encoded and reassembled by `hil_core` (native/src/dronecan.rs):
 framing, transfer IDs, the multi-frame CRC, bad frames and CRC failures counted and skipped,
 lost transfers from transfer-ID gaps. Their payloads are the native classes re-exported here.
-Every other type `dronecan` knows is framed natively too, its base CRC from `dsdl_table`; this
-codec hands its payload over as DSDL bytes. `dsdl_codec.DsdlCodec` packs and unpacks them with
-the `dronecan` package, which is also the reference the native codec is tested against
-(tests/test_native_dronecan.py). This module does not import `dronecan`, whose DSDL parse is
-most of an emulated FC's start. python-can stays the transport, for its breadth of real
+Every other type `dronecan` knows is framed natively too, its base CRC from `dsdl_table`, its
+payload DSDL bytes: `dsdl.py` packs and unpacks those with the `dronecan` package (the sensor
+nodes' messages), and the GetNodeInfo response is packed and read here by hand. `dronecan` is
+also the reference the native codec is tested against (tests/test_native_dronecan.py). This
+module does not import it: its DSDL parse was most of an emulated FC's start. python-can stays the transport, for its breadth of real
 adapters; `dronecan`'s own python-can driver is not used (it calls `flush_tx_buffer`, which
 most python-can buses lack, and passes a timeout in ms where python-can wants s).
 """
@@ -42,6 +42,7 @@ DTID_ACTUATOR_STATUS = hil_core.DTID_ACTUATOR_STATUS
 DTID_RAW_COMMAND = hil_core.DTID_RAW_COMMAND
 DTID_ESC_STATUS = hil_core.DTID_ESC_STATUS
 DTID_GET_NODE_INFO = 1     # service
+DTID_ALLOCATION = 1        # uavcan.protocol.dynamic_node_id.Allocation, a message
 
 # the cold types' base CRCs, so that their multi-frame transfers reassemble and count as good:
 # a real firmware's bus carries many (ArduPilot's arming status, indications, node-ID allocation)
@@ -54,12 +55,28 @@ def type_name(data_type_id: int, service: bool = False) -> str:
     return t[0] if t is not None else str(data_type_id)
 
 
+# GetNodeInfo.Response: every field before the name is whole bytes: status (7: uptime_sec u32,
+# health, mode and sub_mode in one byte, a vendor code u16), software_version (15: major, minor,
+# flags, vcs_commit u32, image_crc u64), hardware_version's major, minor and unique_id (18), its
+# certificate (a length byte and that many); the name is the rest (the tail array takes no
+# length on classic CAN). Little-endian, as all of UAVCAN v0. Both checked against dronecan.
+_NODE_INFO_CERT_AT = 7 + 15 + 18
+
+
+def node_info_response(name: str, uptime_s: int, unique_id: bytes, software: tuple[int, int] = (0, 1),
+                       hardware_major: int = 1) -> bytes:
+    """A GetNodeInfo response's DSDL bytes: health OK, no certificate, no VCS commit or image CRC."""
+    if len(unique_id) != 16 or len(name.encode()) > 80:
+        raise ValueError(f"GetNodeInfo: a 16-byte unique id and a name of 80 bytes at most (got {len(unique_id)}, "
+                         f"{name!r})")
+    status = (uptime_s & 0xFFFFFFFF).to_bytes(4, "little") + bytes(3)
+    version = bytes([software[0], software[1], 0]) + bytes(12)
+    return status + version + bytes([hardware_major, 0]) + unique_id + b"\0" + name.encode()
+
+
 def node_info_name(payload: bytes) -> str:
-    """The node name in a GetNodeInfo response's DSDL bytes. Every field before it is whole
-    bytes: status (7), software_version (15), hardware_version's major, minor and unique_id
-    (18), then its certificate (a length byte and that many); the name is the rest (the tail
-    array takes no length on classic CAN). Checked against dronecan in tests."""
-    cert_len_at = 7 + 15 + 18
+    """The node name in a GetNodeInfo response's DSDL bytes."""
+    cert_len_at = _NODE_INFO_CERT_AT
     if len(payload) <= cert_len_at or len(payload) < cert_len_at + 1 + payload[cert_len_at]:
         raise ValueError(f"a GetNodeInfo response of {len(payload)} bytes ends before its name")
     name = payload[cert_len_at + 1 + payload[cert_len_at]:]
@@ -111,8 +128,7 @@ class DroneCanCodec:
 
     def feed(self, msg: can.Message) -> Received | None:
         """Add one frame; return the transfer it completes, if any."""
-        r = self._native.feed(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame)
-        return r if r is None or not r.service else self._service(r)
+        return self._native.feed(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, msg.is_error_frame)
 
     def drain(self, bus: can.BusABC) -> list[Received]:
         """The transfers completed by every frame readable on bus now, without waiting."""
@@ -123,7 +139,7 @@ class DroneCanCodec:
                 if (r := self.feed(msg)) is not None:
                     out.append(r)
             return out
-        return self._services(native(bus, self._native))
+        return native(bus, self._native)
 
     def take(self, bus: can.BusABC, until: tuple[int, int] | None,
              timeout_s: float) -> tuple[list[Received], list[bytes], bool]:
@@ -133,8 +149,7 @@ class DroneCanCodec:
         `until` came. Frames after it stay on the bus for the next read."""
         native = _NATIVE_TAKE.get(type(bus))
         if native is not None:
-            done, frames, found = native(bus, self._native, until, timeout_s)
-            return self._services(done), frames, found
+            return native(bus, self._native, until, timeout_s)
         deadline = time.monotonic() + timeout_s
         done, frames = [], []
         while (msg := bus.recv(max(0.0, deadline - time.monotonic()))) is not None:
@@ -162,16 +177,6 @@ class DroneCanCodec:
             raise ValueError(f"no DroneCAN {'service' if service else 'message'} type {data_type_id} "
                              "in bridges/can/dsdl_table.py")
         return crc
-
-    def _services(self, done: list[Received]) -> list[Received]:
-        """Transfers reassembled natively, their service payloads decoded (the rare case)."""
-        if not any(r.service for r in done):
-            return done
-        return [d for d in (self._service(r) if r.service else r for r in done) if d is not None]
-
-    def _service(self, r: Received) -> Received | None:
-        """A service transfer as it came: its payload DSDL bytes (DsdlCodec decodes them)."""
-        return r
 
 
 # --- message builders -------------------------------------------------------------------

@@ -16,7 +16,7 @@ from sim_server.plant import Plant
 from sim_server.stand import StandConfig
 from sim_server.vehicle import load_outputs, load_vehicle, with_control_rate
 
-from devices.sensor_nodes import SensorSource
+from devices.sensor_source import SensorSource
 
 from hil.bench.can_side import CanSide
 from hil.bench.config import BenchConfig, Clock, Timing

@@ -11,7 +11,7 @@ import can
 from bridges.can.hub import HubBus
 from devices.can_nodes import CanNodes, CanTimeout
 from devices.node_map import load_node_map
-from devices.sensor_nodes import SensorSource
+from devices.sensor_source import SensorSource
 from sim_server.actuators import OutputMap, PlantControls
 from sim_server.plant import Plant
 from sim_server.vehicle import VehicleParams

@@ -189,7 +189,8 @@ def test_a_small_campaign_through_local_ray_matches_each_runs_report_survives_a_
     # every run's files came over Ray into --out, its report naming them there
     assert all(Path(r["recording"]).exists() and Path(r["recording"]).is_relative_to(out) for r in records)
     assert all(r["shipped_bytes"] > 100_000 for r in records)
-    assert not scratch_root(out).exists() or not any(scratch_root(out).rglob("run.mcap"))
+    root = scratch_root(out)  # every run's scratch removed, the killed run's too: nothing left in /tmp
+    assert not list(root.parent.glob(f"{root.name}*"))
     reports = _reports(out)
     assert len(reports) == 1 * 2 * 2 == summary["runs"]
     assert summary["passed"] == 4, [r.get("error") for r in reports.values() if not r["passed"]][:2]
@@ -332,6 +333,8 @@ variants:
     assert all("died" in why or "node" in why.lower() or "worker" in why.lower() for why in retried.values()), retried
     # every file in the head's folder, shipped over Ray: the second node's scratch was not even visible
     assert not any(two_nodes["scratch"].iterdir())
+    root = scratch_root(out)  # and the head's own, the runs its killed and cancelled workers left too, tidied
+    assert not list(root.parent.glob(f"{root.name}*"))
     for r in records:
         assert Path(r["recording"]).exists() and Path(r["recording"]).is_relative_to(out) and r["shipped_bytes"] > 0
         assert Path(r["code"]) != ROOT  # the code came with the job (runtime_env working_dir)

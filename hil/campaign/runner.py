@@ -55,9 +55,18 @@ class RunDied(RuntimeError):
 
 def scratch_root(out: Path) -> Path:
     """Where a worker runs a campaign's runs: its own machine's scratch ($HIL_SCRATCH, else the
-    temp folder), one folder a campaign (named after the head's --out, so two never meet)."""
+    temp folder), each attempt at a run in a folder of its own whose name starts with this path's
+    (named after the head's --out, so two campaigns never meet)."""
     tag = hashlib.sha1(str(out.resolve()).encode()).hexdigest()[:12]
     return Path(os.environ.get("HIL_SCRATCH") or tempfile.gettempdir()) / f"hil-campaign-{tag}"
+
+
+def tidy_scratch(out: Path) -> None:
+    """This machine's scratch of the campaign's runs whose worker died before it could remove it
+    (a task cancelled or killed with its worker); called once the campaign's tasks are over."""
+    root = scratch_root(out)
+    for d in root.parent.glob(f"{root.name}-*"):
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def run_one(spec: RunSpec, variant: Variant, fc: str, out: str, artifacts: str | None = None) -> dict:
@@ -65,10 +74,10 @@ def run_one(spec: RunSpec, variant: Variant, fc: str, out: str, artifacts: str |
     record and its files as bytes, for the head to write into its --out (no shared file system).
     With `artifacts` (an fsspec URL: a path, s3://, gs://) the files go there instead, and only
     the run's report.json comes back."""
-    scratch = scratch_root(Path(out)) / "runs" / spec.key
-    if scratch.exists():
-        shutil.rmtree(scratch)  # an earlier attempt's (a retry, --resume) is not this one's
-    scratch.mkdir(parents=True)
+    root = scratch_root(Path(out))
+    root.parent.mkdir(parents=True, exist_ok=True)
+    # no folder shared between runs, so removing this one leaves nothing behind and races no other
+    scratch = Path(tempfile.mkdtemp(prefix=f"{root.name}-{spec.key.replace('/', '-')}-", dir=root.parent))
     try:
         record = _run_bench(spec, variant, fc, scratch)
         files = {str(f.relative_to(scratch)): f.read_bytes() for f in sorted(scratch.rglob("*")) if f.is_file()}
@@ -320,6 +329,7 @@ def run_campaign(c: Campaign, out: Path, address: str | None = None, workers: in
             if tty:
                 print(file=sys.stderr)
             ray.shutdown()
+            tidy_scratch(out)
     return write_results(c, [records[s.key] for s in specs], out, fetch=fetch)
 
 

@@ -1,8 +1,8 @@
 """Every DSDL type the installed `dronecan` knows by number: its full name and base CRC.
 
 The emulated FC and the reports need only these two facts, and `import dronecan` parses every
-DSDL file (0.4 s of CPU a process). tests/test_dsdl_table.py checks this table against dronecan;
-`python -m bridges.can.dsdl_table` writes it again after a dronecan upgrade.
+DSDL file (about half a second of CPU a process). tests/test_native_dronecan.py checks this table
+against dronecan; `python -m bridges.can.dsdl_table` writes it again after a dronecan upgrade.
 """
 from __future__ import annotations
 

@@ -25,9 +25,9 @@ def data_type_id(value: Any) -> int:
     return dronecan.get_dronecan_data_type(value).default_dtid
 
 
-def from_bytes(kind: Any, data: bytes, **mode: str) -> Any:
-    """A dronecan value of `kind` (a message, or a service with mode="request"/"response") from its
-    DSDL bytes; ValueError or IndexError when they do not decode."""
-    value = kind(**({"_mode": mode["mode"]} if mode else {}))
+def from_bytes(kind: Any, data: bytes, mode: str | None = None) -> Any:
+    """A dronecan value of `kind` (a message, or a service's "request" or "response" by `mode`)
+    from its DSDL bytes; ValueError or IndexError when they do not decode."""
+    value = kind() if mode is None else kind(_mode=mode)
     value._unpack(bits_from_bytes(data), True)
     return value

@@ -30,9 +30,9 @@ PYCACHE = VENV / "pycache"          # every process's bytecode, ours and site-pa
 UV = VENV / "uv" / "bin" / "uv"     # uv from PyPI, put there by python3's own pip: the venv has none
 
 
-def sh(*cmd: str | Path) -> None:
+def sh(*cmd: str | Path, env: dict[str, str] | None = None) -> None:
     print("+", " ".join(str(c) for c in cmd), flush=True)
-    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
+    subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True, env=env)
 
 
 def uv(*args: str | Path) -> list[str]:
@@ -53,13 +53,14 @@ def make_venv() -> None:
 
 def install_uv() -> None:
     target = UV.parent.parent
-    os.environ.setdefault("PIP_ROOT_USER_ACTION", "ignore")  # pip's warning for root, where CI runs
+    env = {"PIP_ROOT_USER_ACTION": "ignore", **os.environ}  # no warning for root, where CI runs
     try:
-        sh(sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check", "--target", target, "uv>=0.5")
+        sh(sys.executable, "-m", "pip", "install", "-q", "--disable-pip-version-check", "--target", target, "uv>=0.5",
+           env=env)
     except subprocess.CalledProcessError:
         # a python3 with no pip of its own: the venv's, from the copy Python ships (ensurepip)
         sh(BIN / "python", "-m", "ensurepip", "-q")
-        sh(BIN / "python", "-m", "pip", "install", "-q", "--target", target, "uv>=0.5")
+        sh(BIN / "python", "-m", "pip", "install", "-q", "--target", target, "uv>=0.5", env=env)
 
 
 def bytecode_in_venv() -> None:

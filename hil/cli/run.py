@@ -24,6 +24,7 @@ def _exit_with_parent() -> None:
     ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     if os.getppid() != int(parent):
         raise SystemExit(130)
+
     def as_ctrl_c(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 

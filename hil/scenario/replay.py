@@ -221,7 +221,9 @@ def replay_recording(path: Path, fc: str = "loopback", out: Path = Path("runs/re
     mode_at = lambda ti: (modes[max(0, bisect.bisect_right(t, ti + 1e-9) - 1)] or Mode.IDLE).name if modes else "?"
     results = phase_stats(t, pw, vv, ee, qq, phases, mode_at, dt)
     p = rec.columns.get("power", {})
-    n = sum(1 for ti in p.get("time_s", []) if ti < t_end - 1e-9)  # the original up to where this replay stopped
+    n = len(p.get("time_s", []))
+    if until is not None:  # the original up to where this replay stopped
+        n = sum(1 for ti in p.get("time_s", []) if ti < t_end - 1e-9)
     fc_modes = rec.columns.get("fc_state", {})
     orig_mode = lambda ti: _mode_name_at(fc_modes, ti)
     original = [r.row() for r in phase_stats(*(list(p.get(k, []))[:n] for k in (
